@@ -1,0 +1,25 @@
+# Space-Time Pose. A fresh machine needs two commands: `make demo` and `make test`.
+VENV := .venv
+PYTHON := $(VENV)/bin/python
+# bpy writes its user configuration here instead of ~/.config/blender.
+export BLENDER_USER_RESOURCES ?= $(CURDIR)/.cache/blender-user
+
+.PHONY: setup test demo extension clean
+
+$(VENV)/.ready: requirements.txt packaging/setup.sh
+	bash packaging/setup.sh
+
+setup: $(VENV)/.ready
+
+test: $(VENV)/.ready
+	$(PYTHON) -m pytest
+
+demo: $(VENV)/.ready
+	$(PYTHON) -m addon.cli demo --out demo
+
+# Installable zips for Blender 4.2-5.0 (cp311) and 5.1+ (cp313), one per platform, in dist/.
+extension: $(VENV)/.ready
+	$(PYTHON) packaging/build_extension.py --output-dir dist
+
+clean:
+	rm -rf build dist demo .pytest_cache

@@ -1,0 +1,64 @@
+"""The 3D view sidebar tab "Space-Time Pose", in the order of the method."""
+import bpy
+
+from . import scene_io
+
+
+class SPACETIME_UL_players(bpy.types.UIList):
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
+        row = layout.row(align=True)
+        row.prop(item, "color", text="")
+        row.prop(item, "name", text="", emboss=False)
+        row.prop(item, "player_id", text="Id")
+        row.prop(item, "mask_label", text="Label")
+
+
+class _SidebarPanel:
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Space-Time Pose"
+
+
+class SPACETIME_PT_capture(_SidebarPanel, bpy.types.Panel):
+    bl_label = "Capture"
+    bl_idname = "SPACETIME_PT_capture"
+
+    def draw(self, context):
+        layout = self.layout
+        props = context.scene.spacetime
+        layout.prop(props, "capture_path")
+        row = layout.row(align=True)
+        row.operator("spacetime.import_capture", icon="IMPORT")
+        row.operator("spacetime.export_capture", icon="EXPORT")
+        row = layout.row(align=True)
+        row.operator("spacetime.import_calibration", icon="CAMERA_DATA")
+        row.operator("spacetime.export_calibration", text="Export Calibration")
+        layout.operator("spacetime.check_capture", icon="CHECKMARK")
+
+        cams = scene_io.scene_cameras(context.scene)
+        box = layout.box()
+        box.label(text=f"Cameras ({len(cams)})")
+        for obj in cams:
+            p = obj.data.spacetime
+            row = box.row()
+            row.label(text=obj.name, icon="OUTLINER_OB_CAMERA")
+            row.label(text=f"{p.width}x{p.height}" if p.width else "scene size")
+            row.label(text="masks" if p.mask_directory else "no masks", icon="CHECKMARK" if p.mask_directory else "ERROR")
+            row.label(text="footage" if p.footage_path else "no footage")
+        active = context.active_object
+        if active is not None and active.type == "CAMERA":
+            col = box.column()
+            col.label(text=f"Active camera: {active.name}")
+            col.prop(active.data.spacetime, "capture_name")
+            col.prop(active.data.spacetime, "mask_directory")
+            col.prop(active.data.spacetime, "footage_path")
+
+        layout.label(text="Players")
+        row = layout.row()
+        row.template_list("SPACETIME_UL_players", "", props, "players", props, "active_player", rows=3)
+        col = row.column(align=True)
+        col.operator("spacetime.player_add", icon="ADD", text="")
+        col.operator("spacetime.player_remove", icon="REMOVE", text="")
+
+
+CLASSES = (SPACETIME_UL_players, SPACETIME_PT_capture)

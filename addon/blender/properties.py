@@ -1,0 +1,46 @@
+"""Data the add-on keeps on the scene and on cameras (saved with the .blend)."""
+import bpy
+from bpy.props import (CollectionProperty, FloatProperty, FloatVectorProperty, IntProperty,
+                       PointerProperty, StringProperty)
+
+
+class SpacetimeCameraProps(bpy.types.PropertyGroup):
+    capture_name: StringProperty(name="Capture name", description="Camera name in the capture folder (masks/<name>/)")
+    width: IntProperty(name="Width", min=0, description="Image width in pixels of this camera (0: the scene's)")
+    height: IntProperty(name="Height", min=0, description="Image height in pixels of this camera (0: the scene's)")
+    pixel_aspect_x: FloatProperty(name="Pixel aspect X", default=1.0, min=1e-3)
+    pixel_aspect_y: FloatProperty(name="Pixel aspect Y", default=1.0, min=1e-3)
+    skew: FloatProperty(name="Skew", default=0.0, description="K[0][1] of the calibration (Blender cannot draw it)")
+    distortion: FloatVectorProperty(name="Distortion", size=5, default=(0.0,) * 5,
+                                    description="OpenCV k1, k2, p1, p2, k3 (kept for export; Blender draws the undistorted view)")
+    mask_directory: StringProperty(name="Masks", subtype="DIR_PATH",
+                                   description="Folder of label PNGs, one per frame (000001.png ...)")
+    footage_path: StringProperty(name="Footage", subtype="FILE_PATH",
+                                 description="Colour video (.mp4) or folder of frame PNGs")
+
+
+class SpacetimePlayer(bpy.types.PropertyGroup):
+    # ``name`` comes with PropertyGroup
+    player_id: IntProperty(name="Id", min=1, max=65534, default=1, description="Player id in the capture")
+    mask_label: IntProperty(name="Mask label", min=1, max=65534, default=1,
+                            description="Pixel value of this player in the masks")
+    color: FloatVectorProperty(name="Colour", subtype="COLOR", size=4, min=0.0, max=1.0, default=(0.9, 0.3, 0.2, 1.0))
+
+
+class SpacetimeSceneProps(bpy.types.PropertyGroup):
+    capture_path: StringProperty(name="Capture", subtype="DIR_PATH", description="Capture folder (capture.json, masks/, footage/)")
+    players: CollectionProperty(type=SpacetimePlayer)
+    active_player: IntProperty(name="Active player", default=0)
+
+
+CLASSES = (SpacetimeCameraProps, SpacetimePlayer, SpacetimeSceneProps)
+
+
+def register_properties():
+    bpy.types.Camera.spacetime = PointerProperty(type=SpacetimeCameraProps)
+    bpy.types.Scene.spacetime = PointerProperty(type=SpacetimeSceneProps)
+
+
+def unregister_properties():
+    del bpy.types.Scene.spacetime
+    del bpy.types.Camera.spacetime

@@ -1,0 +1,140 @@
+"""Headless command line of Space-Time Pose.
+
+    .venv/bin/python -m addon.cli check CAPTURE [--deep]
+    .venv/bin/python -m addon.cli score GT.json RESULT.json [--json]
+    .venv/bin/python -m addon.cli calibration IN OUT      (.toml / .yml / .xml / capture.json)
+    .venv/bin/python -m addon.cli demo [--out demo]
+    blender -b --python addon/cli.py -- check CAPTURE
+
+Exit codes: 0 success, 2 bad input (the message says what), 130 interrupted.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script, e.g. `blender -b --python addon/cli.py -- ...`
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    __package__ = "addon"
+
+from .core.errors import SpacetimeError  # noqa: E402
+
+EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130
+
+
+class TextProgress:
+    """A one-line progress bar with ETA on stderr."""
+
+    def __init__(self, label: str, stream=sys.stderr):
+        self.label = label
+        self.stream = stream
+        self.start = time.monotonic()
+        self._last = 0.0
+
+    def __call__(self, done: int, total: int) -> None:
+        now = time.monotonic()
+        if done < total and now - self._last < 0.2:
+            return
+        self._last = now
+        frac = done / total if total else 1.0
+        elapsed = now - self.start
+        eta = elapsed / frac - elapsed if frac > 0 else 0.0
+        bar = "#" * int(frac * 30)
+        end = "\n" if done >= total else ""
+        self.stream.write(f"\r{self.label} [{bar:<30}] {done}/{total} {elapsed:5.1f}s ETA {eta:5.1f}s{end}")
+        self.stream.flush()
+
+
+def cmd_check(args) -> int:
+    from .core.capture import Capture
+
+    capture = Capture.open(args.capture)
+    print(f"{capture.root}: {len(capture.cameras)} cameras ({', '.join(capture.camera_names)}), "
+          f"frames {capture.frame_start}-{capture.frame_end} at {capture.fps:g} fps, "
+          f"players {', '.join(str(p.id) for p in capture.players) or 'none listed'}")
+    for cam in capture.cameras:
+        print(f"  {cam.name}: {cam.width}x{cam.height}, f={cam.K[0, 0]:.1f}px, footage: {capture.footage_kind(cam.name) or 'none'}")
+    if args.deep:
+        seen = capture.validate(progress=TextProgress("checking masks"))
+        for pid, n in seen.items():
+            print(f"  player {pid}: in {n} camera-frames")
+    print("OK")
+    return 0
+
+
+def cmd_score(args) -> int:
+    from .core.joints import read_joints
+    from .core.metrics import score
+
+    scores = score(read_joints(args.gt), read_joints(args.result))
+    if args.json:
+        print(json.dumps(scores))
+    else:
+        print(f"MPJPE {scores['mpjpe_mm']:.1f} mm, root-relative {scores['rr_mpjpe_mm']:.1f} mm, "
+              f"PCK@150 {scores['pck150']:.3f}, flips arms {scores['flip_rate_arms']:.3f} legs {scores['flip_rate_legs']:.3f}, "
+              f"coverage {scores['coverage']:.3f}")
+        for failure in scores["failures"]:
+            print(f"FAILED: {failure}")
+    return 0 if scores["ok"] else 1
+
+
+def cmd_calibration(args) -> int:
+    from .core.calibration_io import read_calibration, write_calibration
+
+    cameras = read_calibration(args.input, args.units_to_metres)
+    write_calibration(args.output, cameras)
+    print(f"wrote {len(cameras)} cameras to {args.output}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    return run_demo(Path(args.out))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="spacetime-pose", description="Space-Time Pose headless tools")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("check", help="check a capture folder")
+    p.add_argument("capture")
+    p.add_argument("--deep", action="store_true", help="decode every mask (sizes, players)")
+    p.set_defaults(func=cmd_check)
+    p = sub.add_parser("score", help="score a result.json against a gt.json")
+    p.add_argument("gt")
+    p.add_argument("result")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_score)
+    p = sub.add_parser("calibration", help="convert a calibration between TOML, OpenCV YAML/XML and capture.json")
+    p.add_argument("input")
+    p.add_argument("output")
+    p.add_argument("--units-to-metres", type=float, default=1.0)
+    p.set_defaults(func=cmd_calibration)
+    p = sub.add_parser("demo", help="run the pipeline on the embedded default capture")
+    p.add_argument("--out", default="demo")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv=None) -> int:
+    if argv is None:
+        argv = sys.argv[1:]
+        if "--" in argv:  # blender -b --python addon/cli.py -- ARGS
+            argv = argv[argv.index("--") + 1:]
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except SpacetimeError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("\ninterrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

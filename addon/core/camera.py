@@ -1,0 +1,293 @@
+"""OpenCV pinhole cameras, as the capture format defines them.
+
+A world point X maps to camera coordinates ``R @ X + t`` (x right, y down, z
+forward), then to pixels through the distortion ``(k1, k2, p1, p2, k3)`` and
+``K``. Pixel (0, 0) is the centre of the top-left pixel.
+
+Also the exact conversion to and from a Blender camera's parameters (focal
+length, sensor, lens shift, resolution, pixel aspect, world matrix), kept here
+free of ``bpy`` so that it is testable and reusable; the Blender layer only
+copies these numbers onto a camera object.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import CaptureError
+
+OPENCV_TO_BLENDER_CAMERA = np.diag([1.0, -1.0, -1.0])  # Blender cameras look down -Z with +Y up
+
+
+@dataclass
+class Camera:
+    name: str
+    width: int
+    height: int
+    K: np.ndarray
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    t: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self):
+        self.K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
+        dist = np.asarray(self.dist, dtype=np.float64).ravel()
+        self.dist = np.concatenate([dist, np.zeros(5 - len(dist))]) if len(dist) < 5 else dist
+        self.R = np.asarray(self.R, dtype=np.float64).reshape(3, 3)
+        self.t = np.asarray(self.t, dtype=np.float64).reshape(3)
+        self.width = int(self.width)
+        self.height = int(self.height)
+
+    # -- conversions --------------------------------------------------------- #
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "camera") -> "Camera":
+        """A camera from its capture.json entry, validated (raises CaptureError)."""
+        if not isinstance(data, dict):
+            raise CaptureError(f"{where}: a camera must be an object, got {type(data).__name__}")
+        missing = [k for k in ("name", "width", "height", "K", "R", "t") if k not in data]
+        if missing:
+            raise CaptureError(f"{where}: missing {', '.join(missing)}")
+        name = data["name"]
+        if not isinstance(name, str) or not name or any(c in name for c in "/\\") or name in (".", ".."):
+            raise CaptureError(f"{where}: camera name {name!r} is not a usable folder name")
+        where = f"camera {name!r}"
+        try:
+            K = np.asarray(data["K"], dtype=np.float64)
+            R = np.asarray(data["R"], dtype=np.float64)
+            t = np.asarray(data["t"], dtype=np.float64)
+            dist = np.asarray(data.get("dist", [0.0] * 5), dtype=np.float64).ravel()
+            width, height = data["width"], data["height"]
+        except (TypeError, ValueError) as exc:
+            raise CaptureError(f"{where}: K, R, t and dist must be numbers ({exc})") from None
+        if not (isinstance(width, int) and isinstance(height, int)) or width <= 0 or height <= 0:
+            raise CaptureError(f"{where}: width and height must be positive integers, got {width!r} x {height!r}")
+        if K.shape != (3, 3) or R.shape != (3, 3) or t.shape != (3,):
+            raise CaptureError(f"{where}: K and R must be 3x3 and t must have 3 numbers "
+                               f"(got K {K.shape}, R {R.shape}, t {t.shape})")
+        if dist.size not in (4, 5, 8):
+            raise CaptureError(f"{where}: dist must be (k1, k2, p1, p2[, k3]), got {dist.size} numbers")
+        if dist.size == 8 and np.any(dist[5:]):
+            raise CaptureError(f"{where}: the rational distortion model (k4..k6) is not supported")
+        if not np.all(np.isfinite(K)) or not np.all(np.isfinite(R)) or not np.all(np.isfinite(t)) or not np.all(np.isfinite(dist)):
+            raise CaptureError(f"{where}: K, R, t and dist must be finite")
+        check_rotation(R, where)
+        if K[0, 0] <= 0 or K[1, 1] <= 0 or np.any(K[1:, 0]) or K[2, 1] != 0 or K[2, 2] != 1:
+            raise CaptureError(f"{where}: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with positive focal lengths")
+        return cls(name, width, height, K, dist[:5], R, t)
+
+    def to_dict(self) -> dict:
+        return {
+            "name": self.name,
+            "width": self.width,
+            "height": self.height,
+            "K": self.K.tolist(),
+            "dist": self.dist.tolist(),
+            "R": self.R.tolist(),
+            "t": self.t.tolist(),
+        }
+
+    @property
+    def centre(self) -> np.ndarray:
+        """Camera centre in world coordinates."""
+        return -self.R.T @ self.t
+
+    @property
+    def has_distortion(self) -> bool:
+        return bool(np.any(self.dist))
+
+    # -- projection ----------------------------------------------------------- #
+    def to_camera(self, points: np.ndarray) -> np.ndarray:
+        """World points (..., 3) in camera coordinates."""
+        return np.asarray(points, dtype=np.float64) @ self.R.T + self.t
+
+    def project(self, points: np.ndarray, shift: np.ndarray | None = None) -> np.ndarray:
+        """Pixels (..., 2) of world points (..., 3), plus an optional 2D camera shift."""
+        uv, _ = self.project_with_depth(points)
+        if shift is not None:
+            uv = uv + np.asarray(shift, dtype=np.float64)
+        return uv
+
+    def project_with_depth(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (..., 2) and depths (...) along the optical axis."""
+        cam = self.to_camera(points)
+        z = cam[..., 2]
+        safe = np.where(np.abs(z) > 1e-12, z, 1e-12)
+        xy = cam[..., :2] / safe[..., None]
+        return self.normalised_to_pixels(self.distort(xy)), z
+
+    def normalised_to_pixels(self, xy: np.ndarray) -> np.ndarray:
+        K = self.K
+        u = K[0, 0] * xy[..., 0] + K[0, 1] * xy[..., 1] + K[0, 2]
+        v = K[1, 1] * xy[..., 1] + K[1, 2]
+        return np.stack([u, v], axis=-1)
+
+    def pixels_to_normalised(self, uv: np.ndarray) -> np.ndarray:
+        K = self.K
+        uv = np.asarray(uv, dtype=np.float64)
+        y = (uv[..., 1] - K[1, 2]) / K[1, 1]
+        x = (uv[..., 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
+        return np.stack([x, y], axis=-1)
+
+    def distort(self, xy: np.ndarray) -> np.ndarray:
+        """Apply (k1, k2, p1, p2, k3) to normalised coordinates (OpenCV's model)."""
+        if not self.has_distortion:
+            return xy
+        k1, k2, p1, p2, k3 = self.dist[:5]
+        x, y = xy[..., 0], xy[..., 1]
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        return np.stack([xd, yd], axis=-1)
+
+    def undistort(self, xy_distorted: np.ndarray, iterations: int = 30) -> np.ndarray:
+        """Invert :meth:`distort` by Newton's method (vectorised)."""
+        if not self.has_distortion:
+            return xy_distorted
+        target = np.asarray(xy_distorted, dtype=np.float64)
+        xy = target.copy()
+        h = 1e-7
+        for _ in range(iterations):
+            residual = self.distort(xy) - target
+            if np.max(np.abs(residual), initial=0.0) < 1e-14:
+                break
+            # 2x2 Jacobian by finite differences (cheap, and exact enough for a smooth polynomial)
+            dx = (self.distort(xy + [h, 0.0]) - self.distort(xy)) / h
+            dy = (self.distort(xy + [0.0, h]) - self.distort(xy)) / h
+            det = dx[..., 0] * dy[..., 1] - dy[..., 0] * dx[..., 1]
+            det = np.where(np.abs(det) > 1e-12, det, 1e-12)
+            step_x = (dy[..., 1] * residual[..., 0] - dy[..., 0] * residual[..., 1]) / det
+            step_y = (-dx[..., 1] * residual[..., 0] + dx[..., 0] * residual[..., 1]) / det
+            xy = xy - np.stack([step_x, step_y], axis=-1)
+        return xy
+
+    def rays(self, uv: np.ndarray, shift: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """World rays (origin (3,), unit directions (..., 3)) through pixels (..., 2).
+
+        ``shift`` is the 2D camera shift that :meth:`project` adds, so that
+        ``rays(project(X, s), s)`` passes through X.
+        """
+        uv = np.asarray(uv, dtype=np.float64)
+        if shift is not None:
+            uv = uv - np.asarray(shift, dtype=np.float64)
+        xy = self.undistort(self.pixels_to_normalised(uv))
+        cam_dirs = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
+        world = cam_dirs @ self.R  # R^T @ d for each row
+        world /= np.linalg.norm(world, axis=-1, keepdims=True)
+        return self.centre, world
+
+    def projection_matrix(self) -> np.ndarray:
+        """The 3x4 matrix K [R | t] (no distortion)."""
+        return self.K @ np.hstack([self.R, self.t[:, None]])
+
+    def looks_at(self, points: np.ndarray) -> np.ndarray:
+        """Boolean (...) of points in front of the camera and inside the image."""
+        uv, z = self.project_with_depth(points)
+        return (z > 0) & (uv[..., 0] >= -0.5) & (uv[..., 0] <= self.width - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] <= self.height - 0.5)
+
+
+def check_rotation(R: np.ndarray, where: str, tolerance: float = 1e-4) -> None:
+    R = np.asarray(R, dtype=np.float64)
+    error = np.abs(R @ R.T - np.eye(3)).max()
+    if error > tolerance or abs(np.linalg.det(R) - 1.0) > tolerance:
+        raise CaptureError(f"{where}: R is not a rotation matrix (|R R^T - I| = {error:.2e}, det = {np.linalg.det(R):.4f})")
+
+
+def look_at(name: str, centre, target, width: int, height: int, focal_px: float, up=(0.0, 0.0, 1.0)) -> Camera:
+    """A level camera at ``centre`` looking at ``target`` (principal point at the image centre)."""
+    centre = np.asarray(centre, dtype=np.float64)
+    forward = np.asarray(target, dtype=np.float64) - centre
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, np.asarray(up, dtype=np.float64))
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    R = np.stack([right, down, forward])
+    K = np.array([[focal_px, 0.0, (width - 1) / 2.0], [0.0, focal_px, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+    return Camera(name, width, height, K, np.zeros(5), R, -R @ centre)
+
+
+# --------------------------------------------------------------------------- #
+# Blender camera parameters (no bpy here)
+# --------------------------------------------------------------------------- #
+@dataclass
+class BlenderCameraParams:
+    """What a Blender camera needs to reproduce an OpenCV camera exactly.
+
+    Blender's pixel grid puts pixel edges at integers (NDC -1 is the left edge
+    of pixel 0), the capture format puts pixel centres there: the principal
+    point moves by half a pixel. Lens shift is in units of the sensor-fitted
+    image side; non-square pixels use the pixel aspect.
+    """
+
+    lens: float
+    sensor_width: float
+    sensor_height: float
+    sensor_fit: str
+    shift_x: float
+    shift_y: float
+    resolution_x: int
+    resolution_y: int
+    pixel_aspect_x: float
+    pixel_aspect_y: float
+    matrix_world: np.ndarray  # 4x4
+
+
+SENSOR_WIDTH_MM = 36.0
+
+
+def blender_params(camera: Camera) -> BlenderCameraParams:
+    """Blender camera settings that reproduce ``camera`` (skew and distortion cannot be)."""
+    K = camera.K
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    W, H = camera.width, camera.height
+    # Pixel aspect: Blender draws a pixel pixel_aspect_x wide and _y high; fy = fx * ax / ay.
+    if fy >= fx:
+        aspect_x, aspect_y = 1.0, fx / fy
+    else:
+        aspect_x, aspect_y = fy / fx, 1.0
+    # With sensor_fit HORIZONTAL the sensor width spans the image width.
+    lens = fx * SENSOR_WIDTH_MM / W
+    # Blender measures lens shift in the fitted sensor side (the width here),
+    # in x-pixel units; a y pixel is ycor = aspect_y / aspect_x of those units.
+    ycor = aspect_y / aspect_x
+    shift_x = ((W - 1) / 2.0 - cx) / W
+    shift_y = (cy - (H - 1) / 2.0) * ycor / W
+    world = np.eye(4)
+    world[:3, :3] = camera.R.T @ OPENCV_TO_BLENDER_CAMERA
+    world[:3, 3] = camera.centre
+    return BlenderCameraParams(
+        lens=float(lens), sensor_width=SENSOR_WIDTH_MM, sensor_height=SENSOR_WIDTH_MM * H / W,
+        sensor_fit="HORIZONTAL", shift_x=float(shift_x), shift_y=float(shift_y),
+        resolution_x=W, resolution_y=H, pixel_aspect_x=float(aspect_x), pixel_aspect_y=float(aspect_y),
+        matrix_world=world,
+    )
+
+
+def camera_from_blender_params(name: str, params: BlenderCameraParams, dist=None) -> Camera:
+    """The OpenCV camera a Blender camera shows (inverse of :func:`blender_params`).
+
+    Handles every sensor fit, so that cameras an artist set up by hand convert too.
+    """
+    W, H = int(params.resolution_x), int(params.resolution_y)
+    ax, ay = float(params.pixel_aspect_x), float(params.pixel_aspect_y)
+    ycor = ay / ax
+    fit = params.sensor_fit
+    if fit == "AUTO":  # Blender: the larger displayed side, with the sensor width
+        fit = "HORIZONTAL" if ax * W >= ay * H else "VERTICAL"
+        sensor = params.sensor_width
+    else:
+        sensor = params.sensor_width if fit == "HORIZONTAL" else params.sensor_height
+    view_size = W if fit == "HORIZONTAL" else ycor * H  # the fitted side, in x-pixel units
+    fx = params.lens / sensor * view_size
+    fy = fx / ycor
+    cx = (W - 1) / 2.0 - params.shift_x * view_size
+    cy = (H - 1) / 2.0 + params.shift_y * view_size / ycor
+    world = np.asarray(params.matrix_world, dtype=np.float64)
+    rotation = world[:3, :3]
+    scale = np.linalg.norm(rotation, axis=0)
+    rotation = rotation / scale  # a scaled camera object still looks the same way
+    R = (rotation @ OPENCV_TO_BLENDER_CAMERA).T
+    t = -R @ world[:3, 3]
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return Camera(name, W, H, K, np.zeros(5) if dist is None else dist, R, t)

@@ -1,0 +1,368 @@
+"""Capture folders (``spacetime-capture/1``): read lazily, validate, write atomically.
+
+See ``shared/spec/capture-format.md``. A 90-minute match does not fit in
+memory, so nothing but ``capture.json`` is read up front: masks and footage
+frames are decoded when asked for, one frame (or window) at a time.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from . import atomic
+from .camera import Camera
+from .errors import CaptureError
+
+CAPTURE_FORMAT = "spacetime-capture/1"
+UNKNOWN_LABEL = 65535  # masks are returned as uint16 with "unknown foreground" normalised to this
+FRAME_DIGITS = 6
+
+
+def frame_name(frame: int) -> str:
+    return f"{int(frame):0{FRAME_DIGITS}d}.png"
+
+
+@dataclass
+class Player:
+    id: int
+    name: str
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {**self.extra, "id": self.id, "name": self.name}
+
+
+def _load_png(path: Path, flags) -> np.ndarray | None:
+    import cv2  # imported here: the rest of the core does not need OpenCV
+
+    data = np.fromfile(str(path), dtype=np.uint8)  # also handles non-ASCII paths
+    if data.size == 0:
+        return None
+    return cv2.imdecode(data, flags)
+
+
+def read_label_png(path: Path, expected_shape: tuple[int, int] | None = None, where: str = "") -> np.ndarray:
+    """A label mask as uint16 with 0 background, player ids, and UNKNOWN_LABEL for unknown foreground."""
+    import cv2
+
+    if not path.is_file():
+        raise CaptureError(f"{where}missing mask {path}")
+    labels = _load_png(path, cv2.IMREAD_UNCHANGED)
+    if labels is None:
+        raise CaptureError(f"{where}cannot read mask {path} (not a PNG image?)")
+    if labels.ndim != 2:
+        raise CaptureError(f"{where}mask {path} must be single-channel, it has {labels.shape[2]} channels")
+    if labels.dtype == np.uint8:
+        out = labels.astype(np.uint16)
+        out[labels == 255] = UNKNOWN_LABEL
+    elif labels.dtype == np.uint16:
+        out = labels
+    else:
+        raise CaptureError(f"{where}mask {path} must be 8- or 16-bit, it is {labels.dtype}")
+    if expected_shape is not None and out.shape != tuple(expected_shape):
+        raise CaptureError(f"{where}mask {path} is {out.shape[1]}x{out.shape[0]}, "
+                           f"the camera is {expected_shape[1]}x{expected_shape[0]}")
+    return out
+
+
+def encode_label_png(labels: np.ndarray) -> bytes:
+    """PNG bytes of a uint16 label image: 8-bit when every id fits, else 16-bit."""
+    import cv2
+
+    labels = np.asarray(labels)
+    if labels.dtype == np.uint8:
+        out = labels
+    else:
+        known = labels[labels != UNKNOWN_LABEL]
+        if known.size == 0 or int(known.max()) < 255:
+            out = np.where(labels == UNKNOWN_LABEL, 255, labels).astype(np.uint8)
+        else:
+            out = labels.astype(np.uint16)
+    ok, data = cv2.imencode(".png", out)
+    if not ok:
+        raise CaptureError("could not encode a mask as PNG")
+    return data.tobytes()
+
+
+class _VideoReader:
+    """Frames of one video, decoded sequentially when possible (seeking is slow)."""
+
+    def __init__(self, path: Path):
+        import cv2
+
+        self.path = path
+        self._cap = cv2.VideoCapture(str(path))
+        if not self._cap.isOpened():
+            raise CaptureError(f"cannot open footage {path}")
+        self.n_frames = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        self._next = 0
+
+    def read(self, index: int) -> np.ndarray | None:
+        import cv2
+
+        if index < 0:
+            return None
+        if index != self._next:
+            self._cap.set(cv2.CAP_PROP_POS_FRAMES, index)
+        ok, frame = self._cap.read()
+        self._next = index + 1 if ok else -1
+        return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB) if ok else None
+
+    def close(self):
+        self._cap.release()
+
+
+class Capture:
+    """A capture folder. Open with :meth:`Capture.open`; build one to write with :meth:`Capture.create`."""
+
+    def __init__(self, root: Path, fps: float, frame_start: int, frame_end: int,
+                 cameras: list[Camera], players: list[Player], extra: dict | None = None):
+        self.root = Path(root)
+        self.fps = float(fps)
+        self.frame_start = int(frame_start)
+        self.frame_end = int(frame_end)
+        self.cameras = list(cameras)
+        self.players = list(players)
+        self.extra = dict(extra or {})
+        self._videos: dict[str, _VideoReader] = {}
+
+    # -- reading --------------------------------------------------------------- #
+    @classmethod
+    def open(cls, path: str | os.PathLike) -> "Capture":
+        """Read ``capture.json`` and check what can be checked without decoding images."""
+        root = Path(path)
+        if not root.exists():
+            raise CaptureError(f"capture folder {root} does not exist")
+        if root.is_file() and root.name == "capture.json":
+            root = root.parent
+        meta_path = root / "capture.json"
+        if not meta_path.is_file():
+            raise CaptureError(f"{root} is not a capture folder: capture.json is missing")
+        try:
+            data = json.loads(meta_path.read_text(encoding="utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise CaptureError(f"{meta_path} is not valid JSON: {exc}") from None
+        capture = cls.from_dict(root, data)
+        capture.check_files()
+        return capture
+
+    @classmethod
+    def from_dict(cls, root: Path, data: dict) -> "Capture":
+        where = f"{Path(root) / 'capture.json'}"
+        if not isinstance(data, dict):
+            raise CaptureError(f"{where}: must hold a JSON object")
+        fmt = data.get("format")
+        if fmt != CAPTURE_FORMAT:
+            raise CaptureError(f"{where}: format is {fmt!r}, this reader understands {CAPTURE_FORMAT!r}")
+        for key in ("fps", "frame_start", "frame_end", "cameras"):
+            if key not in data:
+                raise CaptureError(f"{where}: missing {key!r}")
+        fps = data["fps"]
+        if not isinstance(fps, (int, float)) or isinstance(fps, bool) or not math.isfinite(fps) or fps <= 0:
+            raise CaptureError(f"{where}: fps must be a positive number, got {fps!r}")
+        start, end = data["frame_start"], data["frame_end"]
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in (start, end)):
+            raise CaptureError(f"{where}: frame_start and frame_end must be integers")
+        if end < start:
+            raise CaptureError(f"{where}: the frame range {start}..{end} is empty")
+        if data.get("units", "meters") not in ("meters", "metres"):
+            raise CaptureError(f"{where}: units must be 'meters', got {data.get('units')!r}")
+        if data.get("up_axis", "Z") != "Z":
+            raise CaptureError(f"{where}: up_axis must be 'Z', got {data.get('up_axis')!r}")
+        cams = data["cameras"]
+        if not isinstance(cams, list) or not cams:
+            raise CaptureError(f"{where}: 'cameras' must be a non-empty list")
+        cameras = [Camera.from_dict(c, where=f"{where}: camera {i}") for i, c in enumerate(cams)]
+        names = [c.name for c in cameras]
+        dupes = sorted({n for n in names if names.count(n) > 1})
+        if dupes:
+            raise CaptureError(f"{where}: camera names must be unique, repeated: {', '.join(dupes)}")
+        players = []
+        for i, p in enumerate(data.get("players", [])):
+            if not isinstance(p, dict) or not isinstance(p.get("id"), int) or isinstance(p.get("id"), bool):
+                raise CaptureError(f"{where}: player {i} needs an integer 'id'")
+            if not 1 <= p["id"] < UNKNOWN_LABEL:
+                raise CaptureError(f"{where}: player id {p['id']} must be between 1 and {UNKNOWN_LABEL - 1}")
+            extra = {k: v for k, v in p.items() if k not in ("id", "name")}
+            players.append(Player(p["id"], str(p.get("name", f"player_{p['id']}")), extra))
+        ids = [p.id for p in players]
+        if len(set(ids)) != len(ids):
+            raise CaptureError(f"{where}: player ids must be unique")
+        known = {"format", "fps", "frame_start", "frame_end", "units", "up_axis", "cameras", "players"}
+        extra = {k: v for k, v in data.items() if k not in known}
+        return cls(Path(root), fps, start, end, cameras, players, extra)
+
+    def check_files(self) -> None:
+        """Every camera has a mask folder holding every frame (a listing, no decoding)."""
+        for cam in self.cameras:
+            folder = self.root / "masks" / cam.name
+            if not folder.is_dir():
+                raise CaptureError(f"camera {cam.name!r}: mask folder {folder} is missing")
+            present = {name for name in os.listdir(folder) if name.endswith(".png")}
+            missing = [f for f in self.frames if frame_name(f) not in present]
+            if missing:
+                raise CaptureError(f"camera {cam.name!r}: {len(missing)} mask frame(s) missing in {folder}, "
+                                   f"first {frame_name(missing[0])}" + (f", last {frame_name(missing[-1])}" if len(missing) > 1 else ""))
+            video = self.root / "footage" / f"{cam.name}.mp4"
+            if video.exists() and not video.is_file():
+                raise CaptureError(f"camera {cam.name!r}: footage {video} is not a file")
+
+    def validate(self, deep: bool = True, progress: Callable[[int, int], None] | None = None) -> dict[int, int]:
+        """Check every mask's size and format and that every listed player appears.
+
+        Decodes every mask (slow for long captures: the estimator checks the
+        frames it reads anyway). Returns the number of camera-frames each
+        player appears in.
+        """
+        self.check_files()
+        seen = {p.id: 0 for p in self.players}
+        total = len(self.frames) * len(self.cameras)
+        done = 0
+        for cam in self.cameras:
+            for frame in self.frames:
+                counts = np.bincount(self.read_mask(cam.name, frame).ravel(), minlength=UNKNOWN_LABEL + 1)
+                for pid in seen:
+                    seen[pid] += bool(counts[pid])
+                done += 1
+                if progress:
+                    progress(done, total)
+        absent = [pid for pid, n in seen.items() if n == 0]
+        if absent:
+            raise CaptureError(f"player id(s) {', '.join(map(str, absent))} never appear in any mask of {self.root}")
+        return seen
+
+    # -- accessors ------------------------------------------------------------- #
+    @property
+    def frames(self) -> range:
+        return range(self.frame_start, self.frame_end + 1)
+
+    @property
+    def camera_names(self) -> list[str]:
+        return [c.name for c in self.cameras]
+
+    def camera(self, name: str) -> Camera:
+        for cam in self.cameras:
+            if cam.name == name:
+                return cam
+        raise CaptureError(f"capture {self.root} has no camera {name!r} (it has {', '.join(self.camera_names)})")
+
+    def player(self, pid: int) -> Player:
+        for p in self.players:
+            if p.id == pid:
+                return p
+        raise CaptureError(f"capture {self.root} has no player {pid} (it has {', '.join(str(p.id) for p in self.players)})")
+
+    def mask_path(self, camera: str, frame: int) -> Path:
+        return self.root / "masks" / camera / frame_name(frame)
+
+    def _check_frame(self, frame: int) -> None:
+        if frame not in self.frames:
+            raise CaptureError(f"frame {frame} is outside the capture's range {self.frame_start}..{self.frame_end}")
+
+    def read_mask(self, camera: str, frame: int) -> np.ndarray:
+        """The label image (H, W) uint16 of a camera and frame (unknown foreground = UNKNOWN_LABEL)."""
+        self._check_frame(frame)
+        cam = self.camera(camera)
+        return read_label_png(self.mask_path(camera, frame), (cam.height, cam.width), where=f"camera {camera!r}: ")
+
+    def read_masks(self, camera: str, frames: Iterable[int]) -> np.ndarray:
+        """A window of label images (F, H, W)."""
+        return np.stack([self.read_mask(camera, f) for f in frames])
+
+    def footage_kind(self, camera: str) -> str | None:
+        """'video', 'images' or None (no colour footage for that camera)."""
+        base = self.root / "footage"
+        if (base / f"{camera}.mp4").is_file():
+            return "video"
+        if (base / camera).is_dir():
+            return "images"
+        return None
+
+    def read_footage(self, camera: str, frame: int) -> np.ndarray | None:
+        """The colour frame (H, W, 3) RGB uint8, or None where the camera has no footage for it."""
+        self._check_frame(frame)
+        kind = self.footage_kind(camera)
+        if kind is None:
+            return None
+        if kind == "images":
+            import cv2
+
+            path = self.root / "footage" / camera / frame_name(frame)
+            if not path.is_file():
+                return None
+            image = _load_png(path, cv2.IMREAD_COLOR)
+            if image is None:
+                raise CaptureError(f"camera {camera!r}: cannot read footage image {path}")
+            return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+        reader = self._videos.get(camera)
+        if reader is None:
+            reader = self._videos[camera] = _VideoReader(self.root / "footage" / f"{camera}.mp4")
+        return reader.read(frame - self.frame_start)
+
+    def close(self) -> None:
+        for reader in self._videos.values():
+            reader.close()
+        self._videos.clear()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- writing --------------------------------------------------------------- #
+    def to_dict(self) -> dict:
+        return {
+            "format": CAPTURE_FORMAT,
+            "fps": self.fps,
+            "frame_start": self.frame_start,
+            "frame_end": self.frame_end,
+            "units": "meters",
+            "up_axis": "Z",
+            "cameras": [c.to_dict() for c in self.cameras],
+            "players": [p.to_dict() for p in self.players],
+            **self.extra,
+        }
+
+    @classmethod
+    def create(cls, root: str | os.PathLike, fps: float, frame_start: int, frame_end: int,
+               cameras: list[Camera], players: list[Player], extra: dict | None = None) -> "Capture":
+        """A new capture folder with its capture.json written (validated by reading it back)."""
+        root = Path(root)
+        capture = cls(root, fps, frame_start, frame_end, cameras, players, extra)
+        checked = cls.from_dict(root, json.loads(json.dumps(capture.to_dict())))
+        (root / "masks").mkdir(parents=True, exist_ok=True)
+        for cam in cameras:
+            (root / "masks" / cam.name).mkdir(exist_ok=True)
+        capture.write_metadata()
+        return checked
+
+    def write_metadata(self) -> None:
+        atomic.write_json(self.root / "capture.json", self.to_dict())
+
+    def write_mask(self, camera: str, frame: int, labels: np.ndarray) -> None:
+        cam = self.camera(camera)
+        if labels.shape != (cam.height, cam.width):
+            raise CaptureError(f"camera {camera!r}: mask is {labels.shape}, the camera is {(cam.height, cam.width)}")
+        atomic.write_bytes(self.mask_path(camera, frame), encode_label_png(labels))
+
+    def write_footage_image(self, camera: str, frame: int, rgb: np.ndarray) -> None:
+        import cv2
+
+        ok, data = cv2.imencode(".png", cv2.cvtColor(np.asarray(rgb, dtype=np.uint8), cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise CaptureError("could not encode a footage frame")
+        atomic.write_bytes(self.root / "footage" / camera / frame_name(frame), data.tobytes())
+
+
+def player_silhouette(labels: np.ndarray, player_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """The player's pixels and the pixels that may occlude it (every other non-zero label)."""
+    mine = labels == player_id
+    others = (labels != 0) & ~mine
+    return mine, others

@@ -1,0 +1,103 @@
+"""The joints JSON (``spacetime-joints/1``): ``result.json`` and ``gt.json``.
+
+Unknown keys are kept (at the top level and per player) so that a file read
+and written again loses nothing; readers of the format ignore them.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import atomic
+from .errors import CaptureError
+from .skeleton import FIT_JOINTS
+
+JOINTS_FORMAT = "spacetime-joints/1"
+
+
+@dataclass
+class PlayerTrack:
+    frames: np.ndarray  # (F,) int, increasing
+    positions: np.ndarray  # (F, 15, 3) world metres
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.frames = np.asarray(self.frames, dtype=np.int64).reshape(-1)
+        self.positions = np.asarray(self.positions, dtype=np.float64).reshape(len(self.frames), len(FIT_JOINTS), 3)
+
+    def at(self, frame: int) -> np.ndarray | None:
+        i = np.searchsorted(self.frames, frame)
+        if i < len(self.frames) and self.frames[i] == frame:
+            return self.positions[i]
+        return None
+
+
+@dataclass
+class JointsFile:
+    players: dict[str, PlayerTrack]
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        players = {}
+        for pid, track in self.players.items():
+            players[str(pid)] = {
+                **track.extra,
+                "frames": [int(f) for f in track.frames],
+                "positions": np.round(track.positions, 6).tolist(),
+            }
+        return {**self.extra, "format": JOINTS_FORMAT, "joints": list(FIT_JOINTS), "players": players}
+
+
+def parse_joints(data: dict, where: str = "joints file") -> JointsFile:
+    if not isinstance(data, dict):
+        raise CaptureError(f"{where}: must hold a JSON object")
+    if data.get("format") != JOINTS_FORMAT:
+        raise CaptureError(f"{where}: format is {data.get('format')!r}, expected {JOINTS_FORMAT!r}")
+    names = data.get("joints")
+    if not isinstance(names, list) or sorted(map(str, names)) != sorted(FIT_JOINTS):
+        raise CaptureError(f"{where}: 'joints' must list the 15 joints {', '.join(FIT_JOINTS)}")
+    order = [names.index(j) for j in FIT_JOINTS]  # any order on disk, canonical order in memory
+    players_in = data.get("players")
+    if not isinstance(players_in, dict):
+        raise CaptureError(f"{where}: 'players' must be an object keyed by player id")
+    players = {}
+    for pid, entry in players_in.items():
+        pwhere = f"{where}: player {pid}"
+        if not isinstance(entry, dict) or "frames" not in entry or "positions" not in entry:
+            raise CaptureError(f"{pwhere}: needs 'frames' and 'positions'")
+        try:
+            frames = np.asarray(entry["frames"], dtype=np.int64).reshape(-1)
+            positions = np.asarray(entry["positions"], dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise CaptureError(f"{pwhere}: frames must be integers and positions numbers ({exc})") from None
+        if positions.size == 0 and frames.size == 0:
+            positions = positions.reshape(0, len(FIT_JOINTS), 3)
+        if positions.shape != (len(frames), len(names), 3):
+            raise CaptureError(f"{pwhere}: positions must be {len(frames)} x {len(names)} x 3, got {positions.shape}")
+        if not np.all(np.isfinite(positions)):
+            raise CaptureError(f"{pwhere}: positions must be finite (leave unfitted frames out instead)")
+        if np.any(np.diff(frames) <= 0):
+            raise CaptureError(f"{pwhere}: frames must be strictly increasing")
+        extra = {k: v for k, v in entry.items() if k not in ("frames", "positions")}
+        players[str(pid)] = PlayerTrack(frames, positions[:, order], extra)
+    extra = {k: v for k, v in data.items() if k not in ("format", "joints", "players")}
+    return JointsFile(players, extra)
+
+
+def read_joints(path: str | os.PathLike) -> JointsFile:
+    path = Path(path)
+    if not path.is_file():
+        raise CaptureError(f"joints file {path} does not exist")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CaptureError(f"{path} is not valid JSON: {exc}") from None
+    return parse_joints(data, where=str(path))
+
+
+def write_joints(path: str | os.PathLike, joints: JointsFile) -> None:
+    atomic.write_json(path, joints.to_dict(), indent=None)

@@ -1,0 +1,52 @@
+"""`make demo`: the main job end to end on the embedded default capture.
+
+What runs today: the default capture is read and checked, imported into a
+Blender scene through the add-on's own operator (cameras with their exact
+calibration, footage and masks as camera backgrounds, players), and saved as
+``demo/demo.blend``; the calibration is written in the formats other tools read.
+The estimation stages (initial pose, consistency, optimisation) are not built yet.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+from .core.calibration_io import write_calibration
+from .core.capture import Capture
+from .core.errors import SpacetimeError
+
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT_CAPTURE = REPO.parent / "shared" / "samples" / "s02_walk_3cam"
+
+
+def run_demo(out: Path, capture_path: Path = DEFAULT_CAPTURE) -> int:
+    if not (capture_path / "capture.json").is_file():
+        raise SpacetimeError(f"the demo capture {capture_path} is missing (it comes with ../shared/samples)")
+    out.mkdir(parents=True, exist_ok=True)
+    capture = Capture.open(capture_path)
+    seen = capture.validate()
+    print(f"capture {capture.root.name}: {len(capture.cameras)} cameras, {len(capture.frames)} frames, "
+          + ", ".join(f"player {p}: {n} camera-frames" for p, n in seen.items()))
+    write_calibration(out / "calibration.toml", capture.cameras)
+    write_calibration(out / "calibration.yml", capture.cameras)
+
+    os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="spacetime-blender-"))
+    import bpy
+
+    from . import blender as blender_layer
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    blender_layer.register()
+    try:
+        result = bpy.ops.spacetime.import_capture(directory=str(capture_path))
+        if result != {"FINISHED"}:
+            raise SpacetimeError("importing the demo capture into Blender failed")
+        blend = (out / "demo.blend").resolve()
+        bpy.ops.wm.save_as_mainfile(filepath=str(blend), check_existing=False)
+        print(f"wrote {blend} ({len([o for o in bpy.data.objects if o.type == 'CAMERA'])} cameras with footage and masks)")
+    finally:
+        blender_layer.unregister()
+    print(f"wrote {out / 'calibration.toml'} and {out / 'calibration.yml'}")
+    print("The estimation stages (initial pose, consistency, optimisation) are not built yet.")
+    return 0

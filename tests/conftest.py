@@ -1,0 +1,49 @@
+"""Shared fixtures. Tests use the real bpy module, real files and the shared sample capture."""
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+SHARED = ROOT.parent / "shared"
+SAMPLE = SHARED / "samples" / "s02_walk_3cam"
+
+# bpy must not write into ~/.config/blender; set before any test imports it.
+os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="spacetime-test-blender-"))
+sys.path.insert(0, str(ROOT))
+
+
+@pytest.fixture(scope="session")
+def sample_path() -> Path:
+    if not (SAMPLE / "capture.json").is_file():
+        pytest.fail(f"the shared sample capture is missing at {SAMPLE}")
+    return SAMPLE
+
+
+@pytest.fixture
+def sample_copy(tmp_path, sample_path) -> Path:
+    """A writable copy of the sample capture (masks and capture.json; footage linked)."""
+    dst = tmp_path / "capture"
+    shutil.copytree(sample_path, dst, ignore=shutil.ignore_patterns("footage"))
+    (dst / "footage").mkdir()
+    for f in (sample_path / "footage").iterdir():
+        os.symlink(f, dst / "footage" / f.name)
+    return dst
+
+
+@pytest.fixture
+def blender():
+    """A fresh empty Blender session with the add-on registered."""
+    import bpy
+
+    from addon import blender as layer
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    layer.register()
+    try:
+        yield bpy
+    finally:
+        layer.unregister()

@@ -1,0 +1,39 @@
+"""The headless command end to end, including bad input (clear message, exit code 2, no traceback)."""
+import subprocess
+import sys
+
+from conftest import ROOT
+
+
+def cli(*args, cwd=ROOT):
+    return subprocess.run([sys.executable, "-m", "addon.cli", *map(str, args)], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def test_check_and_score_the_sample(sample_path):
+    out = cli("check", sample_path, "--deep")
+    assert out.returncode == 0, out.stderr
+    assert "3 cameras" in out.stdout and "player 1: in 180 camera-frames" in out.stdout
+    out = cli("score", sample_path / "gt.json", sample_path.parent / "reference_results" / "s02_walk_3cam.naive.json")
+    assert out.returncode == 0 and "root-relative 96.1 mm" in out.stdout
+
+
+def test_malformed_capture_gives_a_clear_error(tmp_path):
+    (tmp_path / "capture.json").write_text('{"format": "spacetime-capture/1", "fps": 25, "frame_start": 1, "frame_end": 0, "cameras": []}')
+    out = cli("check", tmp_path)
+    assert out.returncode == 2
+    assert "frame range 1..0 is empty" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_calibration_conversion(tmp_path, sample_path):
+    out = cli("calibration", sample_path / "capture.json", tmp_path / "cal.toml")
+    assert out.returncode == 0, out.stderr
+    out = cli("calibration", tmp_path / "cal.toml", tmp_path / "cal.xml")
+    assert out.returncode == 0 and (tmp_path / "cal.xml").is_file()
+
+
+def test_runs_as_a_plain_script_like_blender_python_does(sample_path, tmp_path):
+    # `blender -b --python addon/cli.py -- check CAPTURE` runs the file as a script, not as a package
+    out = subprocess.run([sys.executable, str(ROOT / "addon" / "cli.py"), "--", "check", str(sample_path)],
+                         capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "OK" in out.stdout
