@@ -4,7 +4,7 @@ PYTHON := $(VENV)/bin/python
 # bpy writes its user configuration here instead of ~/.config/blender.
 export BLENDER_USER_RESOURCES ?= $(CURDIR)/.cache/blender-user
 
-.PHONY: setup test demo extension clean
+.PHONY: setup test demo extension database bench-database clean
 
 $(VENV)/.ready: requirements.txt packaging/setup.sh
 	bash packaging/setup.sh
@@ -16,6 +16,14 @@ test: $(VENV)/.ready
 
 demo: $(VENV)/.ready
 	$(PYTHON) -m addon.cli demo --out demo
+
+# The default pose database (every shipped clip, 24 views) into .cache/databases/; resumable, and a no-op when up to date.
+database: $(VENV)/.ready
+	$(PYTHON) -m database_builder.build
+
+# Silhouettes per second through Blender on this machine.
+bench-database: $(VENV)/.ready
+	$(PYTHON) database_builder/bench_render.py
 
 # Installable zips for Blender 4.2-5.0 (cp311) and 5.1+ (cp313), one per platform, in dist/.
 extension: $(VENV)/.ready

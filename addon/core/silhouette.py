@@ -1,0 +1,99 @@
+"""Silhouettes on the paper's raster: a 40 (high) x 32 (wide) grid fitted to the bounding box, bit-packed.
+
+The database and the queries go through the same :func:`fit_to_grid`, so a
+silhouette and its 2D joints map between image and grid the same way. The
+bounding box is scaled uniformly (the aspect of the silhouette is kept) to fit
+the grid, centred; each cell is the area-average of the pixels it covers,
+thresholded at one half. A cell is "possibly occluded" if any occluder pixel
+falls in it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+GRID_H, GRID_W = 40, 32
+GRID_CELLS = GRID_H * GRID_W
+PACKED_BYTES = GRID_CELLS // 8
+POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)  # numpy 1.26 has no bitwise_count
+
+
+@dataclass
+class GridFit:
+    """Image pixel (centre convention) = origin + grid * scale - 0.5, per axis; grid cell (r, c) centre = (c + .5, r + .5)."""
+
+    origin: np.ndarray  # (2,) image x, y (pixel-edge coordinates) of the grid's top-left corner
+    scale: np.ndarray  # (2,) pixels per grid unit in x, y
+
+    def grid_to_image(self, g: np.ndarray) -> np.ndarray:
+        return self.origin + np.asarray(g) * self.scale - 0.5
+
+    def image_to_grid(self, uv: np.ndarray) -> np.ndarray:
+        return (np.asarray(uv) + 0.5 - self.origin) / self.scale
+
+    @property
+    def height_px(self) -> float:
+        return float(self.scale[1] * GRID_H)
+
+
+def bounding_box(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    """(x0, y0, x1, y1) inclusive pixel bounds of a boolean mask, or None if empty."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    return int(cols[0]), int(rows[0]), int(cols[-1]), int(rows[-1])
+
+
+def fit_to_grid(mask: np.ndarray, occluders: np.ndarray | None = None, bbox=None):
+    """(silhouette grid (40, 32) bool, occluded grid (40, 32) bool, GridFit), or None for an empty mask."""
+    import cv2
+
+    bbox = bbox or bounding_box(mask)
+    if bbox is None:
+        return None
+    x0, y0, x1, y1 = bbox
+    w, h = x1 - x0 + 1, y1 - y0 + 1
+    s = max(h / GRID_H, w / GRID_W)
+    crop_w, crop_h = max(1, int(np.ceil(GRID_W * s))), max(1, int(np.ceil(GRID_H * s)))
+    ox = int(np.floor((x0 + x1 + 1) / 2.0 - crop_w / 2.0))
+    oy = int(np.floor((y0 + y1 + 1) / 2.0 - crop_h / 2.0))
+    fit = GridFit(np.array([ox, oy], dtype=np.float64), np.array([crop_w / GRID_W, crop_h / GRID_H]))
+
+    def cells(image, threshold):
+        crop = _crop(image, ox, oy, crop_w, crop_h).astype(np.float32)
+        small = cv2.resize(crop, (GRID_W, GRID_H), interpolation=cv2.INTER_AREA)
+        return small > threshold
+
+    grid = cells(mask, 0.5)
+    occluded = cells(occluders, 1e-6) if occluders is not None else np.zeros_like(grid)
+    return grid, occluded, fit
+
+
+def _crop(image: np.ndarray, x: int, y: int, w: int, h: int) -> np.ndarray:
+    """image[y:y+h, x:x+w] with zero padding outside."""
+    out = np.zeros((h, w), dtype=image.dtype)
+    H, W = image.shape
+    sx0, sy0 = max(0, x), max(0, y)
+    sx1, sy1 = min(W, x + w), min(H, y + h)
+    if sx1 > sx0 and sy1 > sy0:
+        out[sy0 - y:sy1 - y, sx0 - x:sx1 - x] = image[sy0:sy1, sx0:sx1]
+    return out
+
+
+def pack(grids: np.ndarray) -> np.ndarray:
+    """(..., 40, 32) bool -> (..., 160) uint8."""
+    grids = np.asarray(grids, dtype=bool)
+    return np.packbits(grids.reshape(grids.shape[:-2] + (GRID_CELLS,)), axis=-1)
+
+
+def unpack(bits: np.ndarray) -> np.ndarray:
+    """(..., 160) uint8 -> (..., 40, 32) bool."""
+    bits = np.asarray(bits, dtype=np.uint8)
+    return np.unpackbits(bits, axis=-1).reshape(bits.shape[:-1] + (GRID_H, GRID_W)).astype(bool)
+
+
+def popcount(bits: np.ndarray) -> np.ndarray:
+    """Number of set bits over the last axis of a uint8 array."""
+    return POPCOUNT[bits].sum(axis=-1, dtype=np.int32)

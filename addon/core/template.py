@@ -1,0 +1,183 @@
+"""The template body: the MakeHuman base mesh (body vertices only) with its ``cmu_mb`` rig and skin weights.
+
+Read from ``data/makehuman`` (CC0, see its SOURCE.md). Coordinates are
+converted once to Blender's (metres, Z up): OBJ (x, y, z) decimetres ->
+(x, -z, y) * 0.1. Also the retargeting of CMU motion onto the template by
+aligning rest bone directions (MakeHuman's rest is an A-pose, CMU's zero pose a
+T-pose), as per-bone armature-space pose matrices, and linear blend skinning
+in numpy (the run-time stages render label images from it).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .skeleton import CMU_SKELETON
+
+DATA = Path(__file__).resolve().parent.parent.parent / "data" / "makehuman"
+BODY_VERTEX_COUNT = 13380  # vertices 0..13379 are the human; the rest are helpers (joint cubes, eyes, hair)
+_OBJ_TO_BLENDER = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]) * 0.1
+
+
+@dataclass
+class Template:
+    vertices: np.ndarray  # (V, 3) rest positions, metres
+    triangles: np.ndarray  # (T, 3) int32
+    weights: np.ndarray  # (V, J) float32, rows sum to 1, columns in CMU_SKELETON order
+    heads: np.ndarray  # (J, 3) bone heads (joint positions) at rest
+    tails: np.ndarray  # (J, 3) bone tails at rest
+    rolls: np.ndarray  # (J,) bone rolls, radians
+    connected: np.ndarray  # (J,) bool
+    source_files: dict  # name -> path
+
+    @property
+    def joint_positions(self) -> np.ndarray:
+        """Rest joint positions of the CMU skeleton (bone heads)."""
+        return self.heads
+
+
+def _read_obj_body(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    verts = []
+    faces = []
+    group = None
+    with open(path, encoding="utf-8") as f:
+        for line in f:
+            if line.startswith("v "):
+                verts.append(line.split()[1:4])
+            elif line.startswith("g "):
+                group = line.split(maxsplit=1)[1].strip()
+            elif line.startswith("f ") and group == "body":
+                faces.append([int(tok.split("/")[0]) - 1 for tok in line.split()[1:]])
+    vertices = np.array(verts, dtype=np.float64) @ _OBJ_TO_BLENDER.T
+    tris = []
+    for face in faces:  # fan-triangulate quads (and any n-gon)
+        for k in range(1, len(face) - 1):
+            tris.append((face[0], face[k], face[k + 1]))
+    return vertices, np.array(tris, dtype=np.int32)
+
+
+def _strategy_position(spec: dict, all_vertices: np.ndarray, groups: dict) -> np.ndarray:
+    strategy = spec.get("strategy")
+    if strategy == "CUBE":
+        ranges = groups.get(spec["cube_name"])
+        if ranges:
+            idx = np.concatenate([np.arange(a, b + 1) for a, b in ranges])
+            return all_vertices[idx].mean(axis=0)
+    elif strategy == "MEAN":
+        return all_vertices[spec["vertex_indices"]].mean(axis=0)
+    elif strategy == "VERTEX":
+        return all_vertices[spec["vertex_index"]]
+    return np.asarray(spec["default_position"], dtype=np.float64)
+
+
+def load_template(data_dir: Path = DATA) -> Template:
+    data_dir = Path(data_dir)
+    files = {n: data_dir / n for n in ("base.obj", "rig.cmu_mb.json", "weights.cmu_mb.json", "basemesh_vertex_groups.json")}
+    all_vertices, triangles = _read_obj_body(files["base.obj"])
+    rig = json.loads(files["rig.cmu_mb.json"].read_text())
+    groups = json.loads(files["basemesh_vertex_groups.json"].read_text())
+    weights_in = json.loads(files["weights.cmu_mb.json"].read_text())["weights"]
+    J = CMU_SKELETON.n_joints
+    heads, tails = np.zeros((J, 3)), np.zeros((J, 3))
+    rolls, connected = np.zeros(J), np.zeros(J, bool)
+    for j, name in enumerate(CMU_SKELETON.joints):
+        bone = rig[name]
+        heads[j] = _strategy_position(bone["head"], all_vertices, groups)
+        tails[j] = _strategy_position(bone["tail"], all_vertices, groups)
+        rolls[j] = bone["roll"]
+        connected[j] = bone["use_connect"]
+        parent = CMU_SKELETON.parents[j]
+        expected = CMU_SKELETON.joints[parent] if parent >= 0 else ""
+        if bone["parent"] != expected:
+            raise ValueError(f"rig bone {name} has parent {bone['parent']!r}, the CMU skeleton says {expected!r}")
+    weights = np.zeros((BODY_VERTEX_COUNT, J), dtype=np.float32)
+    for name, pairs in weights_in.items():
+        if name not in CMU_SKELETON._index:
+            continue
+        arr = np.asarray(pairs, dtype=np.float64)
+        idx = arr[:, 0].astype(int)
+        keep = idx < BODY_VERTEX_COUNT
+        weights[idx[keep], CMU_SKELETON.index(name)] += arr[keep, 1]
+    total = weights.sum(axis=1, keepdims=True)
+    unweighted = total[:, 0] <= 0
+    weights[unweighted, 0] = 1.0  # none here; kept so that skinning never divides by zero
+    weights /= weights.sum(axis=1, keepdims=True)
+    return Template(all_vertices[:BODY_VERTEX_COUNT].copy(), triangles, weights, heads, tails, rolls, connected,
+                    {k: str(v) for k, v in files.items()})
+
+
+# --------------------------------------------------------------------------- #
+# Retargeting and skinning
+# --------------------------------------------------------------------------- #
+def _min_rotation(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rotation matrix taking unit a onto unit b (identity if either is zero)."""
+    from scipy.spatial.transform import Rotation
+
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    if na < 1e-9 or nb < 1e-9:
+        return np.eye(3)
+    a, b = a / na, b / nb
+    axis = np.cross(a, b)
+    s = np.linalg.norm(axis)
+    angle = np.arctan2(s, a @ b)
+    if s < 1e-12:
+        if a @ b > 0:
+            return np.eye(3)
+        perp = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
+        return Rotation.from_rotvec(perp / np.linalg.norm(perp) * np.pi).as_matrix()
+    return Rotation.from_rotvec(axis / s * angle).as_matrix()
+
+
+def rest_alignment(template: Template, source_rest_offsets: np.ndarray) -> np.ndarray:
+    """(J, 3, 3) per bone: the rotation taking the template's rest bone direction to the source's zero-pose one.
+
+    A bone's direction is head -> tail in the template and joint -> child in
+    the source (the child the template's tail sits on). Bones whose source
+    direction is undefined (zero offset) keep their template direction.
+    """
+    J = CMU_SKELETON.n_joints
+    children = {j: [k for k in range(J) if CMU_SKELETON.parents[k] == j] for j in range(J)}
+    align = np.tile(np.eye(3), (J, 1, 1))
+    for j in range(J):
+        kids = children[j]
+        if not kids:
+            continue
+        tail = template.tails[j]
+        # the child joint whose template head is the bone's tail
+        child = min(kids, key=lambda k: np.linalg.norm(template.heads[k] - tail))
+        align[j] = _min_rotation(tail - template.heads[j], source_rest_offsets[child])
+    return align
+
+
+def pose_template(template: Template, global_rotations: np.ndarray, root_positions: np.ndarray,
+                  align: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Retarget motion onto the template.
+
+    ``global_rotations`` (F, J, 3, 3) are the source joints' world rotations
+    relative to its zero pose; ``root_positions`` (F, 3) where the template's
+    pelvis goes. Returns the bones' world rotations relative to the template's
+    rest (F, J, 3, 3) and the posed joint positions (F, J, 3).
+    """
+    delta = global_rotations @ align  # rest template direction -> source zero pose -> posed
+    F, J = global_rotations.shape[:2]
+    positions = np.empty((F, J, 3))
+    positions[:, 0] = root_positions
+    for j in range(1, J):
+        p = CMU_SKELETON.parents[j]
+        positions[:, j] = positions[:, p] + delta[:, p] @ (template.heads[j] - template.heads[p])
+    return delta, positions
+
+
+def skin(template: Template, delta: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """Linear blend skinning: (F, V, 3) posed vertices for per-bone rotations and head positions."""
+    # vertex v: sum_j w_vj (delta_j (x_v - head_j) + pos_j)
+    F = len(delta)
+    out = np.empty((F, len(template.vertices), 3))
+    for f in range(F):
+        trans = positions[f] - np.einsum("jab,jb->ja", delta[f], template.heads)  # (J, 3)
+        mats = np.einsum("vj,jab->vab", template.weights, delta[f])
+        out[f] = np.einsum("vab,vb->va", mats, template.vertices) + template.weights @ trans
+    return out

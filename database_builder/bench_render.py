@@ -1,0 +1,39 @@
+"""Benchmark: silhouettes per second through Blender (skinning by the depsgraph, gpu offscreen drawing, grid fit).
+
+    .venv/bin/python database_builder/bench_render.py [--clip data/mocap/cmu_mb/02_01.bvh] [--views 24]
+"""
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="spacetime-bench-"))
+
+
+def main():
+    from database_builder.build import BuildConfig, render_clip, start_engine
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--clip", default=str(REPO / "data" / "mocap" / "cmu_mb" / "02_01.bvh"))
+    parser.add_argument("--azimuths", type=int, default=12)
+    args = parser.parse_args()
+    config = BuildConfig(clips=[args.clip], azimuths=args.azimuths)
+    t0 = time.perf_counter()
+    engine = start_engine()
+    t1 = time.perf_counter()
+    frames = [0]
+    data = render_clip(engine, config, Path(args.clip), lambda n: frames.__setitem__(0, frames[0] + n))
+    t2 = time.perf_counter()
+    n = len(data["bits"])
+    print(f"start-up (template, armature, gpu warm-up): {t1 - t0:.2f} s")
+    print(f"{frames[0]} frames x {len(config.views())} views = {n} silhouettes in {t2 - t1:.2f} s: "
+          f"{n / (t2 - t1):.0f} silhouettes/s, {(t2 - t1) / frames[0] * 1000:.1f} ms per frame")
+    engine[3].free()
+
+
+if __name__ == "__main__":
+    main()

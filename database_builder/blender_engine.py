@@ -1,0 +1,212 @@
+"""Blender as the skinning and silhouette-rendering engine of the database builder.
+
+* The template becomes a real armature and a mesh with an Armature modifier
+  and the MakeHuman vertex groups; poses are set on the pose bones and the
+  depsgraph deforms the mesh (linear blend skinning).
+* Silhouettes are drawn with the ``gpu`` module into an offscreen buffer
+  (Mesa's software OpenGL headless), one flat-shaded draw per view.
+"""
+from __future__ import annotations
+
+import ctypes.util
+import os
+
+import bpy
+import mathutils
+import numpy as np
+
+from addon.core.skeleton import CMU_SKELETON
+from addon.core.template import Template
+
+ARMATURE_NAME = "SpacetimeTemplateRig"
+MESH_NAME = "SpacetimeTemplateBody"
+
+
+class EngineError(RuntimeError):
+    pass
+
+
+def check_egl() -> None:
+    """Fail clearly where headless OpenGL is missing (a Workbench render would abort the process)."""
+    if bpy.app.background and ctypes.util.find_library("EGL") is None and not os.environ.get("DISPLAY"):
+        raise EngineError("headless rendering needs EGL (libegl1, libegl-mesa0, libgl1-mesa-dri): run `make setup`")
+
+
+def build_template_objects(template: Template, scene: bpy.types.Scene | None = None):
+    """Armature + skinned mesh of the template, linked to ``scene``. Returns (armature, mesh) objects."""
+    scene = scene or bpy.context.scene
+    arm_data = bpy.data.armatures.new(ARMATURE_NAME)
+    arm = bpy.data.objects.new(ARMATURE_NAME, arm_data)
+    scene.collection.objects.link(arm)
+    view_layer = bpy.context.view_layer
+    view_layer.objects.active = arm
+    bpy.ops.object.mode_set(mode="EDIT")
+    edit = arm_data.edit_bones
+    bones = []
+    for j, name in enumerate(CMU_SKELETON.joints):
+        b = edit.new(name)
+        b.head = template.heads[j]
+        b.tail = template.tails[j]
+        b.roll = template.rolls[j]
+        bones.append(b)
+    for j, b in enumerate(bones):
+        p = CMU_SKELETON.parents[j]
+        if p >= 0:
+            b.parent = bones[p]
+            b.use_connect = False  # heads are placed explicitly; connection would move them
+    bpy.ops.object.mode_set(mode="OBJECT")
+    for pb in arm.pose.bones:
+        pb.rotation_mode = "QUATERNION"
+
+    mesh = bpy.data.meshes.new(MESH_NAME)
+    mesh.from_pydata(template.vertices.tolist(), [], template.triangles.tolist())
+    mesh.update()
+    body = bpy.data.objects.new(MESH_NAME, mesh)
+    scene.collection.objects.link(body)
+    for j, name in enumerate(CMU_SKELETON.joints):
+        group = body.vertex_groups.new(name=name)
+        idx = np.nonzero(template.weights[:, j] > 0)[0]
+        for w in np.unique(template.weights[idx, j]):
+            group.add(idx[template.weights[idx, j] == w].tolist(), float(w), "REPLACE")
+    mod = body.modifiers.new("Armature", "ARMATURE")
+    mod.object = arm
+    mod.use_vertex_groups = True
+    mod.use_deform_preserve_volume = False
+    body.parent = arm
+    return arm, body
+
+
+def rest_matrices(arm: bpy.types.Object) -> np.ndarray:
+    """(J, 4, 4) bones' rest matrices in armature space, CMU order."""
+    return np.array([np.array(arm.data.bones[name].matrix_local) for name in CMU_SKELETON.joints])
+
+
+def pose_basis(rest: np.ndarray, delta: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """(J, 4, 4) pose-bone basis matrices that give armature-space matrices [delta @ rest_rot | position]."""
+    J = len(rest)
+    posed = np.tile(np.eye(4), (J, 1, 1))
+    posed[:, :3, :3] = delta @ rest[:, :3, :3]
+    posed[:, :3, 3] = positions
+    basis = np.empty_like(posed)
+    inv_rest = np.linalg.inv(rest)
+    inv_posed = np.linalg.inv(posed)
+    for j in range(J):
+        p = CMU_SKELETON.parents[j]
+        if p < 0:
+            basis[j] = inv_rest[j] @ posed[j]
+        else:  # Blender: posed_j = posed_p @ (rest_p^-1 @ rest_j) @ basis_j
+            basis[j] = inv_rest[j] @ rest[p] @ inv_posed[p] @ posed[j]
+    return basis
+
+
+def apply_pose(arm: bpy.types.Object, basis: np.ndarray) -> None:
+    """Set all pose bones at once (bones in CMU order)."""
+    from scipy.spatial.transform import Rotation
+
+    names = [pb.name for pb in arm.pose.bones]
+    order = [CMU_SKELETON.index(n) for n in names]
+    b = basis[order]
+    quat = Rotation.from_matrix(b[:, :3, :3]).as_quat()[:, [3, 0, 1, 2]]  # Blender: w, x, y, z
+    arm.pose.bones.foreach_set("location", b[:, :3, 3].ravel())
+    arm.pose.bones.foreach_set("rotation_quaternion", quat.ravel())
+    arm.pose.bones.foreach_set("scale", np.ones(3 * len(b)))
+    arm.update_tag()  # foreach_set does not tag the depsgraph, unlike attribute assignment
+
+
+def evaluated_vertices(body: bpy.types.Object) -> np.ndarray:
+    """World positions of the deformed mesh (the depsgraph of the body's own scene, not the context's)."""
+    depsgraph = body.users_scene[0].view_layers[0].depsgraph
+    depsgraph.update()
+    evaluated = body.evaluated_get(depsgraph)
+    mesh = evaluated.to_mesh()
+    try:
+        co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+        mesh.vertices.foreach_get("co", co)
+    finally:
+        evaluated.to_mesh_clear()
+    return co.reshape(-1, 3) @ np.array(body.matrix_world)[:3, :3].T.astype(np.float32) + np.array(body.matrix_world)[:3, 3].astype(np.float32)
+
+
+class SilhouetteRenderer:
+    """Offscreen silhouettes of a triangle mesh through OpenCV-convention cameras."""
+
+    def __init__(self, width: int, height: int):
+        import gpu
+
+        check_egl()
+        _warm_up_gpu()
+        self.width, self.height = width, height
+        self.offscreen = gpu.types.GPUOffScreen(width, height)
+        self.shader = gpu.shader.from_builtin("UNIFORM_COLOR")
+
+    def render(self, vertices: np.ndarray, triangles: np.ndarray, projections: list[np.ndarray]) -> np.ndarray:
+        """(V, H, W) bool silhouettes; ``projections`` are 4x4 world-to-clip matrices (OpenGL clip space)."""
+        import gpu
+        from gpu_extras.batch import batch_for_shader
+
+        batch = batch_for_shader(self.shader, "TRIS", {"pos": vertices.astype(np.float32)}, indices=triangles)
+        out = np.empty((len(projections), self.height, self.width), dtype=bool)
+        with self.offscreen.bind():
+            fb = gpu.state.active_framebuffer_get()
+            for k, proj in enumerate(projections):
+                fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
+                with gpu.matrix.push_pop():
+                    gpu.matrix.load_matrix(mathutils.Matrix.Identity(4))
+                    gpu.matrix.load_projection_matrix(mathutils.Matrix(proj.tolist()))
+                    self.shader.uniform_float("color", (1.0, 1.0, 1.0, 1.0))
+                    batch.draw(self.shader)
+                buf = fb.read_color(0, 0, self.width, self.height, 4, 0, "UBYTE")
+                buf.dimensions = self.width * self.height * 4
+                img = np.frombuffer(bytes(buf), dtype=np.uint8).reshape(self.height, self.width, 4)
+                out[k] = img[::-1, :, 0] > 127  # OpenGL rows run bottom-up
+        return out
+
+    def free(self):
+        self.offscreen.free()
+
+
+_warmed = False
+
+
+def _warm_up_gpu() -> None:
+    """In background mode the gpu module draws only after one Workbench render (measured)."""
+    global _warmed
+    if _warmed or not bpy.app.background:
+        return
+    import tempfile
+
+    scene = bpy.data.scenes.new("spacetime_gpu_warmup")
+    try:
+        cam = bpy.data.objects.new("warmup_cam", bpy.data.cameras.new("warmup_cam"))
+        scene.collection.objects.link(cam)
+        scene.camera = cam
+        scene.render.engine = "BLENDER_WORKBENCH"
+        scene.render.resolution_x = scene.render.resolution_y = 8
+        with tempfile.TemporaryDirectory() as tmp:
+            scene.render.filepath = os.path.join(tmp, "warmup.png")
+            bpy.ops.render.render(write_still=True, scene=scene.name)
+        bpy.data.objects.remove(cam)
+    finally:
+        bpy.data.scenes.remove(scene)
+    _warmed = True
+
+
+def opencv_to_gl_projection(K: np.ndarray, R: np.ndarray, t: np.ndarray, width: int, height: int,
+                            near: float = 0.1, far: float = 1000.0) -> np.ndarray:
+    """4x4 world-to-clip matrix drawing exactly what an OpenCV camera sees (pixel centres at integers)."""
+    fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    # camera coords: x right, y down, z forward -> GL: x right, y up, z backward
+    view = np.eye(4)
+    view[:3, :3] = np.diag([1.0, -1.0, -1.0]) @ R
+    view[:3, 3] = np.diag([1.0, -1.0, -1.0]) @ t
+    W, H = width, height
+    proj = np.zeros((4, 4))
+    proj[0, 0] = 2 * fx / W
+    proj[0, 1] = -2 * s / W
+    proj[0, 2] = 1 - 2 * (cx + 0.5) / W
+    proj[1, 1] = 2 * fy / H
+    proj[1, 2] = 2 * (cy + 0.5) / H - 1
+    proj[2, 2] = -(far + near) / (far - near)
+    proj[2, 3] = -2 * far * near / (far - near)
+    proj[3, 2] = -1
+    return proj @ view

@@ -1,0 +1,171 @@
+"""The pose database builder: BVH reading, retargeting, Blender skinning and silhouettes, the database file."""
+import json
+import shutil
+
+import numpy as np
+import pytest
+from scipy.ndimage import binary_dilation
+
+from conftest import ROOT
+from addon.core.bvh import load_clip, parse_bvh
+from addon.core.database import PoseDatabase
+from addon.core.errors import DatabaseError
+from addon.core.joints import read_joints
+from addon.core.silhouette import unpack
+from addon.core.skeleton import BVH_TO_WORLD, CMU_SKELETON, CMU_UNIT_METRES, FIT_JOINTS, cmu_to_fit
+
+CLIPS = [ROOT / "data" / "mocap" / "cmu_mb" / "09_03.bvh", ROOT / "data" / "mocap" / "cmu_daz" / "10_03.bvh"]
+
+
+@pytest.fixture(scope="module")
+def small_db(tmp_path_factory):
+    from database_builder.build import BuildConfig, build_database
+
+    out = tmp_path_factory.mktemp("db") / "small.stpdb"
+    config = BuildConfig(clips=[str(c) for c in CLIPS], azimuths=8, elevations=(20.0,))
+    db = build_database(config, out)
+    return db, config
+
+
+def test_bvh_reader_agrees_with_blenders_importer(tmp_path):
+    import bpy
+
+    path = CLIPS[0]
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.import_anim.bvh(filepath=str(path), global_scale=CMU_UNIT_METRES, frame_start=1, use_fps_scale=False,
+                            rotate_mode="NATIVE", axis_forward="-Z", axis_up="Y")
+    arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    bvh = parse_bvh(path)
+    ours = bvh.global_positions() @ BVH_TO_WORLD.T * CMU_UNIT_METRES
+    names = [n for n in bvh.joints if n in arm.pose.bones]
+    worst = 0.0
+    for frame in (1, 17, 60, bvh.n_frames):
+        bpy.context.scene.frame_set(frame)
+        theirs = np.array([np.array(arm.matrix_world @ arm.pose.bones[n].head) for n in names])
+        worst = max(worst, np.abs(theirs - ours[frame - 1, [bvh.index(n) for n in names]]).max())
+    assert len(names) == 31 and worst < 1e-4
+
+
+def test_clip_reproduces_the_independent_generators_truth(sample_path):
+    """Resampling, units, axes and the restored thorax agree with the sample's gt to a fraction of a millimetre."""
+    from scipy.spatial.transform import Rotation
+
+    clip = load_clip(ROOT / "data" / "mocap" / "cmu_mb" / "02_01.bvh", 25.0, start_time=0.25)
+    fit = cmu_to_fit(clip.positions)[:60]
+    gt = read_joints(sample_path / "gt.json").players["1"].positions
+    # the sample's README: world = Rz(70.3190 deg) (p - o) + (-14.2306, -15.0130, 0)
+    origin = np.array([fit[:, 0, 0].mean(), fit[:, 0, 1].mean(), 0.01296])
+    world = (fit - origin) @ Rotation.from_euler("z", 70.3190, degrees=True).as_matrix().T + [-14.2306, -15.0130, 0.0]
+    assert np.abs(world - gt).max() < 1e-4
+
+
+def test_daz_clips_read_through_the_name_map():
+    clip = load_clip(CLIPS[1], 25.0)
+    assert clip.has_joint[CMU_SKELETON.index("LeftUpLeg")] and not clip.has_joint[CMU_SKELETON.index("LeftToeBase")]
+    fit = cmu_to_fit(clip.positions)
+    height = fit[:, FIT_JOINTS.index("head"), 2] - fit[:, [FIT_JOINTS.index("l_ankle"), FIT_JOINTS.index("r_ankle")], 2].min(1)
+    assert 1.2 < np.median(height) < 1.9  # centimetres converted: an adult standing height (head base to ankle)
+
+
+def test_blender_skinning_equals_core_skinning():
+    import bpy
+
+    from addon.core.template import load_template, pose_template, rest_alignment, skin
+    from database_builder.blender_engine import apply_pose, build_template_objects, evaluated_vertices, pose_basis, rest_matrices
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    template = load_template()
+    arm, body = build_template_objects(template)
+    clip = load_clip(CLIPS[0], 25.0)
+    delta, positions = pose_template(template, clip.global_rotations, clip.positions[:, 0], rest_alignment(template, clip.rest_offsets))
+    rest = rest_matrices(arm)
+    for f in (0, 7):
+        apply_pose(arm, pose_basis(rest, delta[f], positions[f]))
+        blender = evaluated_vertices(body)
+        assert np.abs(blender - skin(template, delta[f:f + 1], positions[f:f + 1])[0]).max() < 1e-4
+        heads = np.array([np.array(arm.pose.bones[n].head) for n in CMU_SKELETON.joints])
+        assert np.abs(heads - positions[f]).max() < 1e-5
+
+
+def test_entries_2d_joints_land_inside_their_silhouettes(small_db):
+    db, _ = small_db
+    assert db.n_entries == db.n_poses * 8 and db.n_views == 8
+    grids = unpack(np.asarray(db.bits))
+    inside = []
+    for e in range(0, db.n_entries, 7):
+        grid = binary_dilation(grids[e], iterations=1)
+        j = np.round(db.joints2d[e] - 0.5).astype(int)  # cell (r, c) spans [c, c + 1)
+        ok = (j[:, 0] >= 0) & (j[:, 0] < 32) & (j[:, 1] >= 0) & (j[:, 1] < 40)
+        inside.append(np.where(ok, grid[np.clip(j[:, 1], 0, 39), np.clip(j[:, 0], 0, 31)], False))
+    assert np.mean(inside) > 0.95
+    assert (db.path / "contact_sheet.png").is_file()
+
+
+def test_rerendering_an_entry_reproduces_its_bits(small_db):
+    from database_builder.build import render_clip, start_engine
+
+    db, config = small_db
+    engine = start_engine()
+    try:
+        again = render_clip(engine, config, CLIPS[0])
+    finally:
+        engine[3].free()
+    first = db.clip_first_pose[0]
+    n = db.clip_n_poses[0]
+    stored = np.asarray(db.bits[first * 8:(first + n) * 8])
+    assert np.array_equal(again["bits"], stored)
+
+
+def test_temporal_neighbour_lookup(small_db):
+    db, _ = small_db
+    clip1_first = int(db.clip_first_pose[1])
+    entry = db.entry(clip1_first + 3, 5)
+    later = db.neighbour(entry, 2)
+    assert db.pose_of(later) == clip1_first + 5 and db.view_of(later) == 5
+    assert db.clip_of_pose[db.pose_of(later)] == 1
+    assert db.neighbour(entry, -4) == -1  # before the clip's first frame: absent, not the previous clip
+    last = db.entry(clip1_first + db.clip_n_poses[1] - 1, 0)
+    assert db.neighbour(last, 1) == -1
+    many = db.neighbour(np.arange(db.n_entries), 1)
+    assert (many == -1).sum() == len(db.clip_n_poses) * db.n_views
+
+
+def test_database_stores_angle_space_poses(small_db):
+    from addon.core.skeleton import FIT_SKELETON
+
+    db, _ = small_db
+    positions = FIT_SKELETON.forward(db.angle_poses())
+    assert np.abs(positions - np.asarray(db.fit_positions)).max() < 1e-4
+
+
+def test_up_to_date_database_is_left_alone(small_db, capsys):
+    import io
+
+    from database_builder.build import build_database
+
+    db, config = small_db
+    stamp = (db.path / "bits.npy").stat().st_mtime_ns
+    log = io.StringIO()
+    build_database(config, db.path, progress_stream=log)
+    assert "up to date" in log.getvalue() and (db.path / "bits.npy").stat().st_mtime_ns == stamp
+
+
+def test_corrupt_or_old_databases_are_refused(small_db, tmp_path):
+    db, _ = small_db
+    copy = tmp_path / "copy.stpdb"
+    shutil.copytree(db.path, copy)
+    assert PoseDatabase.load(copy).n_entries == db.n_entries
+    data = bytearray((copy / "bits.npy").read_bytes())
+    data[-5] ^= 0xFF
+    (copy / "bits.npy").write_bytes(bytes(data))
+    with pytest.raises(DatabaseError, match="bits.npy does not match its checksum"):
+        PoseDatabase.load(copy)
+    header = json.loads((db.path / "header.json").read_text())
+    header["version"] = 0
+    shutil.rmtree(copy)
+    shutil.copytree(db.path, copy)
+    (copy / "header.json").write_text(json.dumps(header))
+    with pytest.raises(DatabaseError, match="version 0, this add-on reads version 1"):
+        PoseDatabase.load(copy)
+    with pytest.raises(DatabaseError, match="not a pose database"):
+        PoseDatabase.load(tmp_path)
