@@ -23,7 +23,7 @@ def main():
     args = parser.parse_args()
     config = BuildConfig(clips=[args.clip], azimuths=args.azimuths)
     t0 = time.perf_counter()
-    engine = start_engine()
+    engine = start_engine(config)
     t1 = time.perf_counter()
     frames = [0]
     data = render_clip(engine, config, Path(args.clip), lambda n: frames.__setitem__(0, frames[0] + n))
@@ -32,7 +32,7 @@ def main():
     print(f"start-up (template, armature, gpu warm-up): {t1 - t0:.2f} s")
     print(f"{frames[0]} frames x {len(config.views())} views = {n} silhouettes in {t2 - t1:.2f} s: "
           f"{n / (t2 - t1):.0f} silhouettes/s, {(t2 - t1) / frames[0] * 1000:.1f} ms per frame")
-    engine[3].free()
+    engine.close()
 
 
 if __name__ == "__main__":

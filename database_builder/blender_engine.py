@@ -38,7 +38,13 @@ def build_template_objects(template: Template, scene: bpy.types.Scene | None = N
     arm_data = bpy.data.armatures.new(ARMATURE_NAME)
     arm = bpy.data.objects.new(ARMATURE_NAME, arm_data)
     scene.collection.objects.link(arm)
+    # Edit bones need edit mode, which works on the context's view layer: link the
+    # armature there for this step only, and restore the user's active object.
     view_layer = bpy.context.view_layer
+    borrowed = bpy.context.scene.collection.objects.get(arm.name) is None
+    if borrowed:
+        bpy.context.scene.collection.objects.link(arm)
+    previous_active = view_layer.objects.active
     view_layer.objects.active = arm
     bpy.ops.object.mode_set(mode="EDIT")
     edit = arm_data.edit_bones
@@ -55,6 +61,9 @@ def build_template_objects(template: Template, scene: bpy.types.Scene | None = N
             b.parent = bones[p]
             b.use_connect = False  # heads are placed explicitly; connection would move them
     bpy.ops.object.mode_set(mode="OBJECT")
+    view_layer.objects.active = previous_active
+    if borrowed:
+        bpy.context.scene.collection.objects.unlink(arm)
     for pb in arm.pose.bones:
         pb.rotation_mode = "QUATERNION"
 
@@ -115,8 +124,9 @@ def apply_pose(arm: bpy.types.Object, basis: np.ndarray) -> None:
 
 def evaluated_vertices(body: bpy.types.Object) -> np.ndarray:
     """World positions of the deformed mesh (the depsgraph of the body's own scene, not the context's)."""
-    depsgraph = body.users_scene[0].view_layers[0].depsgraph
-    depsgraph.update()
+    view_layer = body.users_scene[0].view_layers[0]
+    view_layer.update()  # evaluates the tagged pose (and creates the depsgraph of a new scene)
+    depsgraph = view_layer.depsgraph
     evaluated = body.evaluated_get(depsgraph)
     mesh = evaluated.to_mesh()
     try:
@@ -125,6 +135,33 @@ def evaluated_vertices(body: bpy.types.Object) -> np.ndarray:
     finally:
         evaluated.to_mesh_clear()
     return co.reshape(-1, 3) @ np.array(body.matrix_world)[:3, :3].T.astype(np.float32) + np.array(body.matrix_world)[:3, 3].astype(np.float32)
+
+
+class Engine:
+    """The template's Blender objects in a scene of their own (the user's scenes are not touched), and a renderer."""
+
+    def __init__(self, template: Template, render_size: int):
+        check_egl()
+        self.scene = bpy.data.scenes.new("SpacetimeDatabaseBuild")
+        self.template = template
+        self.renderer = SilhouetteRenderer(render_size, render_size)
+        self.arm, self.body = build_template_objects(template, self.scene)
+        self.rest = rest_matrices(self.arm)
+
+    def close(self) -> None:
+        self.renderer.free()
+        mesh, armature = self.body.data, self.arm.data
+        bpy.data.objects.remove(self.body)
+        bpy.data.objects.remove(self.arm)
+        bpy.data.meshes.remove(mesh)
+        bpy.data.armatures.remove(armature)
+        bpy.data.scenes.remove(self.scene)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 
 class SilhouetteRenderer:

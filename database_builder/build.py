@@ -77,7 +77,7 @@ def render_clip(engine, config: BuildConfig, clip_path: Path, progress=None) -> 
     """Silhouettes, 2D joints and 3D joints of every frame of one clip from every view."""
     from database_builder.blender_engine import apply_pose, evaluated_vertices, opencv_to_gl_projection, pose_basis
 
-    template, arm, body, renderer, rest = engine
+    template, arm, body, renderer, rest = engine.template, engine.arm, engine.body, engine.renderer, engine.rest
     clip = load_clip(clip_path, config.fps)
     align = rest_alignment(template, clip.rest_offsets)
     delta, positions = pose_template(template, clip.global_rotations, clip.positions[:, 0], align)
@@ -103,17 +103,11 @@ def render_clip(engine, config: BuildConfig, clip_path: Path, progress=None) -> 
     return {"bits": bits, "joints2d": joints2d, "fit_positions": fit3d.astype(np.float32)}
 
 
-def start_engine():
-    import bpy
+def start_engine(config: BuildConfig | None = None):
+    """Blender objects of the template in a scene of their own, and an offscreen renderer."""
+    from database_builder.blender_engine import Engine
 
-    from database_builder.blender_engine import SilhouetteRenderer, build_template_objects, check_egl, rest_matrices
-
-    check_egl()
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    template = load_template()
-    arm, body = build_template_objects(template)
-    renderer = SilhouetteRenderer(128, 128)
-    return template, arm, body, renderer, rest_matrices(arm)
+    return Engine(load_template(), (config or BuildConfig(clips=[])).render_size)
 
 
 def build_database(config: BuildConfig, out: Path, work: Path | None = None, force: bool = False,
@@ -151,7 +145,7 @@ def build_database(config: BuildConfig, out: Path, work: Path | None = None, for
         for clip_path, source in zip(clips, config.sources):
             chunk = work / f"{source['name']}-{digest[:12]}.npz"
             if not chunk.is_file():
-                engine = engine or start_engine()
+                engine = engine or start_engine(config)
                 data = render_clip(engine, config, clip_path, step)
                 tmp = chunk.with_suffix(".partial.npz")
                 np.savez(tmp, **data)
@@ -161,7 +155,7 @@ def build_database(config: BuildConfig, out: Path, work: Path | None = None, for
             chunks.append(chunk)
     finally:
         if engine is not None:
-            engine[3].free()
+            engine.close()
     seconds = time.monotonic() - started
     db = assemble(config, chunks, out, digest)
     shutil_rmtree(work)

@@ -105,11 +105,11 @@ def test_rerendering_an_entry_reproduces_its_bits(small_db):
     from database_builder.build import render_clip, start_engine
 
     db, config = small_db
-    engine = start_engine()
+    engine = start_engine(config)
     try:
         again = render_clip(engine, config, CLIPS[0])
     finally:
-        engine[3].free()
+        engine.close()
     first = db.clip_first_pose[0]
     n = db.clip_n_poses[0]
     stored = np.asarray(db.bits[first * 8:(first + n) * 8])
@@ -169,3 +169,20 @@ def test_corrupt_or_old_databases_are_refused(small_db, tmp_path):
         PoseDatabase.load(copy)
     with pytest.raises(DatabaseError, match="not a pose database"):
         PoseDatabase.load(tmp_path)
+
+
+def test_building_leaves_the_users_scene_alone(tmp_path):
+    import bpy
+
+    from database_builder.build import BuildConfig, build_database
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    user_obj = bpy.data.objects.new("users_empty", None)
+    bpy.context.scene.collection.objects.link(user_obj)
+    scenes_before = [s.name for s in bpy.data.scenes]
+    config = BuildConfig(clips=[str(CLIPS[0])], azimuths=2, elevations=(15.0,))
+    db = build_database(config, tmp_path / "tiny.stpdb")
+    assert db.n_views == 2
+    assert [s.name for s in bpy.data.scenes] == scenes_before
+    assert [o.name for o in bpy.context.scene.objects] == ["users_empty"]
+    assert not bpy.data.armatures and not bpy.data.meshes
