@@ -1,4 +1,7 @@
-"""Atomic writes: a file on disk is either its old version or its complete new one, never half of either."""
+"""Atomic writes: a file on disk is either its old version or its complete new one, never half of either.
+
+The matching reader of JSON files, with the user-facing error, lives here too.
+"""
 from __future__ import annotations
 
 import contextlib
@@ -42,3 +45,12 @@ def write_text(path: str | os.PathLike, text: str) -> None:
 
 def write_json(path: str | os.PathLike, data, indent: int | None = 1) -> None:
     write_text(path, json.dumps(data, indent=indent) + "\n")
+
+
+def read_json(path: str | os.PathLike, error: type[Exception], problem: str = "is not valid JSON"):
+    """The parsed JSON of ``path``; a file that is not UTF-8 JSON raises ``error`` saying so."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise error(f"{path} {problem}: {exc}") from None

@@ -144,11 +144,7 @@ class Capture:
         meta_path = root / "capture.json"
         if not meta_path.is_file():
             raise CaptureError(f"{root} is not a capture folder: capture.json is missing")
-        try:
-            data = json.loads(meta_path.read_text(encoding="utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise CaptureError(f"{meta_path} is not valid JSON: {exc}") from None
-        capture = cls.from_dict(root, data)
+        capture = cls.from_dict(root, atomic.read_json(meta_path, CaptureError))
         capture.check_files()
         return capture
 

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import atomic
 from .errors import DatabaseError
 from .silhouette import GRID_H, GRID_W, PACKED_BYTES
 from .skeleton import FIT_JOINTS, AnglePose
@@ -113,10 +114,7 @@ class PoseDatabase:
         header_path = path / "header.json"
         if not header_path.is_file():
             raise DatabaseError(f"{path} is not a pose database (no header.json); build one with `make database`")
-        try:
-            header = json.loads(header_path.read_text(encoding="utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise DatabaseError(f"{header_path} is corrupt: {exc}") from None
+        header = atomic.read_json(header_path, DatabaseError, problem="is corrupt")
         if header.get("format") != DB_FORMAT:
             raise DatabaseError(f"{path} is not a pose database (format {header.get('format')!r})")
         if header.get("version") != DB_VERSION:

@@ -5,7 +5,6 @@ and written again loses nothing; readers of the format ignore them.
 """
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -92,11 +91,7 @@ def read_joints(path: str | os.PathLike) -> JointsFile:
     path = Path(path)
     if not path.is_file():
         raise CaptureError(f"joints file {path} does not exist")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CaptureError(f"{path} is not valid JSON: {exc}") from None
-    return parse_joints(data, where=str(path))
+    return parse_joints(atomic.read_json(path, CaptureError), where=str(path))
 
 
 def write_joints(path: str | os.PathLike, joints: JointsFile) -> None:
