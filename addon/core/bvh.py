@@ -12,7 +12,7 @@
 from __future__ import annotations
 
 import hashlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -47,8 +47,8 @@ class BVH:
     channel_orders: list[str]  # per joint: rotation order like "ZYX" (intrinsic), "" if none
     frame_time: float
     motion: np.ndarray  # (F, C) all channel values, file order
-    channel_slices: list[tuple[int, int]] = field(default_factory=list)  # (start, count) per joint
-    position_channels: list[str] = field(default_factory=list)  # per joint, e.g. "XYZ" for the root
+    channel_slices: list[tuple[int, int]]  # (start, count) per joint, into the motion's columns
+    channel_names: list[list[str]]  # per joint, e.g. ["Xposition", ..., "Zrotation", ...]
 
     @property
     def n_frames(self) -> int:
@@ -70,7 +70,7 @@ class BVH:
             if not order:
                 continue
             start, count = self.channel_slices[k]
-            names = self._channel_names[k]
+            names = self.channel_names[k]
             rot_idx = [start + i for i, c in enumerate(names) if c.endswith("rotation")]
             angles = self.motion[:, rot_idx]
             quats[:, k] = Rotation.from_euler(order.upper(), angles, degrees=True).as_quat()
@@ -79,7 +79,7 @@ class BVH:
     def root_translation(self) -> np.ndarray:
         """(F, 3) root position channels in file units (zeros if none)."""
         start, _count = self.channel_slices[0]
-        names = self._channel_names[0]
+        names = self.channel_names[0]
         out = np.zeros((self.n_frames, 3))
         for i, c in enumerate(names):
             if c.endswith("position"):
@@ -174,9 +174,7 @@ def parse_bvh(path: str | Path) -> BVH:
         motion = values.reshape(n_frames, n_channels)
     except (IndexError, ValueError) as exc:
         raise BVHError(f"{path}: malformed MOTION section ({exc})") from None
-    bvh = BVH(path, joints, np.array(parents), np.array(offsets), orders, frame_time, motion, slices)
-    bvh._channel_names = channel_names
-    return bvh
+    return BVH(path, joints, np.array(parents), np.array(offsets), orders, frame_time, motion, slices, channel_names)
 
 
 def file_checksum(path: str | Path) -> str:
