@@ -11,10 +11,12 @@ alone. Progress and ETA go to stderr.
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import glob
 import hashlib
 import json
 import os
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -26,7 +28,8 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from addon.core.bvh import file_checksum, load_clip  # noqa: E402
+from addon.cli import TextProgress  # noqa: E402
+from addon.core.bvh import file_checksum, load_clip, resampled_frame_count  # noqa: E402
 from addon.core.camera import Camera, look_at  # noqa: E402
 from addon.core.database import PoseDatabase, save_database  # noqa: E402
 from addon.core.errors import DatabaseError, SpacetimeError  # noqa: E402
@@ -113,8 +116,8 @@ def start_engine(config: BuildConfig | None = None):
 def build_database(config: BuildConfig, out: Path, work: Path | None = None, force: bool = False,
                    progress_stream=sys.stderr) -> PoseDatabase:
     out = Path(out)
-    config.sources = [{"name": Path(c).stem, "path": str(c), "sha256": file_checksum(REPO / c if not Path(c).is_absolute() else c)}
-                      for c in config.clips]
+    clips = [Path(c) if Path(c).is_absolute() else REPO / c for c in config.clips]
+    config.sources = [{"name": p.stem, "path": str(c), "sha256": file_checksum(p)} for c, p in zip(config.clips, clips)]
     digest = config.digest()
     if not force and (out / "header.json").is_file():
         try:
@@ -127,11 +130,7 @@ def build_database(config: BuildConfig, out: Path, work: Path | None = None, for
     work = Path(work or out.with_name(out.name + ".work"))
     work.mkdir(parents=True, exist_ok=True)
     engine = None
-    clips = [Path(c) if Path(c).is_absolute() else REPO / c for c in config.clips]
-    from addon.cli import TextProgress
-
-
-    total = sum(_frame_count(c, config.fps) for c in clips)
+    total = sum(resampled_frame_count(c, config.fps) for c in clips)
     bar = TextProgress(f"building {out.name}", progress_stream)
     done = [0]
 
@@ -151,30 +150,16 @@ def build_database(config: BuildConfig, out: Path, work: Path | None = None, for
                 np.savez(tmp, **data)
                 os.replace(tmp, chunk)
             else:
-                step(_frame_count(clip_path, config.fps))
+                step(resampled_frame_count(clip_path, config.fps))
             chunks.append(chunk)
     finally:
         if engine is not None:
             engine.close()
     seconds = time.monotonic() - started
     db = assemble(config, chunks, out, digest)
-    shutil_rmtree(work)
+    shutil.rmtree(work, ignore_errors=True)
     print(f"{out}: {db.n_entries} entries ({db.n_poses} poses x {db.n_views} views) in {seconds:.0f} s", file=progress_stream)
     return db
-
-
-def shutil_rmtree(path: Path) -> None:
-    import shutil
-
-    shutil.rmtree(path, ignore_errors=True)
-
-
-def _frame_count(path: Path, fps: float) -> int:
-    from addon.core.bvh import parse_bvh
-
-    bvh = parse_bvh(path)
-    duration = (bvh.n_frames - 2) * bvh.frame_time
-    return int(np.floor(duration * fps + 1e-9)) + 1
 
 
 def assemble(config: BuildConfig, chunks: list[Path], out: Path, digest: str) -> PoseDatabase:
@@ -248,8 +233,6 @@ def main(argv=None) -> int:
     expanded = []
     for c in clips:
         expanded += sorted(glob.glob(c)) if any(ch in c for ch in "*?[") else [c]
-    import fnmatch
-
     expanded = [c for c in expanded if not any(fnmatch.fnmatch(Path(c).stem, pat) for pat in args.exclude)]
     if not expanded:
         print("error: no clips to build from", file=sys.stderr)

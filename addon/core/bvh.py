@@ -223,6 +223,28 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
+def resample_times(n_frames: int, frame_time: float, fps: float, start_time: float = 0.0) -> np.ndarray:
+    """Sample times (seconds from the first kept frame) of a clip of ``n_frames`` resampled to ``fps``."""
+    duration = (n_frames - 1) * frame_time
+    return np.arange(start_time, duration + 1e-9, 1.0 / fps)
+
+
+def resampled_frame_count(path: str | Path, fps: float, drop_first: bool = True) -> int:
+    """How many frames :func:`load_clip` gives, read from the MOTION header alone (no parsing of the motion)."""
+    n_frames = frame_time = None
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for line in f:
+            key = line.strip().lower()
+            if key.startswith("frames:"):
+                n_frames = int(key.split(":")[1])
+            elif key.startswith("frame time:"):
+                frame_time = float(key.split(":")[1])
+                break
+    if n_frames is None or frame_time is None:
+        raise BVHError(f"{path}: no MOTION header")
+    return len(resample_times(n_frames - int(drop_first), frame_time, fps))
+
+
 def resample(bvh: BVH, fps: float, drop_first: bool = True, start_time: float = 0.0) -> tuple[Rotation, np.ndarray]:
     """Local rotations (F' * J) and root translation (F', 3) at ``fps``, starting at the first kept frame."""
     local = bvh.local_rotations().as_quat().reshape(bvh.n_frames, len(bvh.joints), 4)
@@ -232,8 +254,7 @@ def resample(bvh: BVH, fps: float, drop_first: bool = True, start_time: float = 
     n = len(root)
     if n < 1:
         raise BVHError(f"{bvh.path}: no frames after the T-pose")
-    duration = (n - 1) * bvh.frame_time
-    times = np.arange(start_time, duration + 1e-9, 1.0 / fps)
+    times = resample_times(n, bvh.frame_time, fps, start_time)
     src = times / bvh.frame_time
     i0 = np.clip(np.floor(src).astype(int), 0, n - 1)
     i1 = np.clip(i0 + 1, 0, n - 1)
