@@ -15,6 +15,7 @@ import bpy
 import mathutils
 import numpy as np
 
+from addon.core.errors import SpacetimeError
 from addon.core.skeleton import CMU_SKELETON
 from addon.core.template import Template
 
@@ -22,8 +23,8 @@ ARMATURE_NAME = "SpacetimeTemplateRig"
 MESH_NAME = "SpacetimeTemplateBody"
 
 
-class EngineError(RuntimeError):
-    pass
+class EngineError(SpacetimeError):
+    """Blender cannot skin or render here; the command line reports it without a traceback."""
 
 
 def check_egl() -> None:
