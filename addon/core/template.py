@@ -31,12 +31,6 @@ class Template:
     tails: np.ndarray  # (J, 3) bone tails at rest
     rolls: np.ndarray  # (J,) bone rolls, radians
     connected: np.ndarray  # (J,) bool
-    source_files: dict  # name -> path
-
-    @property
-    def joint_positions(self) -> np.ndarray:
-        """Rest joint positions of the CMU skeleton (bone heads)."""
-        return self.heads
 
 
 def _read_obj_body(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -105,8 +99,7 @@ def load_template(data_dir: Path = DATA) -> Template:
     unweighted = total[:, 0] <= 0
     weights[unweighted, 0] = 1.0  # none here; kept so that skinning never divides by zero
     weights /= weights.sum(axis=1, keepdims=True)
-    return Template(all_vertices[:BODY_VERTEX_COUNT].copy(), triangles, weights, heads, tails, rolls, connected,
-                    {k: str(v) for k, v in files.items()})
+    return Template(all_vertices[:BODY_VERTEX_COUNT].copy(), triangles, weights, heads, tails, rolls, connected)
 
 
 # --------------------------------------------------------------------------- #
