@@ -15,7 +15,7 @@ os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="spaceti
 
 
 def main():
-    from database_builder.build import BuildConfig, render_clip, start_engine
+    from addon.blender.database_build import BuildConfig, render_clip, start_engine
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--clip", default=str(REPO / "data" / "mocap" / "cmu_mb" / "02_01.bvh"))

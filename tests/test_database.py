@@ -19,7 +19,7 @@ CLIPS = [ROOT / "data" / "mocap" / "cmu_mb" / "09_03.bvh", ROOT / "data" / "moca
 
 @pytest.fixture(scope="module")
 def small_db(tmp_path_factory):
-    from database_builder.build import BuildConfig, build_database
+    from addon.blender.database_build import BuildConfig, build_database
 
     out = tmp_path_factory.mktemp("db") / "small.stpdb"
     config = BuildConfig(clips=[str(c) for c in CLIPS], azimuths=8, elevations=(20.0,))
@@ -71,7 +71,7 @@ def test_blender_skinning_equals_core_skinning():
     import bpy
 
     from addon.core.template import load_template, pose_template, rest_alignment, skin
-    from database_builder.blender_engine import apply_pose, build_template_objects, evaluated_vertices, pose_basis, rest_matrices
+    from addon.blender.engine import apply_pose, build_template_objects, evaluated_vertices, pose_basis, rest_matrices
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     template = load_template()
@@ -102,7 +102,7 @@ def test_entries_2d_joints_land_inside_their_silhouettes(small_db):
 
 
 def test_rerendering_an_entry_reproduces_its_bits(small_db):
-    from database_builder.build import render_clip, start_engine
+    from addon.blender.database_build import render_clip, start_engine
 
     db, config = small_db
     engine = start_engine(config)
@@ -138,16 +138,14 @@ def test_database_stores_angle_space_poses(small_db):
     assert np.abs(positions - np.asarray(db.fit_positions)).max() < 1e-4
 
 
-def test_up_to_date_database_is_left_alone(small_db, capsys):
-    import io
-
-    from database_builder.build import build_database
+def test_up_to_date_database_is_left_alone(small_db):
+    from addon.blender.database_build import build_database
 
     db, config = small_db
     stamp = (db.path / "bits.npy").stat().st_mtime_ns
-    log = io.StringIO()
-    build_database(config, db.path, progress_stream=log)
-    assert "up to date" in log.getvalue() and (db.path / "bits.npy").stat().st_mtime_ns == stamp
+    log = []
+    build_database(config, db.path, log=log.append)
+    assert "up to date" in log[0] and (db.path / "bits.npy").stat().st_mtime_ns == stamp
 
 
 def test_corrupt_or_old_databases_are_refused(small_db, tmp_path):
@@ -174,7 +172,7 @@ def test_corrupt_or_old_databases_are_refused(small_db, tmp_path):
 def test_building_leaves_the_users_scene_alone(tmp_path):
     import bpy
 
-    from database_builder.build import BuildConfig, build_database
+    from addon.blender.database_build import BuildConfig, build_database
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     user_obj = bpy.data.objects.new("users_empty", None)

@@ -15,9 +15,9 @@ import bpy
 import mathutils
 import numpy as np
 
-from addon.core.errors import SpacetimeError
-from addon.core.skeleton import CMU_SKELETON
-from addon.core.template import Template
+from ..core.errors import SpacetimeError
+from ..core.skeleton import CMU_SKELETON
+from ..core.template import Template
 
 ARMATURE_NAME = "SpacetimeTemplateRig"
 MESH_NAME = "SpacetimeTemplateBody"
