@@ -1,6 +1,7 @@
 """`make demo`: the main job end to end on the embedded default capture.
 
-What runs today: the default capture is read and checked, imported into a
+What runs today: the default pose database is built when missing (about
+three minutes on two cores; then reused), the default capture is read and checked, imported into a
 Blender scene through the add-on's own operator (cameras with their exact
 calibration, footage and masks as camera backgrounds, players), and saved as
 ``demo/demo.blend``; the calibration is written in the formats other tools read.
@@ -36,7 +37,14 @@ def run_demo(out: Path, capture_path: Path = DEFAULT_CAPTURE) -> int:
 
     from . import blender as blender_layer
 
+    from .blender.database_build import DEFAULT_CLIPS, BuildConfig, build_database, default_database_path
+    from .cli import TextProgress
+
     bpy.ops.wm.read_factory_settings(use_empty=True)
+    db_path = default_database_path()
+    db = build_database(BuildConfig(clips=DEFAULT_CLIPS), db_path, progress=TextProgress(f"building {db_path.name}"))
+    print(f"pose database {db_path}: {db.n_entries} entries ({db.n_poses} poses x {db.n_views} views, "
+          f"{len(db.clip_n_poses)} clips); contact sheet {db_path / 'contact_sheet.png'}")
     blender_layer.register()
     try:
         result = bpy.ops.spacetime.import_capture(directory=str(capture_path))

@@ -2,6 +2,7 @@
 
     .venv/bin/python -m database_builder.build                       # the default database
     .venv/bin/python -m database_builder.build --clips 'data/mocap/cmu_mb/*.bvh' --exclude '09_*' --out bench.stpdb
+    .venv/bin/python -m database_builder.build --add-poses result.json --players 1 --out bench.stpdb
 
 Resumable: an interrupted build (Ctrl-C) keeps the finished clips and
 continues from there; an up-to-date database is left alone. Progress and ETA
@@ -23,7 +24,8 @@ if str(REPO) not in sys.path:
 # bpy must not write into ~/.config/blender; set before bpy is imported (by addon.blender).
 os.environ.setdefault("BLENDER_USER_RESOURCES", str(REPO / ".cache" / "blender-user"))
 
-from addon.blender.database_build import DEFAULT_CLIPS, BuildConfig, build_database, default_database_path  # noqa: E402
+from addon.blender.database_build import (DEFAULT_CLIPS, BuildConfig, append_result, build_database,  # noqa: E402
+                                           default_database_path)
 from addon.cli import TextProgress  # noqa: E402
 from addon.core.errors import SpacetimeError  # noqa: E402
 
@@ -38,7 +40,19 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="default: .cache/databases/default.stpdb")
     parser.add_argument("--work", type=Path, default=None)
     parser.add_argument("--force", action="store_true", help="rebuild even when up to date")
+    parser.add_argument("--add-poses", type=Path, metavar="RESULT_JSON",
+                        help="instead of building: add the fitted players of a result.json to the database --out")
+    parser.add_argument("--players", default=None, help="with --add-poses: comma-separated player ids (default: all)")
     args = parser.parse_args(argv)
+    if args.add_poses:
+        out = args.out or default_database_path()
+        try:
+            append_result(out, args.add_poses, args.players.split(",") if args.players else None,
+                          progress=TextProgress(f"adding to {out.name}"), log=lambda line: print(line, file=sys.stderr))
+        except SpacetimeError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        return 0
     clips = args.clips or DEFAULT_CLIPS
     expanded = []
     for c in clips:

@@ -184,3 +184,52 @@ def test_building_leaves_the_users_scene_alone(tmp_path):
     assert [s.name for s in bpy.data.scenes] == scenes_before
     assert [o.name for o in bpy.context.scene.objects] == ["users_empty"]
     assert not bpy.data.armatures and not bpy.data.meshes
+
+
+def test_fitted_poses_are_added_as_new_clips(small_db, tmp_path, sample_path):
+    """"Add poses to database": a result's players become clips, rendered with the database's own views."""
+    from addon.blender.database_build import append_result
+    from addon.core.template import load_template, pose_from_fit
+
+    db, _ = small_db
+    copy = tmp_path / "grown.stpdb"
+    shutil.copytree(db.path, copy)
+    log = []
+    grown = append_result(copy, sample_path / "gt.json", log=log.append)
+    assert grown.n_poses == db.n_poses + 60 and len(grown.clip_n_poses) == len(db.clip_n_poses) + 1
+    assert grown.header["config_hash"] == db.header["config_hash"]  # a rebuild from the same clips keeps them
+    assert grown.header["appended"][0]["name"] == "gt:player1:1-60" and "added 60 poses" in log[0]
+    # the old entries are untouched, the new clip has temporal neighbours
+    assert np.array_equal(np.asarray(grown.bits[:db.n_entries]), np.asarray(db.bits))
+    first_new = db.n_poses
+    e = grown.entry(first_new + 10, 3)
+    assert grown.pose_of(grown.neighbour(e, 5)) == first_new + 15 and grown.neighbour(grown.entry(first_new, 0), -1) == -1
+    # the template follows the fitted limbs exactly
+    gt = read_joints(sample_path / "gt.json").players["1"].positions
+    _, positions = pose_from_fit(load_template(), gt)
+    fit = cmu_to_fit(positions)
+    for a, b in (("l_shoulder", "l_elbow"), ("r_knee", "r_ankle")):
+        i, j = FIT_JOINTS.index(a), FIT_JOINTS.index(b)
+        u, v = gt[:, j] - gt[:, i], fit[:, j] - fit[:, i]
+        cos = (u * v).sum(1) / np.linalg.norm(u, axis=1) / np.linalg.norm(v, axis=1)
+        assert cos.min() > 0.9999
+    new_grids = unpack(np.asarray(grown.bits[db.n_entries:]))
+    assert new_grids.sum(axis=(1, 2)).min() > 100  # every new entry has a silhouette
+
+
+def test_operators_build_a_database_and_add_poses(blender, tmp_path, sample_path):
+    """The Database section's operators in headless Blender: build from chosen BVH files, then grow it."""
+    scene = blender.context.scene
+    scene.spacetime.database_path = str(tmp_path / "ui.stpdb")
+    clip = CLIPS[0]
+    result = blender.ops.spacetime.build_database(directory=str(clip.parent), files=[{"name": clip.name}])
+    assert result == {"FINISHED"}
+    db = PoseDatabase.load(tmp_path / "ui.stpdb")
+    assert db.header["clips"] == ["09_03"] and db.n_views == 24
+    from addon.blender.database_ops import database_summary
+
+    assert database_summary(db.path).startswith(f"{db.n_entries} entries")
+    assert blender.ops.spacetime.add_poses_to_database(filepath=str(sample_path / "gt.json")) == {"FINISHED"}
+    assert PoseDatabase.load(tmp_path / "ui.stpdb").n_poses == db.n_poses + 60
+    with pytest.raises(RuntimeError, match="has no player 9"):
+        blender.ops.spacetime.add_poses_to_database(filepath=str(sample_path / "gt.json"), players="9")

@@ -267,3 +267,112 @@ def write_contact_sheet(db: PoseDatabase, path: Path, n: int = 48) -> None:
     atomic.write_bytes(path, data.tobytes())
 
 
+
+
+# --------------------------------------------------------------------------- #
+# Growing a database from fits
+# --------------------------------------------------------------------------- #
+def config_from_header(header: dict) -> BuildConfig:
+    """The render settings a database was built with (appended poses must be rendered the same way)."""
+    views = [tuple(v) for v in header["views"]]
+    elevations = tuple(dict.fromkeys(e for _a, e in views))
+    azimuths = len(views) // len(elevations)
+    config = BuildConfig(clips=[], fps=header["fps"], azimuths=azimuths, elevations=elevations,
+                         distance_m=header["distance_m"], render_size=header["render_size"])
+    config.field_m = config.render_size * config.distance_m / header["focal_px"]
+    if config.views() != [tuple(map(float, v)) for v in views]:
+        raise DatabaseError("this database's views are not an azimuth x elevation grid; cannot render poses for it")
+    return config
+
+
+def contiguous_runs(frames: np.ndarray) -> list[slice]:
+    """Slices of runs of consecutive frame numbers (temporal neighbours must be one frame apart)."""
+    frames = np.asarray(frames)
+    if frames.size == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(frames) != 1) + 1
+    starts = np.concatenate([[0], breaks])
+    ends = np.concatenate([breaks, [len(frames)]])
+    return [slice(int(a), int(b)) for a, b in zip(starts, ends)]
+
+
+def append_steps(db_path: Path, sequences: list[tuple[str, np.ndarray]], source_sha256: str = "",
+                 progress: Callable[[int, int], None] | None = None, log: Callable[[str], None] = print):
+    """Add fitted pose sequences (name, (F, 15, 3) capture-format joints) to a database, as new clips.
+
+    The template is posed from each fit (:func:`~addon.core.template.pose_from_fit`)
+    and rendered with the database's own views. The database keeps its
+    ``config_hash``, so rebuilding it from the same clips does not lose what was added.
+    """
+    from ..core.template import pose_from_fit
+
+    db = PoseDatabase.load(db_path)
+    config = config_from_header(db.header)
+    total = sum(len(seq) for _name, seq in sequences)
+    done = 0
+    engine = start_engine(config)
+    new = []
+    try:
+        for name, fit in sequences:
+            delta, positions = pose_from_fit(engine.template, fit)
+            bits, joints2d = [], []
+            for _f, data in render_poses(engine, config, delta, positions):
+                bits.append(data["bits"])
+                joints2d.append(data["joints2d"])
+                done += 1
+                if progress:
+                    progress(done, total)
+                yield
+            new.append((name, np.concatenate(bits), np.concatenate(joints2d), cmu_to_fit(positions)))
+    finally:
+        engine.close()
+    arrays = {k: np.array(v) for k, v in db.arrays.items()}  # copies: the memory-mapped files are replaced below
+    n_clips = len(arrays["clip_n_poses"])
+    fit = np.concatenate([arrays["fit_positions"]] + [n[3] for n in new]).astype(np.float64)
+    angles = FIT_SKELETON.inverse(fit)
+    sizes = [len(n[3]) for n in new]
+    arrays.update({
+        "bits": np.concatenate([arrays["bits"]] + [n[1] for n in new]),
+        "joints2d": np.concatenate([arrays["joints2d"]] + [n[2] for n in new]),
+        "fit_positions": fit,
+        "pose_root_position": angles.root_position, "pose_root_rotation": angles.root_rotation,
+        "pose_swing": angles.swing, "pose_lengths": angles.lengths,
+        "clip_of_pose": np.concatenate([arrays["clip_of_pose"]] + [np.full(s, n_clips + i) for i, s in enumerate(sizes)]),
+        "frame_of_pose": np.concatenate([arrays["frame_of_pose"]] + [np.arange(s) for s in sizes]),
+        "clip_first_pose": np.concatenate([arrays["clip_first_pose"], len(arrays["clip_of_pose"]) + np.cumsum([0] + sizes[:-1])]),
+        "clip_n_poses": np.concatenate([arrays["clip_n_poses"], sizes]),
+    })
+    header = {k: v for k, v in db.header.items() if k not in ("arrays", "counts", "format", "version", "grid")}
+    header["clips"] = list(header.get("clips", [])) + [n[0] for n in new]
+    header["appended"] = list(header.get("appended", [])) + [
+        {"name": n[0], "poses": len(n[3]), "sha256": source_sha256, "added": time.strftime("%Y-%m-%dT%H:%M:%S")} for n in new]
+    del db  # release the memory maps before the folder is replaced
+    result = save_database(db_path, header, arrays)
+    write_contact_sheet(result, Path(db_path) / "contact_sheet.png")
+    log(f"{db_path}: added {sum(sizes)} poses in {len(sizes)} clip(s), now {result.n_entries} entries")
+    return result
+
+
+def result_sequences(result_path: Path, players: list[str] | None = None) -> list[tuple[str, np.ndarray]]:
+    """The fitted pose sequences of a result.json: one per player and run of consecutive frames."""
+    from ..core.joints import read_joints
+
+    result = read_joints(result_path)
+    sequences = []
+    for pid in players or list(result.players):
+        track = result.players.get(str(pid))
+        if track is None:
+            raise DatabaseError(f"{result_path} has no player {pid} (it has {', '.join(result.players)})")
+        for run in contiguous_runs(track.frames):
+            frames = track.frames[run]
+            sequences.append((f"{Path(result_path).stem}:player{pid}:{frames[0]}-{frames[-1]}", track.positions[run]))
+    if not sequences:
+        raise DatabaseError(f"{result_path} has no fitted frames to add")
+    return sequences
+
+
+def append_result(db_path: Path, result_path: Path, players: list[str] | None = None,
+                  progress: Callable[[int, int], None] | None = None, log: Callable[[str], None] = print) -> PoseDatabase:
+    """Add the fitted players of a ``result.json`` to a database (one clip per run of consecutive frames)."""
+    steps = append_steps(Path(db_path), result_sequences(result_path, players), file_checksum(result_path), progress, log)
+    return run_to_end(steps)

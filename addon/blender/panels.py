@@ -61,4 +61,22 @@ class SPACETIME_PT_capture(_SidebarPanel, bpy.types.Panel):
         col.operator("spacetime.player_remove", icon="REMOVE", text="")
 
 
-CLASSES = (SPACETIME_UL_players, SPACETIME_PT_capture)
+class SPACETIME_PT_database(_SidebarPanel, bpy.types.Panel):
+    bl_label = "Database"
+    bl_idname = "SPACETIME_PT_database"
+
+    def draw(self, context):
+        from .database_ops import database_path, database_summary
+
+        layout = self.layout
+        layout.prop(context.scene.spacetime, "database_path")
+        path = database_path(context)
+        layout.label(text=path.name, icon="FILE_FOLDER")
+        layout.label(text=database_summary(path))
+        row = layout.row(align=True)
+        row.operator("spacetime.build_database", icon="RENDER_RESULT", text="Build (shipped clips)")
+        row.operator("spacetime.build_database", text="From BVH Files...").choose_files = True
+        layout.operator("spacetime.add_poses_to_database", icon="ADD")
+
+
+CLASSES = (SPACETIME_UL_players, SPACETIME_PT_capture, SPACETIME_PT_database)

@@ -29,6 +29,8 @@ class SpacetimePlayer(bpy.types.PropertyGroup):
 
 class SpacetimeSceneProps(bpy.types.PropertyGroup):
     capture_path: StringProperty(name="Capture", subtype="DIR_PATH", description="Capture folder (capture.json, masks/, footage/)")
+    database_path: StringProperty(name="Database", subtype="DIR_PATH",
+                                  description="Pose database folder (.stpdb); empty: the default database of the add-on")
     players: CollectionProperty(type=SpacetimePlayer)
     active_player: IntProperty(name="Active player", default=0)
 

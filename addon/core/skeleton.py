@@ -209,8 +209,12 @@ def swing_rotations(skeleton: Skeleton, swing: np.ndarray) -> np.ndarray:
     return flat.reshape(swing.shape[:-1] + (3, 3))
 
 
-def forward_kinematics(skeleton: Skeleton, pose: AnglePose) -> np.ndarray:
-    """Joint positions (N, J, 3) from angle-space poses (vectorised over N)."""
+def forward_kinematics(skeleton: Skeleton, pose: AnglePose, return_frames: bool = False):
+    """Joint positions (N, J, 3) from angle-space poses (vectorised over N).
+
+    With ``return_frames`` also the segments' world frames (N, J, 3, 3): row j
+    is the frame of the segment ending at joint j (the root's orientation for j = 0).
+    """
     root_position = np.atleast_2d(np.asarray(pose.root_position, dtype=np.float64))
     n = len(root_position)
     swing = np.asarray(pose.swing, dtype=np.float64).reshape(n, skeleton.n_joints, 2)
@@ -225,7 +229,7 @@ def forward_kinematics(skeleton: Skeleton, pose: AnglePose) -> np.ndarray:
         p = skeleton.parents[j]
         frames[:, j] = frames[:, p] @ turns[:, j]
         positions[:, j] = positions[:, p] + lengths[:, j, None] * (frames[:, j] @ ref[j])
-    return positions
+    return (positions, frames) if return_frames else positions
 
 
 def root_frames(skeleton: Skeleton, positions: np.ndarray) -> np.ndarray:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .skeleton import CMU_SKELETON
+from .skeleton import CMU_SKELETON, FIT_SKELETON, forward_kinematics
 
 DATA = Path(__file__).resolve().parent.parent.parent / "data" / "makehuman"
 BODY_VERTEX_COUNT = 13380  # vertices 0..13379 are the human; the rest are helpers (joint cubes, eyes, hair)
@@ -158,6 +158,50 @@ def pose_template(template: Template, global_rotations: np.ndarray, root_positio
     F, J = global_rotations.shape[:2]
     positions = np.empty((F, J, 3))
     positions[:, 0] = root_positions
+    for j in range(1, J):
+        p = CMU_SKELETON.parents[j]
+        positions[:, j] = positions[:, p] + delta[:, p] @ (template.heads[j] - template.heads[p])
+    return delta, positions
+
+
+# Template bones driven by a fitted 15-joint pose: by the frame of a fit segment (the bone keeps its rest shape,
+# turned with that segment), or by its direction (the bone points along the segment). Bones not listed follow
+# their parent (hands, fingers, feet, toes).
+_FRAME_DRIVEN = {
+    "Hips": "pelvis", "LHipJoint": "pelvis", "RHipJoint": "pelvis",
+    "LowerBack": "thorax", "Spine": "thorax", "Spine1": "thorax",
+    "Neck": "head", "Neck1": "head", "Head": "head",
+    "LeftShoulder": "l_shoulder", "RightShoulder": "r_shoulder",
+}
+_DIRECTION_DRIVEN = {
+    "LeftArm": "l_elbow", "LeftForeArm": "l_wrist", "RightArm": "r_elbow", "RightForeArm": "r_wrist",
+    "LeftUpLeg": "l_knee", "LeftLeg": "l_ankle", "RightUpLeg": "r_knee", "RightLeg": "r_ankle",
+}
+
+
+def pose_from_fit(template: Template, fit_positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pose the template from capture-format joints (F, 15, 3): (delta (F, J, 3, 3), positions (F, J, 3)).
+
+    The fitted pose's angle-space frames turn the template's torso, head and
+    clavicles; its limbs point along the fitted limb directions (the rest
+    alignment maps MakeHuman's A-pose onto the reference pose first). The
+    template keeps its own bone lengths, with its pelvis on the fitted pelvis.
+    """
+    fit_positions = np.asarray(fit_positions, dtype=np.float64)
+    _, frames = forward_kinematics(FIT_SKELETON, FIT_SKELETON.inverse(fit_positions), return_frames=True)
+    F, J = len(fit_positions), CMU_SKELETON.n_joints
+    delta = np.empty((F, J, 3, 3))
+    for j, name in enumerate(CMU_SKELETON.joints):
+        if name in _FRAME_DRIVEN:
+            delta[:, j] = frames[:, FIT_SKELETON.index(_FRAME_DRIVEN[name])]
+        elif name in _DIRECTION_DRIVEN:
+            seg = FIT_SKELETON.index(_DIRECTION_DRIVEN[name])
+            align = _min_rotation(template.tails[j] - template.heads[j], FIT_SKELETON.reference_directions[seg])
+            delta[:, j] = frames[:, seg] @ align
+        else:
+            delta[:, j] = delta[:, CMU_SKELETON.parents[j]]
+    positions = np.empty((F, J, 3))
+    positions[:, 0] = fit_positions[:, FIT_SKELETON.index("pelvis")]
     for j in range(1, J):
         p = CMU_SKELETON.parents[j]
         positions[:, j] = positions[:, p] + delta[:, p] @ (template.heads[j] - template.heads[p])
