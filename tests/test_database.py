@@ -24,6 +24,10 @@ def small_db(tmp_path_factory):
     out = tmp_path_factory.mktemp("db") / "small.stpdb"
     config = BuildConfig(clips=[str(c) for c in CLIPS], azimuths=8, elevations=(20.0,))
     db = build_database(config, out)
+    # keep the contact sheet as an artefact of the test run, to look at
+    artefacts = ROOT / ".cache" / "test-artifacts"
+    artefacts.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(out / "contact_sheet.png", artefacts / "database_contact_sheet.png")
     return db, config
 
 
@@ -233,3 +237,22 @@ def test_operators_build_a_database_and_add_poses(blender, tmp_path, sample_path
     assert PoseDatabase.load(tmp_path / "ui.stpdb").n_poses == db.n_poses + 60
     with pytest.raises(RuntimeError, match="has no player 9"):
         blender.ops.spacetime.add_poses_to_database(filepath=str(sample_path / "gt.json"), players="9")
+
+
+def test_an_interrupted_build_continues_from_its_finished_clips(tmp_path):
+    from addon.blender.database_build import BuildConfig, build_database, build_steps
+    from addon.core.bvh import resampled_frame_count
+
+    config = BuildConfig(clips=[str(c) for c in CLIPS], azimuths=2, elevations=(15.0,))
+    first_clip = resampled_frame_count(CLIPS[0], 25.0)
+    seen = []
+    steps = build_steps(config, tmp_path / "r.stpdb", progress=lambda done, total: seen.append(done))
+    while not seen or seen[-1] < first_clip + 3:
+        next(steps)
+    steps.close()  # what Esc in the operator and Ctrl-C on the command line do
+    work = tmp_path / "r.stpdb.work"
+    assert len(list(work.glob("*.npz"))) == 1 and not (tmp_path / "r.stpdb").exists()
+    resumed = []
+    db = build_database(config, tmp_path / "r.stpdb", progress=lambda done, total: resumed.append(done))
+    assert resumed[0] == first_clip  # the finished clip counts at once, without rendering
+    assert len(db.clip_n_poses) == 2 and not work.exists()
