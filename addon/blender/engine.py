@@ -203,6 +203,64 @@ class SilhouetteRenderer:
         self.offscreen.free()
 
 
+class SceneRenderer:
+    """Depth-tested drawing of several vertex-coloured meshes into image crops of any size.
+
+    Used for label images (one flat colour per player, the nearest surface
+    wins) and for colour footage. Offscreen buffers are kept per size.
+    """
+
+    def __init__(self):
+        import gpu
+
+        check_egl()
+        _warm_up_gpu()
+        self.shader = gpu.shader.from_builtin("SMOOTH_COLOR")
+        self._buffers: dict = {}
+
+    def _buffer(self, width: int, height: int):
+        import gpu
+
+        key = (width, height)
+        if key not in self._buffers:
+            if len(self._buffers) > 16:
+                self.free()
+            self._buffers[key] = gpu.types.GPUOffScreen(width, height)
+        return self._buffers[key]
+
+    def render(self, meshes, projection: np.ndarray, width: int, height: int,
+               background=(0.0, 0.0, 0.0, 0.0)) -> np.ndarray:
+        """(H, W, 4) uint8 RGBA; ``meshes`` are (vertices (V, 3), triangles (T, 3), colours (V, 4) in 0..1)."""
+        import gpu
+        from gpu_extras.batch import batch_for_shader
+
+        width, height = int(width), int(height)  # gpu buffers refuse numpy integers as sizes
+        offscreen = self._buffer(width, height)
+        with offscreen.bind():
+            fb = gpu.state.active_framebuffer_get()
+            fb.clear(color=background, depth=1.0)
+            gpu.state.depth_test_set("LESS_EQUAL")
+            gpu.state.depth_mask_set(True)
+            with gpu.matrix.push_pop():
+                gpu.matrix.load_matrix(mathutils.Matrix.Identity(4))
+                gpu.matrix.load_projection_matrix(mathutils.Matrix(projection.tolist()))
+                for vertices, triangles, colours in meshes:
+                    batch = batch_for_shader(self.shader, "TRIS", {"pos": np.asarray(vertices, np.float32),
+                                                                   "color": np.asarray(colours, np.float32)}, indices=triangles)
+                    batch.draw(self.shader)
+            gpu.state.depth_test_set("NONE")
+            gpu.state.depth_mask_set(False)
+            buf = fb.read_color(0, 0, width, height, 4, 0, "UBYTE")
+            buf.dimensions = width * height * 4
+            img = np.frombuffer(bytes(buf), dtype=np.uint8).reshape(height, width, 4)
+        return img[::-1].copy()  # OpenGL rows run bottom-up
+
+    def free(self):
+        for buf in self._buffers.values():
+            buf.free()
+        self._buffers.clear()
+
+
 _warmed = False
 
 
