@@ -3,6 +3,7 @@
     .venv/bin/python -m addon.cli check CAPTURE [--deep]
     .venv/bin/python -m addon.cli score GT.json RESULT.json [--json]
     .venv/bin/python -m addon.cli calibration IN OUT      (.toml / .yml / .xml / capture.json)
+    .venv/bin/python -m addon.cli estimate CAPTURE --out RESULT.json [--database DB] [--players 1,2] [--window 5]
     .venv/bin/python -m addon.cli demo [--out demo]
     blender -b --python addon/cli.py -- check CAPTURE
 
@@ -91,6 +92,25 @@ def cmd_calibration(args) -> int:
     return 0
 
 
+def cmd_estimate(args) -> int:
+    from .core.database import DEFAULT_DATABASE
+    from .core.initial import InitialSettings
+    from .core.pipeline import run
+
+    database = Path(args.database) if args.database else DEFAULT_DATABASE
+    if not (database / "header.json").is_file():
+        raise SpacetimeError(f"no pose database at {database}: build it with `make database` or pass --database")
+    players = [int(p) for p in args.players.split(",")] if args.players else None
+    stages = [s.strip() for s in args.stages.split(",") if s.strip()]
+    settings = InitialSettings(window=args.window, hypotheses=args.hypotheses)
+    joints = run(Path(args.capture), Path(args.out), database, players, stages, settings,
+                 progress=TextProgress("fitting players"))
+    fitted = {pid: len(t.frames) for pid, t in joints.players.items()}
+    print(f"wrote {args.out}: " + ", ".join(f"player {p}: {n} frames" for p, n in fitted.items())
+          + f" in {joints.extra['timings']['total_s']:.1f} s")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -114,6 +134,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("output")
     p.add_argument("--units-to-metres", type=float, default=1.0)
     p.set_defaults(func=cmd_calibration)
+    p = sub.add_parser("estimate", help="fit the players of a capture and write result.json")
+    p.add_argument("capture")
+    p.add_argument("--out", required=True, help="result.json to write (atomically)")
+    p.add_argument("--database", default=None, help="pose database folder (default: .cache/databases/default.stpdb)")
+    p.add_argument("--players", default=None, help="comma-separated player ids (default: all listed)")
+    p.add_argument("--stages", default="initial", help="comma-separated stages: initial (consistency, optimise: not built yet)")
+    p.add_argument("--window", type=int, default=5, help="frames in the space-time window of eq. 1 (1: single-frame match)")
+    p.add_argument("--hypotheses", type=int, default=2, help="hypotheses per camera")
+    p.set_defaults(func=cmd_estimate)
     p = sub.add_parser("demo", help="run the pipeline on the embedded default capture")
     p.add_argument("--out", default="demo")
     p.set_defaults(func=cmd_demo)

@@ -30,8 +30,8 @@ from addon.core.bvh import load_clip  # noqa: E402
 from addon.core.camera import Camera, look_at  # noqa: E402
 from addon.core.capture import UNKNOWN_LABEL, Capture, Player  # noqa: E402
 from addon.core.joints import JointsFile, PlayerTrack, write_joints  # noqa: E402
-from addon.core.skeleton import CMU_SKELETON, cmu_to_fit  # noqa: E402
-from addon.core.template import Template, load_template, pose_template, rest_alignment, skin  # noqa: E402
+from addon.core.skeleton import CMU_SKELETON  # noqa: E402
+from addon.core.template import Template, load_template, pose_template, rest_alignment, skin, template_joints  # noqa: E402
 
 PLAYER_HEIGHT_M = 1.8
 
@@ -274,8 +274,8 @@ def generate_capture(spec: CaptureSpec, out: str | os.PathLike, progress=None) -
             wr.release()
         renderer.free()
         engine.close()
-    gt = JointsFile({str(p.id): PlayerTrack(np.arange(1, n_frames + 1), cmu_to_fit(positions[:n_frames]))
-                     for p, _delta, positions in tracks},
+    gt = JointsFile({str(p.id): PlayerTrack(np.arange(1, n_frames + 1), template_joints(body, delta[:n_frames], positions[:n_frames]))
+                     for p, delta, positions in tracks},
                     extra={"note": "truth of a synthetic capture made by bench.generate"})
     write_joints(staging / "gt.json", gt)
     truth_doc = {"format": "spacetime-truth-cameras/1", "note": "exact cameras used for rendering (capture.json holds the loose ones)",

@@ -25,15 +25,15 @@ import numpy as np
 from ..core import atomic
 from ..core.bvh import file_checksum, load_clip, resampled_frame_count
 from ..core.camera import Camera, look_at
-from ..core.database import PoseDatabase, save_database
+from ..core.database import DEFAULT_DATABASE, PoseDatabase, save_database
 from ..core.errors import DatabaseError
 from ..core.silhouette import fit_to_grid, pack, unpack
-from ..core.skeleton import FIT_JOINTS, FIT_SKELETON, cmu_to_fit
+from ..core.skeleton import FIT_JOINTS, FIT_SKELETON
 from ..core.template import DATA as TEMPLATE_DIR
-from ..core.template import load_template, pose_template, rest_alignment
+from ..core.template import load_template, pose_template, rest_alignment, template_joints
 
 ROOT = Path(__file__).resolve().parent.parent.parent  # the extension's (and repository's) root
-BUILDER_VERSION = "1"
+BUILDER_VERSION = "2"  # 2: pelvis and thorax placed as CMU's skeleton places them
 DEFAULT_CLIPS = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "data" / "mocap").glob("cmu_*/*.bvh"))
 
 
@@ -44,7 +44,7 @@ def default_database_path() -> Path:
         import bpy
 
         return Path(bpy.utils.extension_path_user(package, path="databases", create=True)) / "default.stpdb"
-    return ROOT / ".cache" / "databases" / "default.stpdb"
+    return DEFAULT_DATABASE
 
 
 @dataclass
@@ -89,7 +89,7 @@ def render_poses(engine, config: BuildConfig, delta: np.ndarray, positions: np.n
     from .engine import apply_pose, evaluated_vertices, opencv_to_gl_projection, pose_basis
 
     views = config.views()
-    fit3d = cmu_to_fit(positions)
+    fit3d = template_joints(engine.template, delta, positions)
     for f in range(len(delta)):
         apply_pose(engine.arm, pose_basis(engine.rest, delta[f], positions[f]))
         vertices = evaluated_vertices(engine.body)
@@ -108,7 +108,7 @@ def render_poses(engine, config: BuildConfig, delta: np.ndarray, positions: np.n
         yield f, {"bits": bits, "joints2d": joints2d}
 
 
-def _collect(frames: Iterator[tuple[int, dict]], positions: np.ndarray, progress: Callable[[int], None] | None):
+def _collect(frames: Iterator[tuple[int, dict]], fit_positions: np.ndarray, progress: Callable[[int], None] | None):
     bits, joints2d = [], []
     for _f, data in frames:
         bits.append(data["bits"])
@@ -117,7 +117,7 @@ def _collect(frames: Iterator[tuple[int, dict]], positions: np.ndarray, progress
             progress(1)
         yield
     return {"bits": np.concatenate(bits), "joints2d": np.concatenate(joints2d),
-            "fit_positions": cmu_to_fit(positions).astype(np.float32)}
+            "fit_positions": fit_positions.astype(np.float32)}
 
 
 def clip_steps(engine, config: BuildConfig, clip_path: Path, progress=None):
@@ -126,7 +126,8 @@ def clip_steps(engine, config: BuildConfig, clip_path: Path, progress=None):
     clip = load_clip(clip_path, config.fps)
     delta, positions = pose_template(template, clip.global_rotations, clip.positions[:, 0],
                                      rest_alignment(template, clip.rest_offsets))
-    return (yield from _collect(render_poses(engine, config, delta, positions), positions, progress))
+    fit = template_joints(template, delta, positions)
+    return (yield from _collect(render_poses(engine, config, delta, positions), fit, progress))
 
 
 def render_clip(engine, config: BuildConfig, clip_path: Path, progress=None) -> dict:
@@ -235,7 +236,8 @@ def assemble(config: BuildConfig, chunks: list[Path], out: Path, digest: str) ->
         "template_triangles": template.triangles,
         "template_weights": template.weights,
         "template_heads": template.heads, "template_tails": template.tails,
-        "template_fit_lengths": FIT_SKELETON.segment_lengths(cmu_to_fit(template.heads)),
+        "template_fit_lengths": FIT_SKELETON.segment_lengths(
+            template_joints(template, np.tile(np.eye(3), (1, len(template.heads), 1, 1)), template.heads[None]))[0],
     }
     header = {**config.describe(), "config_hash": digest, "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
               "clips": [s["name"] for s in config.sources], "fit_joints": list(FIT_JOINTS),
@@ -323,7 +325,7 @@ def append_steps(db_path: Path, sequences: list[tuple[str, np.ndarray]], source_
                 if progress:
                     progress(done, total)
                 yield
-            new.append((name, np.concatenate(bits), np.concatenate(joints2d), cmu_to_fit(positions)))
+            new.append((name, np.concatenate(bits), np.concatenate(joints2d), template_joints(engine.template, delta, positions)))
     finally:
         engine.close()
     arrays = {k: np.array(v) for k, v in db.arrays.items()}  # copies: the memory-mapped files are replaced below

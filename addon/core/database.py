@@ -34,6 +34,8 @@ from .silhouette import GRID_H, GRID_W, PACKED_BYTES
 from .skeleton import FIT_JOINTS, AnglePose
 
 DB_FORMAT = "spacetime-posedb"
+# The default database of a repository checkout (`make database`); inside Blender the add-on keeps its own.
+DEFAULT_DATABASE = Path(__file__).resolve().parent.parent.parent / ".cache" / "databases" / "default.stpdb"
 DB_VERSION = 1
 
 REQUIRED_ARRAYS = {

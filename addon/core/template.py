@@ -185,7 +185,7 @@ def pose_from_fit(template: Template, fit_positions: np.ndarray) -> tuple[np.nda
     The fitted pose's angle-space frames turn the template's torso, head and
     clavicles; its limbs point along the fitted limb directions (the rest
     alignment maps MakeHuman's A-pose onto the reference pose first). The
-    template keeps its own bone lengths, with its pelvis on the fitted pelvis.
+    template keeps its own bone lengths, with its (CMU-convention) pelvis on the fitted pelvis.
     """
     fit_positions = np.asarray(fit_positions, dtype=np.float64)
     _, frames = forward_kinematics(FIT_SKELETON, FIT_SKELETON.inverse(fit_positions), return_frames=True)
@@ -200,12 +200,46 @@ def pose_from_fit(template: Template, fit_positions: np.ndarray) -> tuple[np.nda
             delta[:, j] = frames[:, seg] @ align
         else:
             delta[:, j] = delta[:, CMU_SKELETON.parents[j]]
-    positions = np.empty((F, J, 3))
-    positions[:, 0] = fit_positions[:, FIT_SKELETON.index("pelvis")]
+    positions = np.zeros((F, J, 3))
     for j in range(1, J):
         p = CMU_SKELETON.parents[j]
         positions[:, j] = positions[:, p] + delta[:, p] @ (template.heads[j] - template.heads[p])
+    # the template's own (CMU-convention) pelvis goes onto the fitted pelvis
+    pelvis = FIT_SKELETON.index("pelvis")
+    positions += (fit_positions[:, pelvis] - template_joints(template, delta, positions)[:, pelvis])[:, None]
     return delta, positions
+
+
+# Where CMU's skeleton puts the pelvis and the thorax relative to the template's bones (capture-format.md: the
+# reported joints follow CMU's skeleton). Measured on CMU's BVH offsets (subject 2, metres, reference-pose axes):
+# the hips sit 10.2 cm below and 3.5 cm in front of the pelvis; the shoulders 5.1 cm above and 1.0 cm behind
+# the thorax. MakeHuman instead puts its pelvis level with the hips and its neck above the shoulders.
+_CMU_HIP_OFFSET = np.array([0.0935, -0.0353, -0.1018])
+_CMU_SHOULDER_OFFSET = np.array([0.1999, 0.0098, 0.0510])
+
+
+def template_joints(template: Template, delta: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """The capture-format joints (F, 15, 3) of a posed template, placed as CMU's skeleton places them.
+
+    Shoulders, elbows, wrists, hips, knees, ankles and head are the bone heads;
+    the pelvis is above the hips' midpoint and the thorax below the shoulders'
+    midpoint by CMU's offsets, scaled to the template's hip and shoulder width
+    and turned with the pelvis and chest bones.
+    """
+    from .skeleton import cmu_to_fit
+
+    joints = cmu_to_fit(positions).copy()
+    idx = CMU_SKELETON.index
+    fit = FIT_SKELETON.index
+    hip_scale = abs(template.heads[idx("LeftUpLeg"), 0] - template.heads[idx("RightUpLeg"), 0]) / (2 * _CMU_HIP_OFFSET[0])
+    shoulder_scale = abs(template.heads[idx("LeftArm"), 0] - template.heads[idx("RightArm"), 0]) / (2 * _CMU_SHOULDER_OFFSET[0])
+    hip_mid = 0.5 * (positions[:, idx("LeftUpLeg")] + positions[:, idx("RightUpLeg")])
+    up_from_hips = -_CMU_HIP_OFFSET * [0.0, 1.0, 1.0] * hip_scale
+    joints[:, fit("pelvis")] = hip_mid + delta[:, idx("Hips")] @ up_from_hips
+    shoulder_mid = 0.5 * (positions[:, idx("LeftArm")] + positions[:, idx("RightArm")])
+    down_from_shoulders = -_CMU_SHOULDER_OFFSET * [0.0, 1.0, 1.0] * shoulder_scale
+    joints[:, fit("thorax")] = shoulder_mid + delta[:, idx("Spine1")] @ down_from_shoulders
+    return joints
 
 
 def skin(template: Template, delta: np.ndarray, positions: np.ndarray) -> np.ndarray:

@@ -1,0 +1,150 @@
+"""Initial pose estimation on small synthetic captures rendered by the project's own generator.
+
+The test database holds other clips than the capture's (02_01 is left out), and the capture's body differs
+from the database's template (scaled, inflated), as real players do.
+"""
+import json
+import shutil
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from addon.core.camera import Camera
+from addon.core.capture import UNKNOWN_LABEL, Capture
+from addon.core.database import PoseDatabase
+from addon.core.initial import InitialSettings, _translation_jacobian, estimate_initial, observe
+from addon.core.joints import JointsFile, PlayerTrack, read_joints
+from addon.core.matching import Matcher
+from addon.core.metrics import score
+from addon.core.skeleton import FIT_SKELETON
+
+DB_CLIPS = ["data/mocap/cmu_mb/02_02.bvh", "data/mocap/cmu_mb/07_01.bvh", "data/mocap/cmu_mb/08_01.bvh",
+            "data/mocap/cmu_mb/02_03.bvh"]
+
+
+@pytest.fixture(scope="module")
+def test_db(tmp_path_factory):
+    from addon.blender.database_build import BuildConfig, build_database
+
+    out = tmp_path_factory.mktemp("initial-db") / "walks.stpdb"
+    return build_database(BuildConfig(clips=DB_CLIPS, azimuths=12, elevations=(12.0, 28.0)), out, log=lambda _l: None)
+
+
+@pytest.fixture(scope="module")
+def walk_capture(tmp_path_factory):
+    from bench.generate import CaptureSpec, PlayerSpec, generate_capture
+
+    out = tmp_path_factory.mktemp("initial-cap") / "walk"
+    spec = CaptureSpec([PlayerSpec(1, "data/mocap/cmu_mb/02_01.bvh", heading_deg=25.0)], n_frames=50, n_cameras=3,
+                       seed=5, footage=None)
+    return generate_capture(spec, out)
+
+
+def truth_cameras(path):
+    doc = json.loads((path / "truth_cameras.json").read_text())
+    return {c["name"]: Camera.from_dict({k: c[k] for k in ("name", "width", "height", "K", "dist", "R", "t")}) for c in doc["cameras"]}
+
+
+def run(capture_path, db, window=5):
+    cap = Capture.open(capture_path)
+    return cap, estimate_initial(cap, db, 1, InitialSettings(window=window))
+
+
+def test_2d_joints_land_within_a_few_grid_cells_of_the_truth(walk_capture, test_db):
+    cap, res = run(walk_capture, test_db)
+    truth = truth_cameras(walk_capture)
+    gt = read_joints(walk_capture / "gt.json").players["1"]
+    errors = []
+    for i, frame in enumerate(res.frames):
+        for c, name in enumerate(res.cameras):
+            if res.entries[i, c] < 0:
+                continue
+            true_uv = truth[name].project(gt.at(frame))
+            height = (cap.read_mask(name, int(frame)) == 1).any(axis=1).sum()
+            cell = height / 40.0  # the grid spans the silhouette's height in 40 cells
+            # a silhouette cannot tell left from right: compare with the better labelling
+            variants = [FIT_SKELETON.swap_limbs(res.joints2d[i, c], arms=a, legs=l) for a in (0, 1) for l in (0, 1)]
+            errors.append(min(np.linalg.norm(v - true_uv, axis=-1).mean() for v in variants) / cell)
+    assert np.median(errors) < 2.5, np.median(errors)
+
+
+def test_3d_error_is_bounded_and_every_frame_is_fitted(walk_capture, test_db):
+    _cap, res = run(walk_capture, test_db)
+    gt = read_joints(walk_capture / "gt.json")
+    s = score(gt, JointsFile({"1": PlayerTrack(res.frames, res.positions)}))
+    assert s["coverage"] == 1.0
+    assert s["mpjpe_mm"] < 200 and s["rr_mpjpe_mm"] < 170, s
+    assert res.angles.swing.shape == (50, 15, 2)  # ready for the later stages
+    assert np.abs(FIT_SKELETON.forward(res.angles) - res.positions).max() < 1e-6
+
+
+def test_space_time_window_beats_the_single_frame_match(walk_capture, test_db):
+    gt = read_joints(walk_capture / "gt.json")
+    rr = {}
+    for window in (1, 5):
+        _cap, res = run(walk_capture, test_db, window)
+        rr[window] = score(gt, JointsFile({"1": PlayerTrack(res.frames, res.positions)}))["rr_mpjpe_mm"]
+    assert rr[5] < rr[1], rr
+
+
+def test_camera_shift_recovers_an_injected_calibration_offset(walk_capture, test_db, tmp_path):
+    shifted = tmp_path / "shifted"
+    shutil.copytree(walk_capture, shifted)
+    meta = json.loads((shifted / "capture.json").read_text())
+    meta["cameras"][0]["K"][0][2] += 8.0  # the calibration says the principal point is 8 px right of the truth
+    (shifted / "capture.json").write_text(json.dumps(meta))
+    cap0, base = run(walk_capture, test_db)
+    cap1, moved = run(shifted, test_db)
+    assert np.array_equal(base.frames, moved.frames)
+    same = (base.entries == moved.entries).all(axis=1)  # frames that chose the same hypotheses
+    assert same.mean() > 0.6
+    # observed = model - 8 px in x in camera 0; only the part no 3D translation explains is recoverable
+    expected = []
+    for i in np.flatnonzero(same):
+        J = np.concatenate([_translation_jacobian(cap1.camera(n), moved.positions[i, 0]) for n in moved.cameras])
+        s_true = np.zeros(2 * len(moved.cameras))
+        s_true[0] = -8.0
+        expected.append(s_true - J @ np.linalg.lstsq(J, s_true, rcond=None)[0])
+    recovered = (moved.shifts[same] - base.shifts[same]).reshape(same.sum(), -1)
+    assert np.abs(recovered.mean(axis=0) - np.mean(expected, axis=0)).max() < 1.5
+    assert np.linalg.norm(np.mean(expected, axis=0)) > 3.0  # the test is not trivially satisfied
+
+
+def test_occluded_and_absent_cameras(walk_capture, test_db, tmp_path):
+    occluded = tmp_path / "occluded"
+    shutil.copytree(walk_capture, occluded)
+    cap = Capture.open(occluded)
+    names = cap.camera_names
+    # frame 10: the player is hidden behind unknown foreground in one camera
+    labels = cap.read_mask(names[0], 10)
+    labels[labels == 1] = UNKNOWN_LABEL
+    cap.write_mask(names[0], 10, labels)
+    # frame 12: the player is missing from two of the three cameras
+    for name in names[:2]:
+        cap.write_mask(name, 12, np.zeros((cap.camera(name).height, cap.camera(name).width), np.uint16))
+    cap, res = run(occluded, test_db)
+    i10 = list(res.frames).index(10)
+    assert res.entries[i10, 0] == -1 and (res.entries[i10, 1:] >= 0).all()
+    assert 12 not in res.frames and 11 in res.frames  # one camera alone gives no pose: not fitted, never made up
+
+
+def test_estimate_command_writes_a_result(walk_capture, test_db, tmp_path):
+    out = tmp_path / "result.json"
+    run_cli = lambda *a: subprocess.run([sys.executable, "-m", "addon.cli", *map(str, a)], capture_output=True,
+                                        text=True, cwd=ROOT, timeout=600)
+    done = run_cli("estimate", walk_capture, "--out", out, "--database", test_db.path)
+    assert done.returncode == 0, done.stderr
+    result = read_joints(out)
+    data = json.loads(out.read_text())
+    assert data["stage"] == "initial" and set(data["stages"]) == {"initial"}
+    assert len(result.players["1"].frames) == 50
+    assert set(data["players"]["1"]["initial"]["cameras"]) == {"cam_left", "cam_centre", "cam_right"}
+    scored = run_cli("score", walk_capture / "gt.json", out)
+    assert scored.returncode == 0 and "MPJPE" in scored.stdout
+    refused = run_cli("estimate", walk_capture, "--out", tmp_path / "x.json", "--database", test_db.path,
+                      "--stages", "initial,optimise")
+    assert refused.returncode == 2 and "not built yet" in refused.stderr and not (tmp_path / "x.json").exists()
