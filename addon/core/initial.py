@@ -159,13 +159,11 @@ def estimate_initial(capture: Capture, db: PoseDatabase, player: int, settings: 
     t1 = time.perf_counter()
     cams = capture.cameras
     T = len(capture.frames)
-    hyps = {}
+    hyps = {}  # camera -> (entries (T, k), costs (T, k))
     for cam in cams:
         obs = observations[player, cam.name]
-        rows = matcher.frame_errors(obs.query)
-        errors = matcher.window_errors(rows, obs.query.present, settings.window) if settings.window > 1 else \
-            np.where(np.isfinite(rows), rows, np.inf)
-        hyps[cam.name] = (top_hypotheses(errors, db, settings.hypotheses), errors)
+        candidates, costs = matcher.candidates(obs.query, settings.window)
+        hyps[cam.name] = top_hypotheses(candidates, costs, db, settings.hypotheses)
     t2 = time.perf_counter()
     joints2d_grid = np.asarray(db.joints2d)
     fitted_frames, positions, errs, entries, shifts, uvs = [], [], [], [], [], []
@@ -176,17 +174,18 @@ def estimate_initial(capture: Capture, db: PoseDatabase, player: int, settings: 
             continue  # one camera gives no 3D pose: not fitted, never made up
         options = []
         for c in seen:
-            h = hyps[cams[c].name][0][t]
-            options.append([e for e in h if e >= 0])
+            entries_t, costs_t = hyps[cams[c].name][0][t], hyps[cams[c].name][1][t]
+            options.append([(int(e), float(cost)) for e, cost in zip(entries_t, costs_t) if e >= 0])
         best = None
-        for combo in itertools.product(*options):
+        for choice in itertools.product(*options):
+            combo = tuple(e for e, _cost in choice)
             uv = np.stack([observations[player, cams[c].name].fits[t].grid_to_image(joints2d_grid[e])
                            for c, e in zip(seen, combo)])
             if not np.all(np.isfinite(uv)):
                 continue
             heights = np.array([observations[player, cams[c].name].heights[t] for c in seen])
             X, s, err = lift([cams[c] for c in seen], uv, heights, settings)
-            match_cost = sum(float(hyps[cams[c].name][1][t, e]) for c, e in zip(seen, combo))
+            match_cost = sum(cost for _e, cost in choice)
             key = (round(err, 9), round(match_cost, 9), combo)  # deterministic tie-break, never float noise
             if best is None or key < best[0]:
                 best = (key, X, s, uv, combo)
