@@ -33,7 +33,7 @@ from ..core.template import DATA as TEMPLATE_DIR
 from ..core.template import load_template, pose_template, rest_alignment, template_joints
 
 ROOT = Path(__file__).resolve().parent.parent.parent  # the extension's (and repository's) root
-BUILDER_VERSION = "2"  # 2: pelvis and thorax placed as CMU's skeleton places them
+BUILDER_VERSION = "3"  # 2: CMU-convention pelvis and thorax; 3: the Hips bone leans like CMU's lower back
 DEFAULT_CLIPS = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "data" / "mocap").glob("cmu_*/*.bvh"))
 
 

@@ -128,20 +128,26 @@ def rest_alignment(template: Template, source_rest_offsets: np.ndarray) -> np.nd
     """(J, 3, 3) per bone: the rotation taking the template's rest bone direction to the source's zero-pose one.
 
     A bone's direction is head -> tail in the template and joint -> child in
-    the source (the child the template's tail sits on). Bones whose source
-    direction is undefined (zero offset) keep their template direction.
+    the source (the child the template's tail sits on; past zero-length source
+    offsets, the next segment down the chain). Bones with no source direction
+    at all keep their template direction.
     """
     J = CMU_SKELETON.n_joints
     children = {j: [k for k in range(J) if CMU_SKELETON.parents[k] == j] for j in range(J)}
+
+    def tail_child(j):  # the child joint whose template head is bone j's tail
+        kids = children[j]
+        return min(kids, key=lambda k: np.linalg.norm(template.heads[k] - template.tails[j])) if kids else None
+
     align = np.tile(np.eye(3), (J, 1, 1))
     for j in range(J):
-        kids = children[j]
-        if not kids:
-            continue
-        tail = template.tails[j]
-        # the child joint whose template head is the bone's tail
-        child = min(kids, key=lambda k: np.linalg.norm(template.heads[k] - tail))
-        align[j] = _min_rotation(tail - template.heads[j], source_rest_offsets[child])
+        child = tail_child(j)
+        # A zero source offset (the BVH's LowerBack, LeftFingerBase) has no direction: follow the chain
+        # to the next source segment that has one (the template's Hips bone then leans like CMU's lower back).
+        while child is not None and np.linalg.norm(source_rest_offsets[child]) < 1e-9:
+            child = tail_child(child)
+        if child is not None:
+            align[j] = _min_rotation(template.tails[j] - template.heads[j], source_rest_offsets[child])
     return align
 
 
