@@ -5,7 +5,9 @@ three minutes on two cores; then reused), the default capture is read and checke
 Blender scene through the add-on's own operator (cameras with their exact
 calibration, footage and masks as camera backgrounds, players), and saved as
 ``demo/demo.blend``; the calibration is written in the formats other tools read.
-The estimation stages (initial pose, consistency, optimisation) are not built yet.
+The initial stage (space-time matching and triangulation) fits every player
+into ``demo/result.json`` and ``demo/report.md`` scores it against the capture's
+truth, beside the single-frame baseline. Consistency and optimisation are not built yet.
 """
 from __future__ import annotations
 
@@ -56,5 +58,35 @@ def run_demo(out: Path, capture_path: Path = DEFAULT_CAPTURE) -> int:
     finally:
         blender_layer.unregister()
     print(f"wrote {out / 'calibration.toml'} and {out / 'calibration.yml'}")
-    print("The estimation stages (initial pose, consistency, optimisation) are not built yet.")
+    _estimate_and_report(capture_path, out, db_path)
+    print("Consistency and optimisation (the later stages) are not built yet.")
     return 0
+
+
+def _estimate_and_report(capture_path: Path, out: Path, db_path: Path) -> None:
+    import time
+
+    from .core import atomic
+    from .core.initial import InitialSettings
+    from .core.joints import read_joints
+    from .core.metrics import score
+    from .core.pipeline import run
+
+    rows = []
+    for label, window, target in (("single-frame lookup (Germann 2010)", 1, out / "result_single_frame.json"),
+                                  ("space-time initial (eq. 1, window 5)", 5, out / "result.json")):
+        started = time.perf_counter()
+        joints = run(capture_path, target, db_path, settings=InitialSettings(window=window))
+        seconds = time.perf_counter() - started
+        n_frames = sum(len(t.frames) for t in joints.players.values())
+        rows.append((label, score(read_joints(capture_path / "gt.json"), joints), seconds / max(n_frames, 1)))
+    lines = ["# Space-Time Pose demo", "", f"Capture `{capture_path.name}`, database `{db_path}`.", "",
+             "| stage | MPJPE mm | root-relative mm | PCK@150 | flips arms | flips legs | coverage | s per player-frame |",
+             "|---|---|---|---|---|---|---|---|"]
+    for label, s, spf in rows:
+        lines.append(f"| {label} | {s['mpjpe_mm']:.1f} | {s['rr_mpjpe_mm']:.1f} | {s['pck150']:.3f} | "
+                     f"{s['flip_rate_arms']:.3f} | {s['flip_rate_legs']:.3f} | {s['coverage']:.2f} | {spf:.3f} |")
+    lines += ["", "Timings include reading the masks. Consistency and optimisation are not built yet.", ""]
+    atomic.write_text(out / "report.md", "\n".join(lines))
+    print("\n".join(lines[4:4 + 2 + len(rows)]))
+    print(f"wrote {out / 'result.json'} and {out / 'report.md'}")

@@ -256,3 +256,17 @@ def test_an_interrupted_build_continues_from_its_finished_clips(tmp_path):
     db = build_database(config, tmp_path / "r.stpdb", progress=lambda done, total: resumed.append(done))
     assert resumed[0] == first_clip  # the finished clip counts at once, without rendering
     assert len(db.clip_n_poses) == 2 and not work.exists()
+
+
+def test_a_second_build_of_the_same_database_is_refused_while_one_runs(tmp_path):
+    from addon.blender.database_build import BuildConfig, _lock, build_database
+
+    out = tmp_path / "busy.stpdb"
+    work = tmp_path / "busy.stpdb.work"
+    work.mkdir()
+    held = _lock(work, out)  # as a running build holds it
+    try:
+        with pytest.raises(DatabaseError, match="another build of .* is running"):
+            build_database(BuildConfig(clips=[str(CLIPS[0])], azimuths=2, elevations=(15.0,)), out)
+    finally:
+        held.close()

@@ -167,6 +167,7 @@ def build_steps(config: BuildConfig, out: Path, work: Path | None = None, force:
             pass  # rebuild a broken one
     work = Path(work or out.with_name(out.name + ".work"))
     work.mkdir(parents=True, exist_ok=True)
+    lock = _lock(work, out)
     total = sum(resampled_frame_count(c, config.fps) for c in clips)
     done = [0]
 
@@ -190,14 +191,30 @@ def build_steps(config: BuildConfig, out: Path, work: Path | None = None, force:
             else:
                 step(resampled_frame_count(clip_path, config.fps))
             chunks.append(chunk)
+        seconds = time.monotonic() - started
+        db = assemble(config, chunks, out, digest)
+        shutil.rmtree(work, ignore_errors=True)
     finally:
         if engine is not None:
             engine.close()
-    seconds = time.monotonic() - started
-    db = assemble(config, chunks, out, digest)
-    shutil.rmtree(work, ignore_errors=True)
+        lock.close()
     log(f"{out}: {db.n_entries} entries ({db.n_poses} poses x {db.n_views} views) in {seconds:.0f} s")
     return db
+
+
+def _lock(work: Path, out: Path):
+    """Hold an exclusive lock on the work folder: two builds of one database would overwrite each other's chunks."""
+    handle = open(work / ".lock", "w")
+    try:
+        import fcntl
+    except ImportError:  # Windows: no advisory locks here; builds there are rarely concurrent
+        return handle
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        handle.close()
+        raise DatabaseError(f"another build of {out} is running (lock {work / '.lock'}); wait for it or stop it") from None
+    return handle
 
 
 def run_to_end(steps):
