@@ -4,6 +4,7 @@
     .venv/bin/python -m addon.cli score GT.json RESULT.json [--json]
     .venv/bin/python -m addon.cli calibration IN OUT      (.toml / .yml / .xml / capture.json)
     .venv/bin/python -m addon.cli estimate CAPTURE --out RESULT.json [--database DB] [--players 1,2] [--window 5]
+    .venv/bin/python -m addon.cli flip RESULT.json --player 1 --frame 40 --legs
     .venv/bin/python -m addon.cli demo [--out demo]
     blender -b --python addon/cli.py -- check CAPTURE
 
@@ -104,10 +105,19 @@ def cmd_estimate(args) -> int:
     stages = [s.strip() for s in args.stages.split(",") if s.strip()]
     settings = InitialSettings(window=args.window, hypotheses=args.hypotheses)
     joints = run(Path(args.capture), Path(args.out), database, players, stages, settings,
-                 progress=TextProgress("fitting players"))
+                 progress=TextProgress("fitting players"), evidence=args.evidence)
     fitted = {pid: len(t.frames) for pid, t in joints.players.items()}
     print(f"wrote {args.out}: " + ", ".join(f"player {p}: {n} frames" for p, n in fitted.items())
           + f" in {joints.extra['timings']['total_s']:.1f} s")
+    return 0
+
+
+def cmd_flip(args) -> int:
+    from .core.pipeline import flip_in_result
+
+    backup = flip_in_result(Path(args.result), args.player, args.frame, args.arms, args.legs)
+    print(f"flipped {'arms' if args.arms else ''}{' and ' if args.arms and args.legs else ''}{'legs' if args.legs else ''} "
+          f"of player {args.player} from frame {args.frame} in {args.result} (before: {backup})")
     return 0
 
 
@@ -139,10 +149,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="result.json to write (atomically)")
     p.add_argument("--database", default=None, help="pose database folder (default: .cache/databases/default.stpdb)")
     p.add_argument("--players", default=None, help="comma-separated player ids (default: all listed)")
-    p.add_argument("--stages", default="initial", help="comma-separated stages: initial (consistency, optimise: not built yet)")
+    p.add_argument("--stages", default="initial,consistency",
+                   help="comma-separated stages: initial, consistency (optimise: not built yet)")
     p.add_argument("--window", type=int, default=5, help="frames in the space-time window of eq. 1 (1: single-frame match)")
     p.add_argument("--hypotheses", type=int, default=2, help="hypotheses per camera")
+    p.add_argument("--evidence", choices=["temporal", "flow"], default="temporal",
+                   help="what links consecutive frames in the consistency stage: 3D motion, or optical flow votes too")
     p.set_defaults(func=cmd_estimate)
+    p = sub.add_parser("flip", help="the one-click fix: swap a player's arms and/or legs from a frame to its segment's end")
+    p.add_argument("result")
+    p.add_argument("--player", required=True)
+    p.add_argument("--frame", type=int, required=True)
+    p.add_argument("--arms", action="store_true")
+    p.add_argument("--legs", action="store_true")
+    p.set_defaults(func=cmd_flip)
     p = sub.add_parser("demo", help="run the pipeline on the embedded default capture")
     p.add_argument("--out", default="demo")
     p.set_defaults(func=cmd_demo)

@@ -47,3 +47,17 @@ def blender():
         yield bpy
     finally:
         layer.unregister()
+
+
+# Walks and a run of other subjects' clips than the test captures' (02_01 and 09_01 are left out).
+WALKS_DB_CLIPS = ["data/mocap/cmu_mb/02_02.bvh", "data/mocap/cmu_mb/07_01.bvh", "data/mocap/cmu_mb/08_01.bvh",
+                  "data/mocap/cmu_mb/02_03.bvh"]
+
+
+@pytest.fixture(scope="session")
+def walks_db(tmp_path_factory):
+    """A small pose database (about 5,000 entries) built by the real builder, shared by the estimation tests."""
+    from addon.blender.database_build import BuildConfig, build_database
+
+    out = tmp_path_factory.mktemp("walks-db") / "walks.stpdb"
+    return build_database(BuildConfig(clips=WALKS_DB_CLIPS, azimuths=12, elevations=(12.0, 28.0)), out, log=lambda _l: None)

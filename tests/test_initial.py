@@ -22,16 +22,9 @@ from addon.core.matching import Matcher
 from addon.core.metrics import score
 from addon.core.skeleton import FIT_SKELETON
 
-DB_CLIPS = ["data/mocap/cmu_mb/02_02.bvh", "data/mocap/cmu_mb/07_01.bvh", "data/mocap/cmu_mb/08_01.bvh",
-            "data/mocap/cmu_mb/02_03.bvh"]
-
-
 @pytest.fixture(scope="module")
-def test_db(tmp_path_factory):
-    from addon.blender.database_build import BuildConfig, build_database
-
-    out = tmp_path_factory.mktemp("initial-db") / "walks.stpdb"
-    return build_database(BuildConfig(clips=DB_CLIPS, azimuths=12, elevations=(12.0, 28.0)), out, log=lambda _l: None)
+def test_db(walks_db):
+    return walks_db
 
 
 @pytest.fixture(scope="module")
@@ -136,7 +129,7 @@ def test_estimate_command_writes_a_result(walk_capture, test_db, tmp_path):
     out = tmp_path / "result.json"
     run_cli = lambda *a: subprocess.run([sys.executable, "-m", "addon.cli", *map(str, a)], capture_output=True,
                                         text=True, cwd=ROOT, timeout=600)
-    done = run_cli("estimate", walk_capture, "--out", out, "--database", test_db.path)
+    done = run_cli("estimate", walk_capture, "--out", out, "--database", test_db.path, "--stages", "initial")
     assert done.returncode == 0, done.stderr
     result = read_joints(out)
     data = json.loads(out.read_text())

@@ -27,6 +27,7 @@ from ..core.bvh import file_checksum, load_clip, resampled_frame_count
 from ..core.camera import Camera, look_at
 from ..core.database import DEFAULT_DATABASE, PoseDatabase, save_database
 from ..core.errors import DatabaseError
+from ..core.joints import frame_runs
 from ..core.silhouette import fit_to_grid, pack, unpack
 from ..core.skeleton import FIT_JOINTS, FIT_SKELETON
 from ..core.template import DATA as TEMPLATE_DIR
@@ -304,17 +305,6 @@ def config_from_header(header: dict) -> BuildConfig:
     return config
 
 
-def contiguous_runs(frames: np.ndarray) -> list[slice]:
-    """Slices of runs of consecutive frame numbers (temporal neighbours must be one frame apart)."""
-    frames = np.asarray(frames)
-    if frames.size == 0:
-        return []
-    breaks = np.flatnonzero(np.diff(frames) != 1) + 1
-    starts = np.concatenate([[0], breaks])
-    ends = np.concatenate([breaks, [len(frames)]])
-    return [slice(int(a), int(b)) for a, b in zip(starts, ends)]
-
-
 def append_steps(db_path: Path, sequences: list[tuple[str, np.ndarray]], source_sha256: str = "",
                  progress: Callable[[int, int], None] | None = None, log: Callable[[str], None] = print):
     """Add fitted pose sequences (name, (F, 15, 3) capture-format joints) to a database, as new clips.
@@ -382,7 +372,7 @@ def result_sequences(result_path: Path, players: list[str] | None = None) -> lis
         track = result.players.get(str(pid))
         if track is None:
             raise DatabaseError(f"{result_path} has no player {pid} (it has {', '.join(result.players)})")
-        for run in contiguous_runs(track.frames):
+        for run in frame_runs(track.frames):
             frames = track.frames[run]
             sequences.append((f"{Path(result_path).stem}:player{pid}:{frames[0]}-{frames[-1]}", track.positions[run]))
     if not sequences:

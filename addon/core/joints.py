@@ -51,6 +51,16 @@ class JointsFile:
         return {**self.extra, "format": JOINTS_FORMAT, "joints": list(FIT_JOINTS), "players": players}
 
 
+def frame_runs(frames: np.ndarray) -> list[slice]:
+    """Slices of the runs of consecutive frame numbers: a gap (the player absent, unfitted) splits a track."""
+    frames = np.asarray(frames)
+    if frames.size == 0:
+        return []
+    breaks = np.flatnonzero(np.diff(frames) != 1) + 1
+    edges = np.concatenate([[0], breaks, [len(frames)]])
+    return [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+
+
 def parse_joints(data: dict, where: str = "joints file") -> JointsFile:
     if not isinstance(data, dict):
         raise CaptureError(f"{where}: must hold a JSON object")

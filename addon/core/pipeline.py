@@ -1,8 +1,9 @@
 """Running the estimation stages over a capture and writing ``result.json``.
 
-The stages so far: "initial" (section IV-B). Each stage's joints are kept
-under ``stages`` in the result; the top-level ``players`` hold the latest
-stage, as the spec's readers expect.
+The stages so far: "initial" (section IV-B) and "consistency" (IV-C, its
+joints stored as stage "consistent"). Each stage's joints are kept under
+``stages`` in the result; the top-level ``players`` hold the latest stage, as
+the spec's readers expect.
 """
 from __future__ import annotations
 
@@ -18,8 +19,9 @@ from .initial import InitialResult, InitialSettings, estimate_initial, observe
 from .joints import JointsFile, PlayerTrack, write_joints
 from .matching import Matcher
 
-STAGES = ("initial",)
-PLANNED_STAGES = ("consistency", "optimise")
+STAGES = ("initial", "consistency")
+PLANNED_STAGES = ("optimise",)
+STORED_AS = {"initial": "initial", "consistency": "consistent"}
 
 
 def check_stages(stages: list[str]) -> list[str]:
@@ -28,12 +30,15 @@ def check_stages(stages: list[str]) -> list[str]:
         raise SpacetimeError(f"unknown stage(s) {', '.join(unknown)}: choose from {', '.join(STAGES + PLANNED_STAGES)}")
     missing = [s for s in stages if s in PLANNED_STAGES]
     if missing:
-        raise SpacetimeError(f"stage(s) {', '.join(missing)} are not built yet; run --stages initial")
+        raise SpacetimeError(f"stage(s) {', '.join(missing)} are not built yet; run --stages initial,consistency")
+    if "consistency" in stages and "initial" not in stages:
+        raise SpacetimeError("the consistency stage needs the initial stage: --stages initial,consistency")
     return stages
 
 
 def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = None, stages=("initial",),
-             initial: InitialSettings | None = None, progress: Callable[[int, int], None] | None = None) -> dict:
+             initial: InitialSettings | None = None, progress: Callable[[int, int], None] | None = None,
+             evidence: str = "temporal") -> dict:
     """{player id: {stage: result}} for the chosen players (default: every listed player)."""
     check_stages(list(stages))
     ids = players or [p.id for p in capture.players]
@@ -43,36 +48,96 @@ def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = Non
         raise SpacetimeError(f"{capture.root} lists no players; pass --players")
     matcher = Matcher(db)
     observations = observe(capture, ids)
+    template = prior = None
+    if "consistency" in stages:
+        from .consistency import PosePrior
+        from .template import template_from_database
+
+        template, prior = template_from_database(db), PosePrior.from_database(db)
     out = {}
     for k, pid in enumerate(ids):
-        out[str(pid)] = {"initial": estimate_initial(capture, db, pid, initial, observations, matcher)}
+        init = estimate_initial(capture, db, pid, initial, observations, matcher)
+        out[str(pid)] = {"initial": init}
+        if "consistency" in stages:
+            out[str(pid)]["consistency"] = run_consistency(capture, init, template, prior, evidence)
         if progress:
             progress(k + 1, len(ids))
     return out
 
 
+def run_consistency(capture: Capture, init: InitialResult, template, prior, evidence: str = "temporal"):
+    from .consistency import make_consistent
+
+    started = time.perf_counter()
+    has_footage = any(capture.footage_kind(name) for name in init.cameras)
+    footage = (lambda c, frame: capture.read_footage(init.cameras[c], frame)) if has_footage else None
+    result = make_consistent(init.frames, init.positions, init.error, [capture.camera(n) for n in init.cameras],
+                             init.shifts, init.entries >= 0, template, prior, footage, evidence=evidence)
+    result.energies["seconds"] = round(time.perf_counter() - started, 3)
+    return result
+
+
 def to_joints_file(results: dict, settings: InitialSettings, database: Path, seconds: float) -> JointsFile:
     players, stages = {}, {}
+    latest_name = "initial"
     for pid, by_stage in results.items():
         latest_name = [s for s in STAGES if s in by_stage][-1]
-        latest: InitialResult = by_stage[latest_name]
-        players[pid] = PlayerTrack(latest.frames, latest.positions, extra={"initial": by_stage["initial"].extra()})
+        latest = by_stage[latest_name]
+        extra = {STORED_AS[name]: res.extra() for name, res in by_stage.items()}
+        players[pid] = PlayerTrack(latest.frames, latest.positions, extra=extra)
         for name, res in by_stage.items():
-            stages.setdefault(name, {})[pid] = {"frames": res.frames.tolist(),
-                                                "positions": res.positions.round(6).tolist()}
+            stages.setdefault(STORED_AS[name], {})[pid] = {"frames": res.frames.tolist(),
+                                                           "positions": res.positions.round(6).tolist()}
     timings = {pid: by_stage["initial"].timings for pid, by_stage in results.items()}
-    return JointsFile(players, extra={"stage": latest_name, "stages": stages, "settings": {"initial": asdict(settings)},
+    return JointsFile(players, extra={"stage": STORED_AS[latest_name], "stages": stages, "settings": {"initial": asdict(settings)},
                                       "database": str(database), "timings": {"total_s": round(seconds, 3), "players": timings}})
 
 
 def run(capture_path: Path, out: Path, database: Path, players=None, stages=("initial",),
-        settings: InitialSettings | None = None, progress=None) -> JointsFile:
+        settings: InitialSettings | None = None, progress=None, evidence: str = "temporal") -> JointsFile:
     started = time.perf_counter()
     settings = settings or InitialSettings()
     check_stages(list(stages))
     capture = Capture.open(capture_path)
     db = PoseDatabase.load(database)
-    results = estimate(capture, db, players, stages, settings, progress)
+    if evidence not in ("flow", "temporal"):
+        raise SpacetimeError(f"--evidence must be flow or temporal, not {evidence!r}")
+    results = estimate(capture, db, players, stages, settings, progress, evidence)
     joints = to_joints_file(results, settings, database, time.perf_counter() - started)
     write_joints(out, joints)
     return joints
+
+
+def flip_in_result(path: Path, player: str, frame: int, arms: bool = False, legs: bool = False) -> Path:
+    """The one-click fix on a result file: swap arms and/or legs of one player from ``frame`` to its segment's end.
+
+    Applies to the reported (top-level) joints and to the latest stored stage.
+    The file before the fix is kept beside it (``<name>.before-flip-<n>.json``).
+    """
+    import shutil
+
+    from .consistency import flip_from
+    from .joints import read_joints
+
+    if not (arms or legs):
+        raise SpacetimeError("choose the arms, the legs or both to flip")
+    joints = read_joints(path)
+    track = joints.players.get(str(player))
+    if track is None:
+        raise SpacetimeError(f"{path} has no player {player}")
+    try:
+        track.positions = flip_from(track.frames, track.positions, frame, arms, legs)
+    except ValueError as exc:
+        raise SpacetimeError(f"player {player}: {exc}") from None
+    stage = joints.extra.get("stage")
+    stored = joints.extra.get("stages", {}).get(stage, {}).get(str(player))
+    if stored is not None:
+        stored["positions"] = track.positions.round(6).tolist()
+    fixes = track.extra.setdefault("fixes", [])
+    fixes.append({"frame": int(frame), "arms": bool(arms), "legs": bool(legs)})
+    n = 1
+    while (backup := path.with_name(f"{path.stem}.before-flip-{n}{path.suffix}")).exists():
+        n += 1
+    shutil.copy2(path, backup)
+    write_joints(path, joints)
+    return backup

@@ -33,6 +33,14 @@ class Template:
     connected: np.ndarray  # (J,) bool
 
 
+def template_from_database(db) -> Template:
+    """The template a pose database was built with (stored in it for the run-time stages)."""
+    heads = np.asarray(db.template_heads, dtype=np.float64)
+    return Template(np.asarray(db.template_vertices, dtype=np.float64), np.asarray(db.template_triangles),
+                    np.asarray(db.template_weights, dtype=np.float32), heads, np.asarray(db.template_tails, dtype=np.float64),
+                    np.zeros(len(heads)), np.zeros(len(heads), bool))
+
+
 def _read_obj_body(path: Path) -> tuple[np.ndarray, np.ndarray]:
     verts = []
     faces = []

@@ -1,0 +1,321 @@
+"""Pose consistency (paper, section IV-C): left/right flips resolved locally by optical flow, globally by the prior.
+
+Label rendering. The core skins the database's template to a pose (linear
+blend skinning, :mod:`.template`) and splats its vertices into the camera with
+a z-buffer: each pixel keeps the body part of the nearest vertex. At the
+players' sizes (50-200 px) the template's 13k vertices cover every pixel of the
+silhouette several times, so no triangle rasteriser is needed; it takes a few
+milliseconds per image (``bench/bench_consistency.py``).
+
+Evidence between frames k and k+1. For each camera with footage, dense
+optical flow (OpenCV DIS) inside the player's region, kept where the
+forward-backward check passes. A pixel whose part at k and whose part at k+1
+(for a candidate labelling) are limbs of the same type (both arms, or both
+legs) votes for that candidate when they are the same bone; pixels that change
+type (torso to arm: occlusion or bad flow) are skipped. Arms and legs are
+counted separately. Without footage, or with too few votes, the 3D temporal
+criterion stands in: how far the limb joints move for that labelling.
+
+Labelling. The paper chains these local decisions from frame to frame and then
+makes one global choice per limb pair and segment by E_g = lambda_DB E_DB +
+lambda_t E_t (eq. 2; Table I: 0.15, 0.3). Chained decisions let one bad frame
+(legs crossing in a walk) flip everything after it, so both steps are solved
+together here: per segment, a Viterbi pass over the four labellings per frame
+(arms swapped or not, legs swapped or not) with unary cost lambda_DB * E_DB
+(eq. 3: angle-space distance to the nearest database pose, by KD-tree) and the
+local evidence above as pairwise cost. A global swap of a whole segment
+changes only the unary terms, so the optimum already includes the paper's
+global step; E_t (the triangulation error) is the same for every labelling and
+is reported, not optimised. ``result.json`` says per frame which evidence
+linked it to the previous frame ("flow" or "temporal").
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .camera import Camera
+from .joints import frame_runs as segments
+from .skeleton import FIT_JOINTS, FIT_SKELETON
+from .template import Template, pose_from_fit, skin
+
+LAMBDA_DB = 0.15
+LAMBDA_T = 0.3
+MIN_VOTES = 30  # fewer agreeing flow votes than this: the 3D temporal criterion decides
+
+# Body parts of the label images.
+PARTS = ("background", "torso", "head", "l_upper_arm", "l_lower_arm", "r_upper_arm", "r_lower_arm",
+         "l_upper_leg", "l_lower_leg", "r_upper_leg", "r_lower_leg")
+ARM_PARTS = {3: 5, 4: 6, 5: 3, 6: 4}  # part -> its mirror
+LEG_PARTS = {7: 9, 8: 10, 9: 7, 10: 8}
+_BONE_PART = {
+    "Head": 2, "Neck": 2, "Neck1": 2,
+    "LeftArm": 3, "LeftForeArm": 4, "LeftHand": 4, "LeftFingerBase": 4, "LeftHandFinger1": 4, "LThumb": 4,
+    "RightArm": 5, "RightForeArm": 6, "RightHand": 6, "RightFingerBase": 6, "RightHandFinger1": 6, "RThumb": 6,
+    "LeftUpLeg": 7, "LeftLeg": 8, "LeftFoot": 8, "LeftToeBase": 8,
+    "RightUpLeg": 9, "RightLeg": 10, "RightFoot": 10, "RightToeBase": 10,
+}
+FLIPS = ((False, False), (True, False), (False, True), (True, True))  # (arms swapped, legs swapped)
+
+
+def vertex_parts(template: Template) -> np.ndarray:
+    """(V,) body part of each template vertex, by its dominant bone (torso for the rest)."""
+    from .skeleton import CMU_SKELETON
+
+    table = np.array([_BONE_PART.get(name, 1) for name in CMU_SKELETON.joints], dtype=np.uint8)
+    return table[np.argmax(template.weights, axis=1)]
+
+
+def posed_vertices(template: Template, positions: np.ndarray) -> np.ndarray:
+    """(F, V, 3) template vertices skinned to capture-format poses (F, 15, 3)."""
+    delta, joints = pose_from_fit(template, positions)
+    return skin(template, delta, joints)
+
+
+def splat_labels(vertices: np.ndarray, parts: np.ndarray, camera: Camera, shift, box) -> np.ndarray:
+    """(h, w) uint8 part labels of posed vertices in a camera crop box (x0, y0, w, h); nearest vertex wins."""
+    x0, y0, w, h = box
+    uv, depth = camera.project_with_depth(vertices)
+    uv = uv + np.asarray(shift, dtype=np.float64) - [x0, y0]
+    px = np.rint(uv).astype(np.int64)
+    keep = (depth > 0) & (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
+    px, depth, lab = px[keep], depth[keep], parts[keep]
+    out = np.zeros((h, w), np.uint8)
+    order = np.argsort(-depth, kind="stable")  # far first: nearer vertices overwrite
+    out[px[order, 1], px[order, 0]] = lab[order]
+    # close the gaps between splatted vertices: a 3x3 fill of empty pixels from their neighbours
+    empty = out == 0
+    if empty.any():
+        import cv2
+
+        grown = cv2.dilate(out, np.ones((3, 3), np.uint8))
+        out[empty] = grown[empty]
+    return out
+
+
+def flow_between(image0: np.ndarray, image1: np.ndarray, box, max_fb_error: float = 1.0):
+    """Forward flow (h, w, 2) in a crop, and the mask of pixels passing the forward-backward check."""
+    import cv2
+
+    x0, y0, w, h = box
+    g0 = cv2.cvtColor(image0[y0:y0 + h, x0:x0 + w], cv2.COLOR_RGB2GRAY)
+    g1 = cv2.cvtColor(image1[y0:y0 + h, x0:x0 + w], cv2.COLOR_RGB2GRAY)
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    forward = dis.calc(g0, g1, None)
+    backward = dis.calc(g1, g0, None)
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    back_at = cv2.remap(backward, xs + forward[..., 0], ys + forward[..., 1], cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=(1e3, 1e3))
+    reliable = np.linalg.norm(forward + back_at, axis=-1) < max_fb_error
+    return forward, reliable
+
+
+def count_votes(labels_k: np.ndarray, candidates_k1: dict, flow: np.ndarray, reliable: np.ndarray) -> dict:
+    """Agreeing pixels for each candidate labelling of frame k+1 (keys of ``candidates_k1``), per limb type."""
+    h, w = labels_k.shape
+    ys, xs = np.nonzero(reliable & (labels_k >= 3))
+    tx = np.rint(xs + flow[ys, xs, 0]).astype(np.int64)
+    ty = np.rint(ys + flow[ys, xs, 1]).astype(np.int64)
+    inside = (tx >= 0) & (tx < w) & (ty >= 0) & (ty < h)
+    ys, xs, tx, ty = ys[inside], xs[inside], tx[inside], ty[inside]
+    src = labels_k[ys, xs]
+    out = {}
+    for key, labels in candidates_k1.items():
+        dst = labels[ty, tx]
+        arm = (np.isin(src, list(ARM_PARTS))) & np.isin(dst, list(ARM_PARTS))  # both arms: same type
+        leg = (np.isin(src, list(LEG_PARTS))) & np.isin(dst, list(LEG_PARTS))
+        out[key] = (int(np.sum(arm & (src == dst))), int(np.sum(leg & (src == dst))))
+    return out
+
+
+def swap(positions: np.ndarray, arms: bool, legs: bool) -> np.ndarray:
+    return FIT_SKELETON.swap_limbs(positions, arms=arms, legs=legs)
+
+
+_ARM_JOINTS = [FIT_JOINTS.index(j) for j in ("l_elbow", "l_wrist", "r_elbow", "r_wrist")]
+_LEG_JOINTS = [FIT_JOINTS.index(j) for j in ("l_knee", "l_ankle", "r_knee", "r_ankle")]
+
+
+class PosePrior:
+    """E_DB (eq. 3): angle-space distance to the nearest database pose, through a KD-tree."""
+
+    def __init__(self, swings: np.ndarray):
+        from scipy.spatial import cKDTree
+
+        self.tree = cKDTree(swings.reshape(len(swings), -1))
+
+    @classmethod
+    def from_database(cls, db) -> "PosePrior":
+        return cls(np.asarray(db.pose_swing, dtype=np.float64))
+
+    def distance(self, positions: np.ndarray) -> np.ndarray:
+        """(F,) distance of each pose's swing angles to the nearest database pose (radians, Euclidean)."""
+        swings = FIT_SKELETON.inverse(positions).swing
+        d, _ = self.tree.query(swings.reshape(len(swings), -1))
+        return d
+
+
+@dataclass
+class ConsistencyResult:
+    frames: np.ndarray
+    positions: np.ndarray  # (F, 15, 3) consistent labelling
+    flips: np.ndarray  # (F, 2) bool: arms, legs swapped relative to the initial stage
+    criterion: list[str]  # per frame: "start", "flow", "temporal"; then "+global" where the global step flipped
+    energies: dict = field(default_factory=dict)
+
+    def extra(self) -> dict:
+        return {"flips_vs_initial": self.flips.astype(int).tolist(), "criterion": self.criterion, "global": self.energies}
+
+
+def _motion(a: np.ndarray, b: np.ndarray, joints) -> float:
+    return float(np.linalg.norm(a[joints] - b[joints], axis=-1).sum())
+
+
+def label_sequence(frames, positions, prior: PosePrior, pair_costs=None, lambda_db: float = LAMBDA_DB,
+                   lambda_t: float = LAMBDA_T) -> tuple[np.ndarray, list[str]]:
+    """The flip state (arms, legs) of every frame, jointly optimal over each segment (Viterbi).
+
+    Unary cost: lambda_DB * E_DB of the frame's pose under that labelling.
+    Pairwise cost between consecutive frames: lambda_t * how far the limb
+    joints move (metres) for that relative flip, or, where ``pair_costs``
+    gives flow evidence for a frame pair, that instead. One mislabelled frame
+    thus cannot flip everything after it, as a greedy chain would.
+    """
+    F = len(frames)
+    states = np.zeros((F, 2), bool)
+    how = ["temporal"] * F
+    for seg in segments(frames):
+        idx = list(range(seg.start, seg.stop))
+        unary = np.stack([lambda_db * prior.distance(swap(positions[seg], *flip)) for flip in FLIPS], axis=1)  # (n, 4)
+        n = len(idx)
+        cost = unary[0].copy()
+        back = np.zeros((n, 4), np.int64)
+        for t in range(1, n):
+            a, b = idx[t - 1], idx[t]
+            pair = np.zeros((4, 4))
+            evidence = pair_costs.get((a, b)) if pair_costs else None
+            for i, fa in enumerate(FLIPS):
+                for j, fb in enumerate(FLIPS):
+                    rel = (fa[0] ^ fb[0], fa[1] ^ fb[1])
+                    if evidence is not None:
+                        pair[i, j] = evidence[rel]
+                    else:
+                        moved = swap(positions[b], *rel)
+                        pair[i, j] = lambda_t * (_motion(moved, positions[a], _ARM_JOINTS) + _motion(moved, positions[a], _LEG_JOINTS))
+            total = cost[:, None] + pair  # (from, to)
+            back[t] = np.argmin(total, axis=0)
+            cost = total[back[t], np.arange(4)] + unary[t]
+            if evidence is not None:
+                how[b] = "flow"
+        state = int(np.argmin(cost))
+        for t in range(n - 1, -1, -1):
+            states[idx[t]] = FLIPS[state]
+            state = back[t, state] if t > 0 else state
+        how[seg.start] = "start"
+    return states, how
+
+
+def flow_pair_costs(frames, positions, cameras, shifts, seen, template, footage, lambda_t: float = LAMBDA_T,
+                    lambda_flow: float = 1.0) -> dict:
+    """{(a, b): {relative flip: cost}} for consecutive frame pairs with optical-flow evidence.
+
+    The cost of a relative flip is the 3D motion term plus ``lambda_flow``
+    times the share of limb votes that disagree with it (arms and legs each).
+    Pairs with fewer than MIN_VOTES votes for a limb type keep the motion term alone for it.
+    """
+    parts = vertex_parts(template)
+    out = {}
+    for seg in segments(frames):
+        idx = list(range(seg.start, seg.stop))
+        verts = {i: posed_vertices(template, positions[i][None])[0] for i in idx}
+        for a, b in zip(idx[:-1], idx[1:]):
+            arm_votes = {False: 0, True: 0}
+            leg_votes = {False: 0, True: 0}
+            cands = None
+            for c, cam in enumerate(cameras):
+                if not (seen[a, c] and seen[b, c]):
+                    continue
+                img0, img1 = footage(c, int(frames[a])), footage(c, int(frames[b]))
+                if img0 is None or img1 is None:
+                    continue
+                if cands is None:  # the arms-swapped and legs-swapped candidates at frame b, skinned once
+                    cands = {flip: posed_vertices(template, swap(positions[b], *flip)[None])[0]
+                             for flip in ((True, False), (False, True))}
+                    cands[(False, False)] = verts[b]
+                box = _box(cam, [verts[a]] + list(cands.values()), shifts[a, c])
+                if box is None:
+                    continue
+                labels_k = splat_labels(verts[a], parts, cam, shifts[a, c], box)
+                labels = {flip: splat_labels(v, parts, cam, shifts[b, c], box) for flip, v in cands.items()}
+                flow, reliable = flow_between(img0, img1, box)
+                votes = count_votes(labels_k, labels, flow, reliable)
+                arm_votes[False] += votes[(False, False)][0]
+                arm_votes[True] += votes[(True, False)][0]
+                leg_votes[False] += votes[(False, False)][1]
+                leg_votes[True] += votes[(False, True)][1]
+            costs = {}
+            for rel in FLIPS:
+                moved = swap(positions[b], *rel)
+                cost = lambda_t * (_motion(moved, positions[a], _ARM_JOINTS) + _motion(moved, positions[a], _LEG_JOINTS))
+                for votes, flipped in ((arm_votes, rel[0]), (leg_votes, rel[1])):
+                    total = votes[False] + votes[True]
+                    if total >= MIN_VOTES:
+                        cost += lambda_flow * (1.0 - votes[flipped] / total)
+                costs[rel] = cost
+            if sum(arm_votes.values()) + sum(leg_votes.values()) >= MIN_VOTES:
+                out[a, b] = costs
+    return out
+
+
+def make_consistent(frames: np.ndarray, positions: np.ndarray, error: np.ndarray, cameras: list[Camera],
+                    shifts: np.ndarray, seen: np.ndarray, template: Template, prior: PosePrior, footage=None,
+                    lambda_db: float = LAMBDA_DB, lambda_t: float = LAMBDA_T, evidence: str = "temporal",
+                    lambda_flow: float = 0.3) -> ConsistencyResult:
+    """Consistent left/right labelling of one player's initial poses.
+
+    ``evidence`` "flow" adds the optical-flow votes of the cameras with
+    footage (``footage(camera_index, frame)`` returns an RGB image or None) to
+    the 3D temporal criterion; "temporal" uses the criterion alone. Measured
+    (see the notes): on the independent sample, whose kit is one dark colour,
+    the flow votes on the thin arms mislead, so "temporal" is the default.
+    ``shifts`` (F, C, 2) are the initial stage's camera shifts and ``seen``
+    (F, C) says which cameras saw the player in each frame.
+    """
+    if evidence not in ("flow", "temporal"):
+        raise ValueError(f"evidence must be 'flow' or 'temporal', not {evidence!r}")
+    use_flow = evidence == "flow" and footage is not None
+    pair_costs = flow_pair_costs(frames, positions, cameras, shifts, seen, template, footage, lambda_t, lambda_flow) \
+        if use_flow else {}
+    states, how = label_sequence(frames, positions, prior, pair_costs, lambda_db, lambda_t)
+    out = np.stack([swap(p, *st) for p, st in zip(positions, states)]) if len(positions) else positions.copy()
+    energies = {}
+    for seg in segments(frames):
+        e_db = float(prior.distance(out[seg]).mean())
+        e_t = float(np.mean(error[seg])) if len(error) else 0.0
+        energies[f"{int(frames[seg.start])}-{int(frames[seg.stop - 1])}"] = {
+            "E_DB": round(e_db, 5), "E_t": round(e_t, 5), "E_g": round(lambda_db * e_db + lambda_t * e_t, 5)}
+    return ConsistencyResult(np.asarray(frames), out, states, how, energies)
+
+
+def _box(camera: Camera, vertex_sets, shift, margin: int = 6):
+    uv = np.concatenate([camera.project(v, shift) for v in vertex_sets])
+    x0, y0 = np.floor(uv.min(axis=0)).astype(int) - margin
+    x1, y1 = np.ceil(uv.max(axis=0)).astype(int) + margin
+    x0, y0 = max(x0, 0), max(y0, 0)
+    x1, y1 = min(x1, camera.width - 1), min(y1, camera.height - 1)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return int(x0), int(y0), int(x1 - x0 + 1), int(y1 - y0 + 1)
+
+
+def flip_from(frames: np.ndarray, positions: np.ndarray, frame: int, arms: bool = False, legs: bool = False) -> np.ndarray:
+    """The one-click fix: swap the arms and/or legs from ``frame`` to the end of its segment."""
+    out = positions.copy()
+    frames = np.asarray(frames)
+    for seg in segments(frames):
+        if frames[seg.start] <= frame <= frames[seg.stop - 1]:
+            start = seg.start + int(np.searchsorted(frames[seg], frame))
+            out[start:seg.stop] = swap(positions[start:seg.stop], arms, legs)
+            return out
+    raise ValueError(f"frame {frame} is not a fitted frame")
