@@ -5,9 +5,9 @@ three minutes on two cores; then reused), the default capture is read and checke
 Blender scene through the add-on's own operator (cameras with their exact
 calibration, footage and masks as camera backgrounds, players), and saved as
 ``demo/demo.blend``; the calibration is written in the formats other tools read.
-The initial stage (space-time matching and triangulation) fits every player
-into ``demo/result.json`` and ``demo/report.md`` scores it against the capture's
-truth, beside the single-frame baseline. Consistency and optimisation are not built yet.
+The initial and consistency stages fit every player into ``demo/result.json``
+and ``demo/report.md`` scores each stage against the capture's truth, beside
+the single-frame baseline. Optimisation is not built yet.
 """
 from __future__ import annotations
 
@@ -59,7 +59,7 @@ def run_demo(out: Path, capture_path: Path = DEFAULT_CAPTURE) -> int:
         blender_layer.unregister()
     print(f"wrote {out / 'calibration.toml'} and {out / 'calibration.yml'}")
     _estimate_and_report(capture_path, out, db_path)
-    print("Consistency and optimisation (the later stages) are not built yet.")
+    print("Optimisation (the last stage) is not built yet.")
     return 0
 
 
@@ -72,21 +72,32 @@ def _estimate_and_report(capture_path: Path, out: Path, db_path: Path) -> None:
     from .core.metrics import score
     from .core.pipeline import run
 
+    from .core.joints import JointsFile, PlayerTrack
+
     rows = []
-    for label, window, target in (("single-frame lookup (Germann 2010)", 1, out / "result_single_frame.json"),
-                                  ("space-time initial (eq. 1, window 5)", 5, out / "result.json")):
-        started = time.perf_counter()
-        joints = run(capture_path, target, db_path, settings=InitialSettings(window=window))
-        seconds = time.perf_counter() - started
-        n_frames = sum(len(t.frames) for t in joints.players.values())
-        rows.append((label, score(read_joints(capture_path / "gt.json"), joints), seconds / max(n_frames, 1)))
+    gt = read_joints(capture_path / "gt.json")
+    started = time.perf_counter()
+    single = run(capture_path, out / "result_single_frame.json", db_path, stages=("initial",),
+                 settings=InitialSettings(window=1))
+    n_frames = max(sum(len(t.frames) for t in single.players.values()), 1)
+    rows.append(("single-frame lookup (Germann 2010)", score(gt, single), (time.perf_counter() - started) / n_frames))
+    started = time.perf_counter()
+    joints = run(capture_path, out / "result.json", db_path, stages=("initial", "consistency"),
+                 settings=InitialSettings(window=5))
+    per_frame = (time.perf_counter() - started) / n_frames
+    for stage, label in (("initial", "space-time initial (eq. 1, window 5)"), ("consistent", "+ consistency")):
+        stored = joints.extra["stages"][stage]
+        tracks = JointsFile({pid: PlayerTrack(d["frames"], d["positions"]) for pid, d in stored.items()})
+        rows.append((label, score(gt, tracks), per_frame if stage == "consistent" else None))
     lines = ["# Space-Time Pose demo", "", f"Capture `{capture_path.name}`, database `{db_path}`.", "",
              "| stage | MPJPE mm | root-relative mm | PCK@150 | flips arms | flips legs | coverage | s per player-frame |",
              "|---|---|---|---|---|---|---|---|"]
     for label, s, spf in rows:
         lines.append(f"| {label} | {s['mpjpe_mm']:.1f} | {s['rr_mpjpe_mm']:.1f} | {s['pck150']:.3f} | "
-                     f"{s['flip_rate_arms']:.3f} | {s['flip_rate_legs']:.3f} | {s['coverage']:.2f} | {spf:.3f} |")
-    lines += ["", "Timings include reading the masks. Consistency and optimisation are not built yet.", ""]
+                     f"{s['flip_rate_arms']:.3f} | {s['flip_rate_legs']:.3f} | {s['coverage']:.2f} | "
+                     f"{'-' if spf is None else f'{spf:.3f}'} |")
+    lines += ["", "Seconds per player-frame include reading the masks; the last one covers both stages. "
+              "Optimisation is not built yet.", ""]
     atomic.write_text(out / "report.md", "\n".join(lines))
     print("\n".join(lines[4:4 + 2 + len(rows)]))
     print(f"wrote {out / 'result.json'} and {out / 'report.md'}")

@@ -131,3 +131,17 @@ def test_estimate_and_flip_commands(run_capture, walks_db, tmp_path):
     assert (tmp_path / "result.before-flip-1.json").is_file()
     bad = cli("flip", out, "--player", "1", "--frame", "10")
     assert bad.returncode == 2 and "choose the arms, the legs or both" in bad.stderr
+
+
+def test_flip_operator_in_blender(blender, tmp_path, sample_path):
+    import shutil
+
+    result = tmp_path / "result.json"
+    shutil.copy2(sample_path / "gt.json", result)
+    blender.context.scene.frame_set(30)
+    assert blender.ops.spacetime.flip_limbs(filepath=str(result), player="1", limbs="ARMS") == {"FINISHED"}
+    before, after = read_joints(sample_path / "gt.json").players["1"], read_joints(result).players["1"]
+    assert np.allclose(after.positions[29:], FIT_SKELETON.swap_limbs(before.positions[29:], arms=True), atol=1e-6)
+    assert np.allclose(after.positions[:29], before.positions[:29], atol=1e-6)
+    with pytest.raises(RuntimeError, match="has no player 5"):
+        blender.ops.spacetime.flip_limbs(filepath=str(result), player="5")

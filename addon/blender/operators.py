@@ -176,3 +176,34 @@ CLASSES = (
     SPACETIME_OT_import_calibration, SPACETIME_OT_export_calibration,
     SPACETIME_OT_check_capture, SPACETIME_OT_player_add, SPACETIME_OT_player_remove,
 )
+
+
+class SPACETIME_OT_flip_limbs(bpy.types.Operator):
+    """Swap a player's left and right arms or legs from the current frame to the end of its segment (the one-click fix)"""
+
+    bl_idname = "spacetime.flip_limbs"
+    bl_label = "Flip Limbs From Here On"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filepath: StringProperty(subtype="FILE_PATH", description="result.json to fix (the file before the fix is kept beside it)")
+    player: StringProperty(name="Player", default="1")
+    frame: bpy.props.IntProperty(name="Frame", default=-1, description="First frame to flip (-1: the scene's current frame)")
+    limbs: EnumProperty(name="Limbs", items=[("ARMS", "Arms", ""), ("LEGS", "Legs", ""), ("BOTH", "Arms and legs", "")],
+                        default="LEGS")
+
+    def execute(self, context):
+        from pathlib import Path
+
+        from ..core.pipeline import flip_in_result
+
+        frame = context.scene.frame_current if self.frame < 0 else self.frame
+        try:
+            backup = flip_in_result(Path(bpy.path.abspath(self.filepath)), self.player, frame,
+                                    arms=self.limbs in ("ARMS", "BOTH"), legs=self.limbs in ("LEGS", "BOTH"))
+        except SpacetimeError as exc:
+            return _fail(self, exc)
+        self.report({"INFO"}, f"Flipped {self.limbs.lower()} of player {self.player} from frame {frame} (before: {backup.name})")
+        return {"FINISHED"}
+
+
+CLASSES = CLASSES + (SPACETIME_OT_flip_limbs,)

@@ -79,4 +79,20 @@ class SPACETIME_PT_database(_SidebarPanel, bpy.types.Panel):
         layout.operator("spacetime.add_poses_to_database", icon="ADD")
 
 
-CLASSES = (SPACETIME_UL_players, SPACETIME_PT_capture, SPACETIME_PT_database)
+class SPACETIME_PT_review(_SidebarPanel, bpy.types.Panel):
+    bl_label = "Review"
+    bl_idname = "SPACETIME_PT_review"
+
+    def draw(self, context):
+        layout = self.layout
+        props = context.scene.spacetime
+        layout.prop(props, "result_path")
+        player = props.players[props.active_player].player_id if 0 <= props.active_player < len(props.players) else 1
+        layout.label(text=f"Player {player}, from frame {context.scene.frame_current} to the segment's end:")
+        row = layout.row(align=True)
+        for limbs, text in (("ARMS", "Flip Arms"), ("LEGS", "Flip Legs")):
+            op = row.operator("spacetime.flip_limbs", text=text)
+            op.filepath, op.player, op.limbs = props.result_path, str(player), limbs
+
+
+CLASSES = (SPACETIME_UL_players, SPACETIME_PT_capture, SPACETIME_PT_database, SPACETIME_PT_review)

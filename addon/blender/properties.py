@@ -31,6 +31,7 @@ class SpacetimeSceneProps(bpy.types.PropertyGroup):
     capture_path: StringProperty(name="Capture", subtype="DIR_PATH", description="Capture folder (capture.json, masks/, footage/)")
     database_path: StringProperty(name="Database", subtype="DIR_PATH",
                                   description="Pose database folder (.stpdb); empty: the default database of the add-on")
+    result_path: StringProperty(name="Result", subtype="FILE_PATH", description="result.json of the fitted players")
     players: CollectionProperty(type=SpacetimePlayer)
     active_player: IntProperty(name="Active player", default=0)
 
