@@ -103,9 +103,14 @@ def cmd_estimate(args) -> int:
         raise SpacetimeError(f"no pose database at {database}: build it with `make database` or pass --database")
     players = [int(p) for p in args.players.split(",")] if args.players else None
     stages = [s.strip() for s in args.stages.split(",") if s.strip()]
+    from .core.optimise import OptimiseSettings, paper_settings
+
     settings = InitialSettings(window=args.window, hypotheses=args.hypotheses)
+    optimise_settings = paper_settings() if args.paper_optimiser else OptimiseSettings()
+    if args.iterations is not None:
+        optimise_settings.iterations = args.iterations
     joints = run(Path(args.capture), Path(args.out), database, players, stages, settings,
-                 progress=TextProgress("fitting players"), evidence=args.evidence)
+                 progress=TextProgress("fitting players"), evidence=args.evidence, optimise_settings=optimise_settings)
     fitted = {pid: len(t.frames) for pid, t in joints.players.items()}
     print(f"wrote {args.out}: " + ", ".join(f"player {p}: {n} frames" for p, n in fitted.items())
           + f" in {joints.extra['timings']['total_s']:.1f} s")
@@ -149,10 +154,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="result.json to write (atomically)")
     p.add_argument("--database", default=None, help="pose database folder (default: .cache/databases/default.stpdb)")
     p.add_argument("--players", default=None, help="comma-separated player ids (default: all listed)")
-    p.add_argument("--stages", default="initial,consistency",
-                   help="comma-separated stages: initial, consistency (optimise: not built yet)")
+    p.add_argument("--stages", default="initial,consistency,optimise",
+                   help="comma-separated stages: initial, consistency, optimise")
     p.add_argument("--window", type=int, default=5, help="frames in the space-time window of eq. 1 (1: single-frame match)")
     p.add_argument("--hypotheses", type=int, default=2, help="hypotheses per camera")
+    p.add_argument("--iterations", type=int, default=None, help="optimisation sweeps (default 8)")
+    p.add_argument("--paper-optimiser", action="store_true",
+                   help="the paper's schedule: 20 iterations, 10 directions per variable, bone lengths searched (slow)")
     p.add_argument("--evidence", choices=["temporal", "flow"], default="temporal",
                    help="what links consecutive frames in the consistency stage: 3D motion, or optical flow votes too")
     p.set_defaults(func=cmd_estimate)

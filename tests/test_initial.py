@@ -139,5 +139,5 @@ def test_estimate_command_writes_a_result(walk_capture, test_db, tmp_path):
     scored = run_cli("score", walk_capture / "gt.json", out)
     assert scored.returncode == 0 and "MPJPE" in scored.stdout
     refused = run_cli("estimate", walk_capture, "--out", tmp_path / "x.json", "--database", test_db.path,
-                      "--stages", "initial,optimise")
-    assert refused.returncode == 2 and "not built yet" in refused.stderr and not (tmp_path / "x.json").exists()
+                      "--stages", "initial,polish")
+    assert refused.returncode == 2 and "unknown stage(s) polish" in refused.stderr and not (tmp_path / "x.json").exists()

@@ -1,7 +1,7 @@
 """Running the estimation stages over a capture and writing ``result.json``.
 
-The stages so far: "initial" (section IV-B) and "consistency" (IV-C, its
-joints stored as stage "consistent"). Each stage's joints are kept under
+The stages: "initial" (section IV-B), "consistency" (IV-C, its joints
+stored as stage "consistent") and "optimise" (V, stored as "final"). Each stage's joints are kept under
 ``stages`` in the result; the top-level ``players`` hold the latest stage, as
 the spec's readers expect.
 """
@@ -19,9 +19,9 @@ from .initial import InitialResult, InitialSettings, estimate_initial, observe
 from .joints import JointsFile, PlayerTrack, write_joints
 from .matching import Matcher
 
-STAGES = ("initial", "consistency")
-PLANNED_STAGES = ("optimise",)
-STORED_AS = {"initial": "initial", "consistency": "consistent"}
+STAGES = ("initial", "consistency", "optimise")
+PLANNED_STAGES = ()
+STORED_AS = {"initial": "initial", "consistency": "consistent", "optimise": "final"}
 
 
 def check_stages(stages: list[str]) -> list[str]:
@@ -30,15 +30,17 @@ def check_stages(stages: list[str]) -> list[str]:
         raise SpacetimeError(f"unknown stage(s) {', '.join(unknown)}: choose from {', '.join(STAGES + PLANNED_STAGES)}")
     missing = [s for s in stages if s in PLANNED_STAGES]
     if missing:
-        raise SpacetimeError(f"stage(s) {', '.join(missing)} are not built yet; run --stages initial,consistency")
+        raise SpacetimeError(f"stage(s) {', '.join(missing)} are not built yet")
     if "consistency" in stages and "initial" not in stages:
         raise SpacetimeError("the consistency stage needs the initial stage: --stages initial,consistency")
+    if "optimise" in stages and "initial" not in stages:
+        raise SpacetimeError("the optimisation needs the initial stage: --stages initial,consistency,optimise")
     return stages
 
 
 def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = None, stages=("initial",),
              initial: InitialSettings | None = None, progress: Callable[[int, int], None] | None = None,
-             evidence: str = "temporal") -> dict:
+             evidence: str = "temporal", optimise_settings=None) -> dict:
     """{player id: {stage: result}} for the chosen players (default: every listed player)."""
     check_stages(list(stages))
     ids = players or [p.id for p in capture.players]
@@ -60,9 +62,30 @@ def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = Non
         out[str(pid)] = {"initial": init}
         if "consistency" in stages:
             out[str(pid)]["consistency"] = run_consistency(capture, init, template, prior, evidence)
+        if "optimise" in stages:
+            start = out[str(pid)].get("consistency", init)
+            out[str(pid)]["optimise"] = run_optimise(capture, db, pid, init, start.positions, optimise_settings)
         if progress:
             progress(k + 1, len(ids))
     return out
+
+
+def run_optimise(capture: Capture, db: PoseDatabase, player: int, init: InitialResult, positions, settings=None):
+    import numpy as np
+
+    from .optimise import optimise, prepare_views
+
+    if len(init.frames) == 0:
+        raise SpacetimeError(f"player {player} was not fitted in any frame: nothing to optimise")
+    settings = settings or _default_optimise()
+    views = prepare_views(capture, player, init.frames, init.entries >= 0, settings.cell_stride)
+    return optimise(init.frames, positions, init.shifts, views, np.asarray(db.pose_swing)[:, 1:], settings)
+
+
+def _default_optimise():
+    from .optimise import OptimiseSettings
+
+    return OptimiseSettings()
 
 
 def run_consistency(capture: Capture, init: InitialResult, template, prior, evidence: str = "temporal"):
@@ -94,7 +117,8 @@ def to_joints_file(results: dict, settings: InitialSettings, database: Path, sec
 
 
 def run(capture_path: Path, out: Path, database: Path, players=None, stages=("initial",),
-        settings: InitialSettings | None = None, progress=None, evidence: str = "temporal") -> JointsFile:
+        settings: InitialSettings | None = None, progress=None, evidence: str = "temporal",
+        optimise_settings=None) -> JointsFile:
     started = time.perf_counter()
     settings = settings or InitialSettings()
     check_stages(list(stages))
@@ -102,7 +126,7 @@ def run(capture_path: Path, out: Path, database: Path, players=None, stages=("in
     db = PoseDatabase.load(database)
     if evidence not in ("flow", "temporal"):
         raise SpacetimeError(f"--evidence must be flow or temporal, not {evidence!r}")
-    results = estimate(capture, db, players, stages, settings, progress, evidence)
+    results = estimate(capture, db, players, stages, settings, progress, evidence, optimise_settings)
     joints = to_joints_file(results, settings, database, time.perf_counter() - started)
     write_joints(out, joints)
     return joints
