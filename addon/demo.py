@@ -5,9 +5,9 @@ three minutes on two cores; then reused), the default capture is read and checke
 Blender scene through the add-on's own operator (cameras with their exact
 calibration, footage and masks as camera backgrounds, players), and saved as
 ``demo/demo.blend``; the calibration is written in the formats other tools read.
-The initial and consistency stages fit every player into ``demo/result.json``
-and ``demo/report.md`` scores each stage against the capture's truth, beside
-the single-frame baseline. Optimisation is not built yet.
+All stages (initial, consistency, optimisation) fit every player into
+``demo/result.json`` and ``demo/report.md`` scores each stage against the
+capture's truth, beside the single-frame baseline.
 """
 from __future__ import annotations
 
@@ -59,7 +59,6 @@ def run_demo(out: Path, capture_path: Path = DEFAULT_CAPTURE) -> int:
         blender_layer.unregister()
     print(f"wrote {out / 'calibration.toml'} and {out / 'calibration.yml'}")
     _estimate_and_report(capture_path, out, db_path)
-    print("Optimisation (the last stage) is not built yet.")
     return 0
 
 
@@ -82,13 +81,14 @@ def _estimate_and_report(capture_path: Path, out: Path, db_path: Path) -> None:
     n_frames = max(sum(len(t.frames) for t in single.players.values()), 1)
     rows.append(("single-frame lookup (Germann 2010)", score(gt, single), (time.perf_counter() - started) / n_frames))
     started = time.perf_counter()
-    joints = run(capture_path, out / "result.json", db_path, stages=("initial", "consistency"),
+    joints = run(capture_path, out / "result.json", db_path, stages=("initial", "consistency", "optimise"),
                  settings=InitialSettings(window=5))
     per_frame = (time.perf_counter() - started) / n_frames
-    for stage, label in (("initial", "space-time initial (eq. 1, window 5)"), ("consistent", "+ consistency")):
+    for stage, label in (("initial", "space-time initial (eq. 1, window 5)"), ("consistent", "+ consistency"),
+                         ("final", "+ optimisation (eq. 4)")):
         stored = joints.extra["stages"][stage]
         tracks = JointsFile({pid: PlayerTrack(d["frames"], d["positions"]) for pid, d in stored.items()})
-        rows.append((label, score(gt, tracks), per_frame if stage == "consistent" else None))
+        rows.append((label, score(gt, tracks), per_frame if stage == "final" else None))
     lines = ["# Space-Time Pose demo", "", f"Capture `{capture_path.name}`, database `{db_path}`.", "",
              "| stage | MPJPE mm | root-relative mm | PCK@150 | flips arms | flips legs | coverage | s per player-frame |",
              "|---|---|---|---|---|---|---|---|"]
@@ -96,8 +96,7 @@ def _estimate_and_report(capture_path: Path, out: Path, db_path: Path) -> None:
         lines.append(f"| {label} | {s['mpjpe_mm']:.1f} | {s['rr_mpjpe_mm']:.1f} | {s['pck150']:.3f} | "
                      f"{s['flip_rate_arms']:.3f} | {s['flip_rate_legs']:.3f} | {s['coverage']:.2f} | "
                      f"{'-' if spf is None else f'{spf:.3f}'} |")
-    lines += ["", "Seconds per player-frame include reading the masks; the last one covers both stages. "
-              "Optimisation is not built yet.", ""]
+    lines += ["", "Seconds per player-frame include reading the masks; the last one covers all three stages.", ""]
     atomic.write_text(out / "report.md", "\n".join(lines))
     print("\n".join(lines[4:4 + 2 + len(rows)]))
     print(f"wrote {out / 'result.json'} and {out / 'report.md'}")

@@ -20,17 +20,13 @@ from .joints import JointsFile, PlayerTrack, write_joints
 from .matching import Matcher
 
 STAGES = ("initial", "consistency", "optimise")
-PLANNED_STAGES = ()
 STORED_AS = {"initial": "initial", "consistency": "consistent", "optimise": "final"}
 
 
 def check_stages(stages: list[str]) -> list[str]:
-    unknown = [s for s in stages if s not in STAGES + PLANNED_STAGES]
+    unknown = [s for s in stages if s not in STAGES]
     if unknown:
-        raise SpacetimeError(f"unknown stage(s) {', '.join(unknown)}: choose from {', '.join(STAGES + PLANNED_STAGES)}")
-    missing = [s for s in stages if s in PLANNED_STAGES]
-    if missing:
-        raise SpacetimeError(f"stage(s) {', '.join(missing)} are not built yet")
+        raise SpacetimeError(f"unknown stage(s) {', '.join(unknown)}: choose from {', '.join(STAGES)}")
     if "consistency" in stages and "initial" not in stages:
         raise SpacetimeError("the consistency stage needs the initial stage: --stages initial,consistency")
     if "optimise" in stages and "initial" not in stages:
