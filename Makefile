@@ -4,7 +4,7 @@ PYTHON := $(VENV)/bin/python
 # bpy writes its user configuration here instead of ~/.config/blender.
 export BLENDER_USER_RESOURCES ?= $(CURDIR)/.cache/blender-user
 
-.PHONY: setup test demo extension database bench-database clean
+.PHONY: setup test demo extension database bench-database bench bench-quick clean
 
 $(VENV)/.ready: requirements.txt packaging/setup.sh
 	bash packaging/setup.sh
@@ -25,9 +25,16 @@ database: $(VENV)/.ready
 bench-database: $(VENV)/.ready
 	$(PYTHON) database_builder/bench_render.py
 
+# The benchmark (bench/out/report.md): held-out motion, every stage scored and timed.
+bench: $(VENV)/.ready
+	$(PYTHON) -m bench.run
+
+bench-quick: $(VENV)/.ready
+	$(PYTHON) -m bench.run --quick
+
 # Installable zips for Blender 4.2-5.0 (cp311) and 5.1+ (cp313), one per platform, in dist/.
 extension: $(VENV)/.ready
 	$(PYTHON) packaging/build_extension.py --output-dir dist
 
 clean:
-	rm -rf build dist demo .pytest_cache
+	rm -rf build dist demo .pytest_cache bench/out

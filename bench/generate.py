@@ -105,8 +105,17 @@ def broadcast_rig(spec: CaptureSpec, centre: np.ndarray, rng: np.random.Generato
     return cameras
 
 
-def loosen(camera: Camera, rng: np.random.Generator) -> tuple[Camera, dict]:
-    """A calibration as loose as a broadcast one: ~0.5 deg rotation, ~1.5 % focal, a few px principal point."""
+def loosen(camera: Camera, rng: np.random.Generator, action: np.ndarray) -> tuple[Camera, dict]:
+    """A calibration as loose as a broadcast one, fitted to pitch lines.
+
+    The camera is turned by ~0.5 degrees about each axis, its focal length
+    scaled by ~1.5 % and its principal point moved by a few pixels; then its
+    centre is solved again so that the pitch around the action (Z = 0, 40 x 30 m)
+    projects as close as possible to where the true camera sees it, as a
+    calibration from pitch lines would deliver (the model of the shared sample).
+    """
+    from scipy.optimize import least_squares
+
     rot_deg = rng.normal(0.0, 0.35, 3)
     focal_scale = 1.0 + rng.normal(0.0, 0.015)
     pp_shift = rng.uniform(-3.0, 3.0, 2)
@@ -115,10 +124,19 @@ def loosen(camera: Camera, rng: np.random.Generator) -> tuple[Camera, dict]:
     K[0, 0] *= focal_scale
     K[1, 1] *= focal_scale
     K[:2, 2] += pp_shift
-    centre = camera.centre  # the centre is kept: a simpler model than the sample's re-fitted centre
+    gx, gy = np.meshgrid(np.linspace(-20, 20, 9), np.linspace(-15, 15, 7))
+    pitch = np.c_[gx.ravel() + action[0], gy.ravel() + action[1], np.zeros(gx.size)]
+    target = camera.project(pitch)
+
+    def residual(centre):
+        return (Camera(camera.name, camera.width, camera.height, K, camera.dist, R, -R @ centre).project(pitch) - target).ravel()
+
+    centre = least_squares(residual, camera.centre).x
     noisy = Camera(camera.name, camera.width, camera.height, K, camera.dist, R, -R @ centre)
+    rms = float(np.sqrt(np.mean(residual(centre) ** 2) * 2))
     return noisy, {"rot_deg_xyz": rot_deg.round(4).tolist(), "focal_scale": round(float(focal_scale), 6),
-                   "pp_shift_px": pp_shift.round(4).tolist()}
+                   "pp_shift_px": pp_shift.round(4).tolist(), "centre_shift_m": np.round(centre - camera.centre, 4).tolist(),
+                   "pitch_reproj_rms_px": round(rms, 3), "model": "image-consistent (centre re-fitted to the pitch)"}
 
 
 def part_colours(template: Template, player: PlayerSpec) -> np.ndarray:
@@ -211,7 +229,7 @@ def generate_capture(spec: CaptureSpec, out: str | os.PathLike, progress=None) -
         k = spec.leave_frame_camera
         truth[k] = look_at(truth[k].name, truth[k].centre, first_path[0] * [1, 1, 0] + [0, 0, 1], spec.width,
                            spec.height, truth[k].K[0, 0])
-    loose = [loosen(c, rng) if spec.calibration_noise else (c, None) for c in truth]
+    loose = [loosen(c, rng, centre) if spec.calibration_noise else (c, None) for c in truth]
 
     staging = out.with_name(f".{out.name}.partial")
     if staging.exists():

@@ -45,7 +45,9 @@ def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = Non
     if not ids:
         raise SpacetimeError(f"{capture.root} lists no players; pass --players")
     matcher = Matcher(db)
+    started = time.perf_counter()
     observations = observe(capture, ids)
+    observe_each = (time.perf_counter() - started) / len(ids)  # the masks are read once for all players
     template = prior = None
     if "consistency" in stages:
         from .consistency import PosePrior
@@ -55,6 +57,7 @@ def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = Non
     out = {}
     for k, pid in enumerate(ids):
         init = estimate_initial(capture, db, pid, initial, observations, matcher)
+        init.timings["observe_s"] = observe_each
         out[str(pid)] = {"initial": init}
         if "consistency" in stages:
             out[str(pid)]["consistency"] = run_consistency(capture, init, template, prior, evidence)
