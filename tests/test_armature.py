@@ -1,0 +1,80 @@
+"""Keyframed armatures from a result, reruns that keep the old action, and BVH / FBX / glTF exports re-imported."""
+import numpy as np
+import pytest
+
+from addon.core.joints import read_joints
+
+EXPORTS = ["bvh", "fbx", "glb"]
+
+
+@pytest.fixture
+def keyed(blender, sample_path):
+    from addon.blender import armature
+
+    gt = read_joints(sample_path / "gt.json")
+    (obj,) = armature.players_from_result(blender.context.scene, gt)
+    return blender, obj, gt.players["1"]
+
+
+def test_armature_keys_reproduce_the_result(keyed):
+    from addon.blender import armature
+
+    bpy, obj, track = keyed
+    joints = armature.armature_joints(obj, track.frames)
+    assert np.abs(joints - track.positions).max() < 2e-3  # the truth's own bone lengths vary by < 1 mm
+    action = obj.animation_data.action
+    assert action.name == "Player 1 v1"
+    assert (bpy.context.scene.frame_start, bpy.context.scene.frame_end) == (1, 60)
+
+
+def test_a_rerun_keeps_the_previous_action(keyed, sample_path):
+    from addon.blender import armature
+
+    bpy, obj, _track = keyed
+    result = read_joints(sample_path.parent / "reference_results" / "s02_walk_3cam.naive.json")
+    (again,) = armature.players_from_result(bpy.context.scene, result)
+    assert again == obj  # the same armature: the user's object is not replaced
+    actions = {a.name: a for a in bpy.data.actions}
+    assert set(actions) == {"Player 1 v1", "Player 1 v2"} and actions["Player 1 v1"].use_fake_user
+    assert obj.animation_data.action.name == "Player 1 v2"
+
+
+@pytest.mark.parametrize("fmt", EXPORTS)
+def test_exports_reimport_with_the_same_joints(keyed, tmp_path, fmt):
+    from addon.blender import armature
+
+    bpy, obj, track = keyed
+    path = tmp_path / f"player.{fmt}"
+    armature.export_armature(obj, path, fmt)
+    assert path.is_file() and not list(tmp_path.glob(".*"))  # written atomically
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    if fmt == "bvh":
+        bpy.ops.import_anim.bvh(filepath=str(path), frame_start=1, use_fps_scale=False)
+    elif fmt == "fbx":
+        bpy.ops.import_scene.fbx(filepath=str(path))
+    else:
+        bpy.ops.import_scene.gltf(filepath=str(path))
+    imported = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    frames = track.frames[::7]
+    offset = 1 - int(track.frames[0]) if fmt == "glb" else 0  # glTF keeps times, not frame numbers: frame 1 = t 0
+    joints = armature.armature_joints(imported, frames + offset)
+    assert np.abs(joints - track.positions[::7]).max() < 5e-3, fmt
+
+
+def test_core_bvh_reads_back_with_the_core_reader(tmp_path, sample_path):
+    from addon.core.bvh import parse_bvh
+    from addon.core.bvh_export import write_bvh
+    from addon.core.skeleton import BVH_TO_WORLD
+
+    track = read_joints(sample_path / "gt.json").players["1"]
+    keep = np.r_[0:20, 25:60]  # a gap: the unfitted frames hold the nearest pose
+    write_bvh(tmp_path / "p.bvh", track.frames[keep], track.positions[keep], 25.0, naming="mixamo")
+    bvh = parse_bvh(tmp_path / "p.bvh")
+    assert bvh.n_frames == 60 and "mixamorig:LeftForeArm" in bvh.joints and abs(bvh.fps - 25.0) < 1e-3
+    world = bvh.global_positions() @ BVH_TO_WORLD.T
+    names = {"pelvis": "Hips", "l_elbow": "LeftForeArm", "r_knee": "RightLeg", "head": "Head", "l_ankle": "LeftFoot"}
+    from addon.core.skeleton import FIT_JOINTS
+
+    for joint, node in names.items():
+        got = world[:, bvh.index(f"mixamorig:{node}")]
+        assert np.abs(got[:20] - track.positions[:20, FIT_JOINTS.index(joint)]).max() < 2e-3, joint
