@@ -4,6 +4,8 @@
     .venv/bin/python -m addon.cli score GT.json RESULT.json [--json]
     .venv/bin/python -m addon.cli calibration IN OUT      (.toml / .yml / .xml / capture.json)
     .venv/bin/python -m addon.cli estimate CAPTURE --out RESULT.json [--database DB] [--players 1,2] [--window 5]
+    .venv/bin/python -m addon.cli estimate CAPTURE --out RESULT.json --blend OUT.blend
+    .venv/bin/python -m addon.cli export RESULT.json --format bvh|bvh-mixamo|fbx|glb --out DIR
     .venv/bin/python -m addon.cli flip RESULT.json --player 1 --frame 40 --legs
     .venv/bin/python -m addon.cli demo [--out demo]
     blender -b --python addon/cli.py -- check CAPTURE
@@ -114,6 +116,64 @@ def cmd_estimate(args) -> int:
     fitted = {pid: len(t.frames) for pid, t in joints.players.items()}
     print(f"wrote {args.out}: " + ", ".join(f"player {p}: {n} frames" for p, n in fitted.items())
           + f" in {joints.extra['timings']['total_s']:.1f} s")
+    if args.blend:
+        blend = write_blend(Path(args.capture), Path(args.out), Path(args.blend))
+        print(f"wrote {blend}")
+    return 0
+
+
+def write_blend(capture: Path, result: Path, blend: Path) -> Path:
+    """A .blend with the capture's cameras (footage, masks) and the result's keyed armatures, saved atomically."""
+    import os
+    import tempfile
+
+    os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="spacetime-blender-"))
+    import bpy
+
+    from . import blender as layer
+    from .blender.estimate_ops import load_result
+    from .core.atomic import atomic_path
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    layer.register()
+    try:
+        if bpy.ops.spacetime.import_capture(directory=str(capture)) != {"FINISHED"}:
+            raise SpacetimeError(f"could not import {capture} into Blender")
+        load_result(bpy.context.scene, result.resolve())
+        with atomic_path(blend) as tmp:
+            bpy.ops.wm.save_as_mainfile(filepath=str(tmp), check_existing=False, copy=True)
+    finally:
+        layer.unregister()
+    return blend
+
+
+def cmd_export(args) -> int:
+    from .core.bvh_export import write_bvh
+    from .core.joints import read_joints
+
+    result = read_joints(args.result)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    fps = float(result.extra.get("fps", args.fps))
+    if args.format.startswith("bvh"):
+        naming = "mixamo" if args.format == "bvh-mixamo" else "cmu"
+        for pid, track in result.players.items():
+            if len(track.frames):
+                write_bvh(out / f"player_{pid}.bvh", track.frames, track.positions, fps, naming)
+    else:
+        import os
+        import tempfile
+
+        os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="spacetime-blender-"))
+        import bpy
+
+        from .blender import armature
+
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        bpy.context.scene.render.fps = int(round(fps))
+        for obj in armature.players_from_result(bpy.context.scene, result):
+            armature.export_armature(obj, out / f"player_{obj[armature.PLAYER_PROP]}.{args.format}", args.format)
+    print(f"wrote {args.format} of {len(result.players)} player(s) to {out}")
     return 0
 
 
@@ -158,12 +218,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated stages: initial, consistency, optimise")
     p.add_argument("--window", type=int, default=5, help="frames in the space-time window of eq. 1 (1: single-frame match)")
     p.add_argument("--hypotheses", type=int, default=2, help="hypotheses per camera")
+    p.add_argument("--blend", default=None, help="also write a .blend with the cameras, footage and keyed armatures")
     p.add_argument("--iterations", type=int, default=None, help="optimisation sweeps (default 8)")
     p.add_argument("--paper-optimiser", action="store_true",
                    help="the paper's schedule: 20 iterations, 10 directions per variable, bone lengths searched (slow)")
     p.add_argument("--evidence", choices=["temporal", "flow"], default="temporal",
                    help="what links consecutive frames in the consistency stage: 3D motion, or optical flow votes too")
     p.set_defaults(func=cmd_estimate)
+    p = sub.add_parser("export", help="write a result's players as BVH, FBX or glTF")
+    p.add_argument("result")
+    p.add_argument("--format", choices=["bvh", "bvh-mixamo", "fbx", "glb"], default="bvh")
+    p.add_argument("--out", required=True, help="folder for player_<id>.<format>")
+    p.add_argument("--fps", type=float, default=25.0, help="frame rate when the result does not say")
+    p.set_defaults(func=cmd_export)
     p = sub.add_parser("flip", help="the one-click fix: swap a player's arms and/or legs from a frame to its segment's end")
     p.add_argument("result")
     p.add_argument("--player", required=True)

@@ -78,3 +78,31 @@ def test_core_bvh_reads_back_with_the_core_reader(tmp_path, sample_path):
     for joint, node in names.items():
         got = world[:, bvh.index(f"mixamorig:{node}")]
         assert np.abs(got[:20] - track.positions[:20, FIT_JOINTS.index(joint)]).max() < 2e-3, joint
+
+
+def test_run_all_stages_in_blender_then_save_reopen_and_export(blender, walks_db, tmp_path):
+    """The panel's path: import a capture, run every stage, key armatures, save and reopen, export."""
+    from bench.generate import CaptureSpec, PlayerSpec, generate_capture
+
+    capture = generate_capture(CaptureSpec([PlayerSpec(1, "data/mocap/cmu_mb/02_01.bvh")], n_frames=10, n_cameras=2,
+                                           seed=4, footage=None), tmp_path / "cap")
+    bpy = blender
+    assert bpy.ops.spacetime.import_capture(directory=str(capture)) == {"FINISHED"}
+    scene = bpy.context.scene
+    scene.spacetime.database_path = str(walks_db.path)
+    scene.spacetime.result_path = str(tmp_path / "result.json")
+    assert bpy.ops.spacetime.estimate() == {"FINISHED"}
+    result = read_joints(tmp_path / "result.json")
+    (obj,) = [o for o in bpy.data.objects if o.type == "ARMATURE"]
+    from addon.blender import armature
+
+    track = result.players["1"]
+    assert np.abs(armature.armature_joints(obj, track.frames) - track.positions).max() < 2e-3
+    blend = tmp_path / "fit.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    reopened = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    assert bpy.context.scene.spacetime.result_path == str(tmp_path / "result.json")
+    assert np.abs(armature.armature_joints(reopened, track.frames) - track.positions).max() < 2e-3
+    assert bpy.ops.spacetime.export_players(directory=str(tmp_path / "out"), file_format="fbx") == {"FINISHED"}
+    assert (tmp_path / "out" / "player_1.fbx").is_file() and (tmp_path / "out" / "result.json").is_file()

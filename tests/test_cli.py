@@ -37,3 +37,20 @@ def test_runs_as_a_plain_script_like_blender_python_does(sample_path, tmp_path):
                          capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert out.returncode == 0, out.stderr
     assert "OK" in out.stdout
+
+
+def test_estimate_writes_a_blend_and_export_writes_bvh(walks_db, tmp_path):
+    from bench.generate import CaptureSpec, PlayerSpec, generate_capture
+
+    capture = generate_capture(CaptureSpec([PlayerSpec(1, "data/mocap/cmu_mb/02_01.bvh")], n_frames=8, n_cameras=2,
+                                           seed=9, footage=None), tmp_path / "cap")
+    out = cli("estimate", capture, "--out", tmp_path / "r.json", "--database", walks_db.path, "--blend",
+              tmp_path / "fit.blend", "--iterations", "2")
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "fit.blend").stat().st_size > 10000
+    out = cli("export", tmp_path / "r.json", "--format", "bvh", "--out", tmp_path / "bvh")
+    assert out.returncode == 0, out.stderr
+    from addon.core.bvh import parse_bvh
+
+    bvh = parse_bvh(tmp_path / "bvh" / "player_1.bvh")
+    assert bvh.n_frames == 8 and abs(bvh.fps - 25.0) < 1e-3

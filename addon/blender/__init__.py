@@ -3,9 +3,9 @@ import atexit
 
 import bpy
 
-from . import database_ops, operators, panels, properties
+from . import database_ops, estimate_ops, operators, panels, properties
 
-_CLASSES = properties.CLASSES + operators.CLASSES + database_ops.CLASSES + panels.CLASSES
+_CLASSES = properties.CLASSES + operators.CLASSES + database_ops.CLASSES + estimate_ops.CLASSES + panels.CLASSES
 _registered = False
 
 

@@ -79,6 +79,27 @@ class SPACETIME_PT_database(_SidebarPanel, bpy.types.Panel):
         layout.operator("spacetime.add_poses_to_database", icon="ADD")
 
 
+class SPACETIME_PT_estimate(_SidebarPanel, bpy.types.Panel):
+    bl_label = "Estimate"
+    bl_idname = "SPACETIME_PT_estimate"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.operator("spacetime.estimate", icon="PLAY").stages = "ALL"
+        row = layout.row(align=True)
+        row.operator("spacetime.estimate", text="Initial").stages = "INITIAL"
+        row.operator("spacetime.estimate", text="+ Consistency").stages = "CONSISTENT"
+        layout.operator("spacetime.load_result", icon="FILE_FOLDER")
+
+
+class SPACETIME_PT_export(_SidebarPanel, bpy.types.Panel):
+    bl_label = "Export"
+    bl_idname = "SPACETIME_PT_export"
+
+    def draw(self, context):
+        self.layout.operator("spacetime.export_players", icon="EXPORT")
+
+
 class SPACETIME_PT_review(_SidebarPanel, bpy.types.Panel):
     bl_label = "Review"
     bl_idname = "SPACETIME_PT_review"
@@ -95,4 +116,5 @@ class SPACETIME_PT_review(_SidebarPanel, bpy.types.Panel):
             op.filepath, op.player, op.limbs = props.result_path, str(player), limbs
 
 
-CLASSES = (SPACETIME_UL_players, SPACETIME_PT_capture, SPACETIME_PT_database, SPACETIME_PT_review)
+CLASSES = (SPACETIME_UL_players, SPACETIME_PT_capture, SPACETIME_PT_database, SPACETIME_PT_estimate,
+           SPACETIME_PT_review, SPACETIME_PT_export)

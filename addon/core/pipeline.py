@@ -99,7 +99,7 @@ def run_consistency(capture: Capture, init: InitialResult, template, prior, evid
     return result
 
 
-def to_joints_file(results: dict, settings: InitialSettings, database: Path, seconds: float) -> JointsFile:
+def to_joints_file(results: dict, settings: InitialSettings, database: Path, seconds: float, fps: float | None = None) -> JointsFile:
     players, stages = {}, {}
     latest_name = "initial"
     for pid, by_stage in results.items():
@@ -111,7 +111,7 @@ def to_joints_file(results: dict, settings: InitialSettings, database: Path, sec
             stages.setdefault(STORED_AS[name], {})[pid] = {"frames": res.frames.tolist(),
                                                            "positions": res.positions.round(6).tolist()}
     timings = {pid: by_stage["initial"].timings for pid, by_stage in results.items()}
-    return JointsFile(players, extra={"stage": STORED_AS[latest_name], "stages": stages, "settings": {"initial": asdict(settings)},
+    return JointsFile(players, extra={"fps": fps, "stage": STORED_AS[latest_name], "stages": stages, "settings": {"initial": asdict(settings)},
                                       "database": str(database), "timings": {"total_s": round(seconds, 3), "players": timings}})
 
 
@@ -126,7 +126,7 @@ def run(capture_path: Path, out: Path, database: Path, players=None, stages=("in
     if evidence not in ("flow", "temporal"):
         raise SpacetimeError(f"--evidence must be flow or temporal, not {evidence!r}")
     results = estimate(capture, db, players, stages, settings, progress, evidence, optimise_settings)
-    joints = to_joints_file(results, settings, database, time.perf_counter() - started)
+    joints = to_joints_file(results, settings, database, time.perf_counter() - started, capture.fps)
     write_joints(out, joints)
     return joints
 

@@ -1,0 +1,191 @@
+"""Operators of the Estimate, Review and Export sections: fit players, load results onto armatures, export them."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import bpy
+from bpy.props import EnumProperty, StringProperty
+
+from ..core.errors import SpacetimeError
+from . import armature
+
+
+def load_result(scene, path: Path) -> list:
+    """Armatures of every player of a result.json (new actions on existing armatures)."""
+    from ..core.joints import read_joints
+
+    objs = armature.players_from_result(scene, read_joints(path))
+    scene.spacetime.result_path = str(path)
+    return objs
+
+
+class SPACETIME_OT_load_result(bpy.types.Operator):
+    """Key one armature per player from a result.json (a rerun adds a new action and keeps the old one)"""
+
+    bl_idname = "spacetime.load_result"
+    bl_label = "Load Result"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filepath: StringProperty(subtype="FILE_PATH")
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        try:
+            objs = load_result(context.scene, Path(bpy.path.abspath(self.filepath)))
+        except SpacetimeError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Keyed {len(objs)} player armature(s)")
+        return {"FINISHED"}
+
+
+class SPACETIME_OT_estimate(bpy.types.Operator):
+    """Fit the players of the scene's capture with every stage, write result.json and key the armatures.
+
+    With a window it runs one player per timer tick (progress in the status bar, Esc cancels and keeps the
+    players already fitted); without one it runs to the end."""
+
+    bl_idname = "spacetime.estimate"
+    bl_label = "Run All Stages"
+    bl_options = {"REGISTER", "UNDO"}
+
+    stages: EnumProperty(name="Stages", items=[("ALL", "Initial, consistency, optimisation", ""),
+                                               ("INITIAL", "Initial only", ""),
+                                               ("CONSISTENT", "Initial and consistency", "")], default="ALL")
+
+    def _setup(self, context):
+        from ..core.capture import Capture
+        from ..core.database import PoseDatabase
+        from .database_ops import database_path
+
+        props = context.scene.spacetime
+        if not props.capture_path:
+            raise SpacetimeError("choose the capture folder in the Capture section (or import a capture) first")
+        self._capture = Capture.open(bpy.path.abspath(props.capture_path))
+        self._db_path = database_path(context)
+        self._db = PoseDatabase.load(self._db_path)
+        self._stages = {"ALL": ("initial", "consistency", "optimise"), "INITIAL": ("initial",),
+                        "CONSISTENT": ("initial", "consistency")}[self.stages]
+        ids = [p.player_id for p in props.players] or [p.id for p in self._capture.players]
+        self._pending = list(ids)
+        self._results = {}
+        self._out = Path(bpy.path.abspath(props.result_path)) if props.result_path else self._capture.root / "result.json"
+        self._started = time.perf_counter()
+
+    def _step(self):
+        from ..core.pipeline import estimate
+
+        pid = self._pending.pop(0)
+        self._results.update(estimate(self._capture, self._db, [pid], self._stages))
+
+    def _finish(self, context):
+        from ..core.initial import InitialSettings
+        from ..core.joints import write_joints
+        from ..core.pipeline import to_joints_file
+
+        if not self._results:
+            return 0
+        joints = to_joints_file(self._results, InitialSettings(), self._db_path, time.perf_counter() - self._started,
+                                self._capture.fps)
+        write_joints(self._out, joints)
+        return len(load_result(context.scene, self._out))
+
+    def execute(self, context):
+        try:
+            self._setup(context)
+            while self._pending:
+                self._step()
+            n = self._finish(context)
+        except SpacetimeError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Fitted {n} player(s) into {self._out}")
+        return {"FINISHED"}
+
+    def invoke(self, context, event):
+        if context.window is None or bpy.app.background:
+            return self.execute(context)
+        try:
+            self._setup(context)
+        except SpacetimeError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self._total = len(self._pending)
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.05, window=context.window)
+        wm.progress_begin(0, max(self._total, 1))
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        wm = context.window_manager
+        if event.type == "ESC" or (event.type == "TIMER" and not self._pending):
+            cancelled = event.type == "ESC"
+            wm.event_timer_remove(self._timer)
+            wm.progress_end()
+            context.workspace.status_text_set(None)
+            try:
+                n = self._finish(context)
+            except SpacetimeError as exc:
+                self.report({"ERROR"}, str(exc))
+                return {"CANCELLED"}
+            self.report({"WARNING" if cancelled else "INFO"},
+                        f"{'Cancelled: kept' if cancelled else 'Fitted'} {n} player(s) in {self._out}")
+            return {"CANCELLED"} if cancelled else {"FINISHED"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        try:
+            self._step()
+        except SpacetimeError as exc:
+            self.report({"ERROR"}, str(exc))
+            wm.event_timer_remove(self._timer)
+            wm.progress_end()
+            return {"CANCELLED"}
+        done = self._total - len(self._pending)
+        elapsed = time.perf_counter() - self._started
+        wm.progress_update(done)
+        context.workspace.status_text_set(
+            f"Space-Time Pose: {done}/{self._total} players, ETA {elapsed / done * (self._total - done):.0f} s (Esc cancels)")
+        return {"RUNNING_MODAL"}
+
+
+class SPACETIME_OT_export_players(bpy.types.Operator):
+    """Export every player armature (BVH, FBX or glTF) and the joints JSON into a folder"""
+
+    bl_idname = "spacetime.export_players"
+    bl_label = "Export Players"
+
+    directory: StringProperty(subtype="DIR_PATH")
+    file_format: EnumProperty(name="Format", items=[("bvh", "BVH", "Y up, CMU bone names"),
+                                                   ("bvh-mixamo", "BVH (Mixamo names)", ""),
+                                                   ("fbx", "FBX", ""), ("glb", "glTF binary", "")], default="bvh")
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        import shutil
+
+        out = Path(bpy.path.abspath(self.directory))
+        out.mkdir(parents=True, exist_ok=True)
+        objs = [o for o in bpy.data.objects if o.type == "ARMATURE" and o.get(armature.PLAYER_PROP)]
+        if not objs:
+            self.report({"ERROR"}, "no player armatures: run the stages or load a result first")
+            return {"CANCELLED"}
+        fmt, naming = (self.file_format.split("-") + ["cmu"])[:2]
+        for obj in objs:
+            armature.export_armature(obj, out / f"player_{obj[armature.PLAYER_PROP]}.{fmt}", fmt, naming=naming)
+        result = context.scene.spacetime.result_path
+        if result and Path(bpy.path.abspath(result)).is_file():
+            shutil.copy2(bpy.path.abspath(result), out / "result.json")
+        self.report({"INFO"}, f"Exported {len(objs)} player(s) to {out}")
+        return {"FINISHED"}
+
+
+CLASSES = (SPACETIME_OT_load_result, SPACETIME_OT_estimate, SPACETIME_OT_export_players)
