@@ -7,7 +7,9 @@ calibration, footage and masks as camera backgrounds, players), and saved as
 ``demo/demo.blend``; the calibration is written in the formats other tools read.
 All stages (initial, consistency, optimisation) fit every player into
 ``demo/result.json`` and ``demo/report.md`` scores each stage against the
-capture's truth, beside the single-frame baseline.
+capture's truth, beside the single-frame baseline; ``demo/demo.blend`` holds the
+cameras, footage, masks and one keyed armature per player, and
+``demo/overlay_player<id>_<camera>.png`` shows the fitted skeleton over each camera's footage.
 """
 from __future__ import annotations
 
@@ -47,19 +49,49 @@ def run_demo(out: Path, capture_path: Path = DEFAULT_CAPTURE) -> int:
     db = build_database(BuildConfig(clips=DEFAULT_CLIPS), db_path, progress=TextProgress(f"building {db_path.name}"))
     print(f"pose database {db_path}: {db.n_entries} entries ({db.n_poses} poses x {db.n_views} views, "
           f"{len(db.clip_n_poses)} clips); contact sheet {db_path / 'contact_sheet.png'}")
+    _estimate_and_report(capture_path, out, db_path)
     blender_layer.register()
     try:
         result = bpy.ops.spacetime.import_capture(directory=str(capture_path))
         if result != {"FINISHED"}:
             raise SpacetimeError("importing the demo capture into Blender failed")
+        from .blender.estimate_ops import load_result
+
+        players = load_result(bpy.context.scene, (out / "result.json").resolve())
         blend = (out / "demo.blend").resolve()
         bpy.ops.wm.save_as_mainfile(filepath=str(blend), check_existing=False)
-        print(f"wrote {blend} ({len([o for o in bpy.data.objects if o.type == 'CAMERA'])} cameras with footage and masks)")
+        print(f"wrote {blend} ({len([o for o in bpy.data.objects if o.type == 'CAMERA'])} cameras with footage and masks, "
+              f"{len(players)} keyed player armature(s))")
     finally:
         blender_layer.unregister()
     print(f"wrote {out / 'calibration.toml'} and {out / 'calibration.yml'}")
-    _estimate_and_report(capture_path, out, db_path)
+    _overlays(capture, out)
     return 0
+
+
+def _overlays(capture: Capture, out: Path) -> None:
+    """One image per camera: the final skeleton over the footage of the middle fitted frame."""
+    import cv2
+
+    from .core import atomic
+    from .core.joints import read_joints
+    from .core.overlay import crop_around, draw_skeleton
+
+    result = read_joints(out / "result.json")
+    for pid, track in result.players.items():
+        if not len(track.frames):
+            continue
+        i = len(track.frames) // 2
+        frame = int(track.frames[i])
+        for cam in capture.cameras:
+            image = capture.read_footage(cam.name, frame)
+            if image is None:
+                continue
+            drawn = draw_skeleton(image, cam, track.positions[i])
+            crop = crop_around(drawn, cam.project(track.positions[i]))
+            ok, data = cv2.imencode(".png", cv2.cvtColor(crop, cv2.COLOR_RGB2BGR))
+            atomic.write_bytes(out / f"overlay_player{pid}_{cam.name}.png", data.tobytes())
+    print(f"wrote overlay images {out}/overlay_player*_<camera>.png (frame {frame})")
 
 
 def _estimate_and_report(capture_path: Path, out: Path, db_path: Path) -> None:
