@@ -13,8 +13,10 @@ frame the 2D camera shift. Energy per frame, Table I weights:
   bilinearly, divided by the larger side of the silhouette's bounding box.
 * E_f (eq. 6): for the silhouette's cells of the 40x32 raster (every
   ``cell_stride``-th, not possibly occluded), the distance from the cell's
-  back-projected ray to the nearest joint, averaged (the minimum inside the
-  sum, as the method notes say).
+  back-projected ray to the nearest point, averaged (the minimum inside the
+  sum, as the method notes say). The points are J+ by default: with the
+  joints alone, cells of the torso pull the shoulders and hips inward (the
+  benchmark's run: RR 47 mm with joints, 36 mm with J+; ``filling_points``).
 * E_DB (eq. 3): angle-space distance of the swings to the nearest database pose.
 * E_rot (eq. 7), E_p (eq. 8): squared change of the angles (root orientation
   included) and of the root position against the neighbouring frames.
@@ -64,6 +66,8 @@ class OptimiseSettings:
     step_length_m: float = 0.0  # 0: lengths stay at the sequence mean (measured better, see notes); paper: searched
     decay: float = 0.88  # step sizes shrink by this per iteration
     cell_stride: int = 3
+    # eq. 6 names the joints; the joints and bone midpoints (J+, as E_s uses) measured better on the benchmark
+    filling_points: str = "joints+midpoints"
     seed: int = 0
 
 
@@ -196,7 +200,8 @@ class Problem:
             if len(view.cells):
                 dirs = view.base_dirs[None] + np.einsum("nk,kd->nd", shifts[:, c], view.shift_dirs)[:, None]
                 dirs = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)  # (N, M, 3)
-                rel = positions - view.camera.centre  # (N, 15, 3)
+                targets = points if self.s.filling_points == "joints+midpoints" else positions
+                rel = targets - view.camera.centre  # (N, 15 or 29, 3)
                 # squared distance of a joint to a ray: |v|^2 - (v . d)^2, as one batched product
                 along = np.einsum("nmk,njk->nmj", dirs, rel)  # (N, M, 15)
                 dist2 = (rel ** 2).sum(-1)[:, None, :] - along ** 2
