@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from addon.core.joints import read_joints
+from addon.core.skeleton import FIT_JOINTS
 
 EXPORTS = ["bvh", "fbx", "glb"]
 
@@ -98,11 +99,25 @@ def test_run_all_stages_in_blender_then_save_reopen_and_export(blender, walks_db
 
     track = result.players["1"]
     assert np.abs(armature.armature_joints(obj, track.frames) - track.positions).max() < 2e-3
+    # the one-click fix re-keys the armature (a new action; the old one is kept)
+    assert bpy.ops.spacetime.flip_limbs(filepath=str(tmp_path / "result.json"), player="1", frame=5, limbs="LEGS") == {"FINISHED"}
+    from addon.core.skeleton import FIT_SKELETON
+
+    fixed = read_joints(tmp_path / "result.json").players["1"]
+    assert np.allclose(fixed.positions[4:], FIT_SKELETON.swap_limbs(track.positions[4:], legs=True), atol=1e-5)
+    keyed_now = armature.armature_joints(obj, fixed.frames)
+    # knees and ankles follow the fix (within the armature's fixed bone lengths: a swapped thigh crosses the pelvis)
+    legs = [FIT_JOINTS.index(j) for j in ("l_knee", "l_ankle", "r_knee", "r_ankle")]
+    to_fixed = np.linalg.norm(keyed_now[4:, legs] - fixed.positions[4:, legs], axis=-1).mean()
+    to_old = np.linalg.norm(keyed_now[4:, legs] - track.positions[4:, legs], axis=-1).mean()
+    assert to_fixed < 0.05 and to_fixed < 0.25 * to_old
+    assert obj.animation_data.action.name == "Player 1 v2"
+    track = fixed
     blend = tmp_path / "fit.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     bpy.ops.wm.open_mainfile(filepath=str(blend))
     reopened = next(o for o in bpy.data.objects if o.type == "ARMATURE")
     assert bpy.context.scene.spacetime.result_path == str(tmp_path / "result.json")
-    assert np.abs(armature.armature_joints(reopened, track.frames) - track.positions).max() < 2e-3
+    assert np.abs(armature.armature_joints(reopened, track.frames) - keyed_now).max() < 1e-4
     assert bpy.ops.spacetime.export_players(directory=str(tmp_path / "out"), file_format="fbx") == {"FINISHED"}
     assert (tmp_path / "out" / "player_1.fbx").is_file() and (tmp_path / "out" / "result.json").is_file()

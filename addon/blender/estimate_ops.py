@@ -75,22 +75,33 @@ class SPACETIME_OT_estimate(bpy.types.Operator):
         self._pending = list(ids)
         self._results = {}
         self._out = Path(bpy.path.abspath(props.result_path)) if props.result_path else self._capture.root / "result.json"
+        self._settings_used = self._settings(props)
         self._started = time.perf_counter()
+
+    def _settings(self, props):
+        from ..core.initial import InitialSettings
+        from ..core.optimise import OptimiseSettings
+
+        initial = InitialSettings(window=props.window, hypotheses=props.hypotheses)
+        optimise = OptimiseSettings(w_s=props.w_s, w_f=props.w_f, w_db=props.w_db, w_rot=props.w_rot, w_p=props.w_p,
+                                    w_l=props.w_l, iterations=props.iterations)
+        return initial, optimise, (props.lambda_db, props.lambda_t)
 
     def _step(self):
         from ..core.pipeline import estimate
 
         pid = self._pending.pop(0)
-        self._results.update(estimate(self._capture, self._db, [pid], self._stages))
+        initial, optimise, lambdas = self._settings_used
+        self._results.update(estimate(self._capture, self._db, [pid], self._stages, initial,
+                                      optimise_settings=optimise, lambdas=lambdas))
 
     def _finish(self, context):
-        from ..core.initial import InitialSettings
         from ..core.joints import write_joints
         from ..core.pipeline import to_joints_file
 
         if not self._results:
             return 0
-        joints = to_joints_file(self._results, InitialSettings(), self._db_path, time.perf_counter() - self._started,
+        joints = to_joints_file(self._results, self._settings_used[0], self._db_path, time.perf_counter() - self._started,
                                 self._capture.fps)
         write_joints(self._out, joints)
         return len(load_result(context.scene, self._out))

@@ -202,6 +202,12 @@ class SPACETIME_OT_flip_limbs(bpy.types.Operator):
                                     arms=self.limbs in ("ARMS", "BOTH"), legs=self.limbs in ("LEGS", "BOTH"))
         except SpacetimeError as exc:
             return _fail(self, exc)
+        from . import armature
+        from ..core.joints import read_joints
+
+        if armature.find_armature(self.player) is not None:  # re-key it: a new action, the old one kept
+            fixed = read_joints(bpy.path.abspath(self.filepath))
+            armature.players_from_result(context.scene, type(fixed)({self.player: fixed.players[self.player]}))
         self.report({"INFO"}, f"Flipped {self.limbs.lower()} of player {self.player} from frame {frame} (before: {backup.name})")
         return {"FINISHED"}
 

@@ -90,6 +90,21 @@ class SPACETIME_PT_estimate(_SidebarPanel, bpy.types.Panel):
         row.operator("spacetime.estimate", text="Initial").stages = "INITIAL"
         row.operator("spacetime.estimate", text="+ Consistency").stages = "CONSISTENT"
         layout.operator("spacetime.load_result", icon="FILE_FOLDER")
+        props = context.scene.spacetime
+        box = layout.box()
+        box.label(text="Parameters (paper defaults)")
+        row = box.row(align=True)
+        row.prop(props, "window")
+        row.prop(props, "hypotheses")
+        row = box.row(align=True)
+        row.prop(props, "lambda_db")
+        row.prop(props, "lambda_t")
+        col = box.column(align=True)
+        for a, b in (("w_s", "w_f"), ("w_db", "w_rot"), ("w_p", "w_l")):
+            row = col.row(align=True)
+            row.prop(props, a)
+            row.prop(props, b)
+        box.prop(props, "iterations")
 
 
 class SPACETIME_PT_export(_SidebarPanel, bpy.types.Panel):

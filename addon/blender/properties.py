@@ -31,6 +31,18 @@ class SpacetimeSceneProps(bpy.types.PropertyGroup):
     capture_path: StringProperty(name="Capture", subtype="DIR_PATH", description="Capture folder (capture.json, masks/, footage/)")
     database_path: StringProperty(name="Database", subtype="DIR_PATH",
                                   description="Pose database folder (.stpdb); empty: the default database of the add-on")
+    window: IntProperty(name="Window", default=5, min=1, max=15,
+                        description="Frames in the space-time window of eq. 1 (1: the single-frame match of Germann et al. 2010)")
+    hypotheses: IntProperty(name="Hypotheses", default=2, min=1, max=6, description="Database hypotheses kept per camera")
+    lambda_db: FloatProperty(name="lambda DB", default=0.15, min=0.0, description="Table I: weight of the database prior in eq. 2")
+    lambda_t: FloatProperty(name="lambda t", default=0.3, min=0.0, description="Table I: weight of the temporal term in eq. 2")
+    w_s: FloatProperty(name="w_s", default=9.0, min=0.0, description="Table I: silhouette distance term (eq. 5)")
+    w_f: FloatProperty(name="w_f", default=15.0, min=0.0, description="Table I: silhouette filling term (eq. 6)")
+    w_db: FloatProperty(name="w_DB", default=0.05, min=0.0, description="Table I: database prior (eq. 3)")
+    w_rot: FloatProperty(name="w_rot", default=0.1, min=0.0, description="Table I: angle smoothness (eq. 7)")
+    w_p: FloatProperty(name="w_p", default=1.0, min=0.0, description="Table I: root position smoothness (eq. 8)")
+    w_l: FloatProperty(name="w_l", default=1.0, min=0.0, description="Table I: bone length constancy (eq. 9)")
+    iterations: IntProperty(name="Iterations", default=8, min=0, max=100, description="Optimisation sweeps over the sequence")
     result_path: StringProperty(name="Result", subtype="FILE_PATH", description="result.json of the fitted players")
     players: CollectionProperty(type=SpacetimePlayer)
     active_player: IntProperty(name="Active player", default=0)

@@ -36,7 +36,7 @@ def check_stages(stages: list[str]) -> list[str]:
 
 def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = None, stages=("initial",),
              initial: InitialSettings | None = None, progress: Callable[[int, int], None] | None = None,
-             evidence: str = "temporal", optimise_settings=None) -> dict:
+             evidence: str = "temporal", optimise_settings=None, lambdas=None) -> dict:
     """{player id: {stage: result}} for the chosen players (default: every listed player)."""
     check_stages(list(stages))
     ids = players or [p.id for p in capture.players]
@@ -60,7 +60,7 @@ def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = Non
         init.timings["observe_s"] = observe_each
         out[str(pid)] = {"initial": init}
         if "consistency" in stages:
-            out[str(pid)]["consistency"] = run_consistency(capture, init, template, prior, evidence)
+            out[str(pid)]["consistency"] = run_consistency(capture, init, template, prior, evidence, lambdas)
         if "optimise" in stages:
             start = out[str(pid)].get("consistency", init)
             out[str(pid)]["optimise"] = run_optimise(capture, db, pid, init, start.positions, optimise_settings)
@@ -87,14 +87,15 @@ def _default_optimise():
     return OptimiseSettings()
 
 
-def run_consistency(capture: Capture, init: InitialResult, template, prior, evidence: str = "temporal"):
+def run_consistency(capture: Capture, init: InitialResult, template, prior, evidence: str = "temporal", lambdas=None):
     from .consistency import make_consistent
 
     started = time.perf_counter()
     has_footage = any(capture.footage_kind(name) for name in init.cameras)
     footage = (lambda c, frame: capture.read_footage(init.cameras[c], frame)) if has_footage else None
     result = make_consistent(init.frames, init.positions, init.error, [capture.camera(n) for n in init.cameras],
-                             init.shifts, init.entries >= 0, template, prior, footage, evidence=evidence)
+                             init.shifts, init.entries >= 0, template, prior, footage, evidence=evidence,
+                             **({"lambda_db": lambdas[0], "lambda_t": lambdas[1]} if lambdas else {}))
     result.energies["seconds"] = round(time.perf_counter() - started, 3)
     return result
 
