@@ -112,7 +112,8 @@ def cmd_estimate(args) -> int:
     if args.iterations is not None:
         optimise_settings.iterations = args.iterations
     joints = run(Path(args.capture), Path(args.out), database, players, stages, settings,
-                 progress=TextProgress("fitting players"), evidence=args.evidence, optimise_settings=optimise_settings)
+                 progress=TextProgress("fitting players"), evidence=args.evidence, optimise_settings=optimise_settings,
+                 jobs=args.jobs)
     fitted = {pid: len(t.frames) for pid, t in joints.players.items()}
     print(f"wrote {args.out}: " + ", ".join(f"player {p}: {n} frames" for p, n in fitted.items())
           + f" in {joints.extra['timings']['total_s']:.1f} s")
@@ -219,6 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--window", type=int, default=5, help="frames in the space-time window of eq. 1 (1: single-frame match)")
     p.add_argument("--hypotheses", type=int, default=2, help="hypotheses per camera")
     p.add_argument("--blend", default=None, help="also write a .blend with the cameras, footage and keyed armatures")
+    p.add_argument("--jobs", type=int, default=1, help="fit players in this many processes")
     p.add_argument("--iterations", type=int, default=None, help="optimisation sweeps (default 8)")
     p.add_argument("--paper-optimiser", action="store_true",
                    help="the paper's schedule: 20 iterations, 10 directions per variable, bone lengths searched (slow)")

@@ -54,3 +54,22 @@ def test_estimate_writes_a_blend_and_export_writes_bvh(walks_db, tmp_path):
 
     bvh = parse_bvh(tmp_path / "bvh" / "player_1.bvh")
     assert bvh.n_frames == 8 and abs(bvh.fps - 25.0) < 1e-3
+
+
+def test_players_fit_in_parallel_processes_with_the_same_result(walks_db, tmp_path):
+    from bench.generate import CaptureSpec, PlayerSpec, generate_capture
+    from addon.core.joints import read_joints
+    import numpy as np
+
+    players = [PlayerSpec(1, "data/mocap/cmu_mb/02_01.bvh"),
+               PlayerSpec(2, "data/mocap/cmu_mb/09_01.bvh", start_xy=(-10.0, -19.0), heading_deg=160.0)]
+    capture = generate_capture(CaptureSpec(players, n_frames=8, n_cameras=2, seed=3, footage=None), tmp_path / "cap")
+    runs = {}
+    for jobs in (1, 2):
+        out = cli("estimate", capture, "--out", tmp_path / f"r{jobs}.json", "--database", walks_db.path,
+                  "--iterations", "2", "--jobs", jobs)
+        assert out.returncode == 0, out.stderr
+        runs[jobs] = read_joints(tmp_path / f"r{jobs}.json")
+    assert set(runs[2].players) == {"1", "2"}
+    for pid in ("1", "2"):
+        assert np.array_equal(runs[1].players[pid].positions, runs[2].players[pid].positions)

@@ -116,9 +116,18 @@ def to_joints_file(results: dict, settings: InitialSettings, database: Path, sec
                                       "database": str(database), "timings": {"total_s": round(seconds, 3), "players": timings}})
 
 
+def _one_player(args):
+    capture_path, database, pid, stages, settings, evidence, optimise_settings = args
+    capture = Capture.open(capture_path)
+    return estimate(capture, PoseDatabase.load(database, verify=False), [pid], stages, settings, None, evidence,
+                    optimise_settings)
+
+
 def run(capture_path: Path, out: Path, database: Path, players=None, stages=("initial",),
         settings: InitialSettings | None = None, progress=None, evidence: str = "temporal",
-        optimise_settings=None) -> JointsFile:
+        optimise_settings=None, jobs: int = 1) -> JointsFile:
+    """Fit the players and write result.json (atomically). ``jobs`` > 1 fits players in that many processes
+    (players are independent; the paper ran one thread per player)."""
     started = time.perf_counter()
     settings = settings or InitialSettings()
     check_stages(list(stages))
@@ -126,7 +135,21 @@ def run(capture_path: Path, out: Path, database: Path, players=None, stages=("in
     db = PoseDatabase.load(database)
     if evidence not in ("flow", "temporal"):
         raise SpacetimeError(f"--evidence must be flow or temporal, not {evidence!r}")
-    results = estimate(capture, db, players, stages, settings, progress, evidence, optimise_settings)
+    ids = players or [p.id for p in capture.players]
+    if jobs > 1 and len(ids) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        for pid in ids:
+            capture.player(pid)  # clear errors before any process starts
+        results = {}
+        tasks = [(capture_path, database, pid, tuple(stages), settings, evidence, optimise_settings) for pid in ids]
+        with ProcessPoolExecutor(max_workers=min(jobs, len(ids))) as pool:
+            for k, part in enumerate(pool.map(_one_player, tasks)):
+                results.update(part)
+                if progress:
+                    progress(k + 1, len(ids))
+    else:
+        results = estimate(capture, db, players, stages, settings, progress, evidence, optimise_settings)
     joints = to_joints_file(results, settings, database, time.perf_counter() - started, capture.fps)
     write_joints(out, joints)
     return joints
