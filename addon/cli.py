@@ -111,9 +111,15 @@ def cmd_estimate(args) -> int:
     optimise_settings = paper_settings() if args.paper_optimiser else OptimiseSettings()
     if args.iterations is not None:
         optimise_settings.iterations = args.iterations
-    joints = run(Path(args.capture), Path(args.out), database, players, stages, settings,
-                 progress=TextProgress("fitting players"), evidence=args.evidence, optimise_settings=optimise_settings,
-                 jobs=args.jobs)
+    if args.resume:
+        from .core.pipeline import resume
+
+        joints = resume(Path(args.capture), Path(args.resume), Path(args.out), database, players,
+                        [s for s in stages if s != "initial"], optimise_settings=optimise_settings, evidence=args.evidence)
+    else:
+        joints = run(Path(args.capture), Path(args.out), database, players, stages, settings,
+                     progress=TextProgress("fitting players"), evidence=args.evidence,
+                     optimise_settings=optimise_settings, jobs=args.jobs)
     fitted = {pid: len(t.frames) for pid, t in joints.players.items()}
     print(f"wrote {args.out}: " + ", ".join(f"player {p}: {n} frames" for p, n in fitted.items())
           + f" in {joints.extra['timings']['total_s']:.1f} s")
@@ -221,6 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hypotheses", type=int, default=2, help="hypotheses per camera")
     p.add_argument("--blend", default=None, help="also write a .blend with the cameras, footage and keyed armatures")
     p.add_argument("--jobs", type=int, default=1, help="fit players in this many processes")
+    p.add_argument("--resume", default=None, metavar="RESULT_JSON",
+                   help="rerun the later stages of --stages (consistency, optimise) from a stored result, "
+                        "without matching again; the optimisation starts from its reported joints")
     p.add_argument("--iterations", type=int, default=None, help="optimisation sweeps (default 8)")
     p.add_argument("--paper-optimiser", action="store_true",
                    help="the paper's schedule: 20 iterations, 10 directions per variable, bone lengths searched (slow)")

@@ -112,7 +112,14 @@ def test_run_all_stages_in_blender_then_save_reopen_and_export(blender, walks_db
     to_old = np.linalg.norm(keyed_now[4:, legs] - track.positions[4:, legs], axis=-1).mean()
     assert to_fixed < 0.05 and to_fixed < 0.25 * to_old
     assert obj.animation_data.action.name == "Player 1 v2"
-    track = fixed
+    # then re-optimise the segment after the fix: a new final stage and a new action
+    bpy.context.scene.frame_set(6)
+    assert bpy.ops.spacetime.reoptimise_segment(player="1") == {"FINISHED"}
+    assert obj.animation_data.action.name == "Player 1 v3"
+    assert (tmp_path / "result.before-reoptimise-1.json").is_file()
+    track = read_joints(tmp_path / "result.json").players["1"]
+    keyed_now = armature.armature_joints(obj, track.frames)
+    assert np.abs(keyed_now - track.positions).max() < 2e-3  # the optimised lengths are shared: the armature fits
     blend = tmp_path / "fit.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     bpy.ops.wm.open_mainfile(filepath=str(blend))

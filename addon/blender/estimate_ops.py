@@ -199,4 +199,47 @@ class SPACETIME_OT_export_players(bpy.types.Operator):
         return {"FINISHED"}
 
 
-CLASSES = (SPACETIME_OT_load_result, SPACETIME_OT_estimate, SPACETIME_OT_export_players)
+class SPACETIME_OT_reoptimise_segment(bpy.types.Operator):
+    """Optimise again the segment around the current frame of one player (after a flip fix), from the stored result"""
+
+    bl_idname = "spacetime.reoptimise_segment"
+    bl_label = "Re-optimise Segment"
+    bl_options = {"REGISTER", "UNDO"}
+
+    player: StringProperty(name="Player", default="1")
+
+    def execute(self, context):
+        import shutil
+
+        from ..core.joints import frame_runs, read_joints
+        from ..core.pipeline import resume
+        from .database_ops import database_path
+
+        props = context.scene.spacetime
+        try:
+            if not props.result_path or not props.capture_path:
+                raise SpacetimeError("the scene needs a capture folder and a result (run the stages first)")
+            path = Path(bpy.path.abspath(props.result_path))
+            track = read_joints(path).players.get(self.player)
+            if track is None:
+                raise SpacetimeError(f"{path} has no player {self.player}")
+            frame = context.scene.frame_current
+            segment = next((track.frames[r] for r in frame_runs(track.frames)
+                            if track.frames[r][0] <= frame <= track.frames[r][-1]), None)
+            if segment is None:
+                raise SpacetimeError(f"player {self.player} is not fitted at frame {frame}")
+            n = 1
+            while (backup := path.with_name(f"{path.stem}.before-reoptimise-{n}{path.suffix}")).exists():
+                n += 1
+            shutil.copy2(path, backup)
+            resume(Path(bpy.path.abspath(props.capture_path)), path, path, database_path(context), [self.player],
+                   ("optimise",), frames_of={self.player: segment})
+            load_result(context.scene, path)
+        except SpacetimeError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Re-optimised player {self.player}, frames {segment[0]}-{segment[-1]} (before: {backup.name})")
+        return {"FINISHED"}
+
+
+CLASSES = (SPACETIME_OT_load_result, SPACETIME_OT_estimate, SPACETIME_OT_export_players, SPACETIME_OT_reoptimise_segment)

@@ -129,6 +129,11 @@ class SPACETIME_PT_review(_SidebarPanel, bpy.types.Panel):
         for limbs, text in (("ARMS", "Flip Arms"), ("LEGS", "Flip Legs")):
             op = row.operator("spacetime.flip_limbs", text=text)
             op.filepath, op.player, op.limbs = props.result_path, str(player), limbs
+        layout.operator("spacetime.reoptimise_segment", icon="FILE_REFRESH").player = str(player)
+        armatures = [o for o in bpy.data.objects if o.type == "ARMATURE" and o.get("spacetime_player")]
+        for obj in armatures:
+            action = obj.animation_data.action.name if obj.animation_data and obj.animation_data.action else "no action"
+            layout.label(text=f"{obj.name}: {action}", icon="ARMATURE_DATA")
 
 
 CLASSES = (SPACETIME_UL_players, SPACETIME_PT_capture, SPACETIME_PT_database, SPACETIME_PT_estimate,

@@ -243,8 +243,12 @@ def _groups(C: int) -> list[np.ndarray]:
 
 
 def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, views, prior_swings: np.ndarray,
-             settings: OptimiseSettings | None = None) -> OptimiseResult:
-    """Minimise eq. 4 over one player's sequence (frames in runs; neighbours only within a run)."""
+             settings: OptimiseSettings | None = None, lengths: np.ndarray | None = None) -> OptimiseResult:
+    """Minimise eq. 4 over one player's sequence (frames in runs; neighbours only within a run).
+
+    ``lengths`` are the sequence's bone lengths when known (re-optimising a segment of a fitted sequence);
+    by default the mean of the per-frame lengths.
+    """
     from .joints import frame_runs
 
     settings = settings or OptimiseSettings()
@@ -252,7 +256,8 @@ def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, view
     rng = np.random.default_rng(settings.seed)
     F = len(frames)
     angles = FIT_SKELETON.inverse(positions)
-    lengths0 = angles.lengths.mean(axis=0)
+    lengths0 = angles.lengths.mean(axis=0) if lengths is None else np.asarray(lengths, dtype=np.float64)
+    angles = angles.with_lengths(lengths0)
     lengths = lengths0.copy()
     problem = Problem(views, prior_swings, lengths0, settings)
     C = problem.C

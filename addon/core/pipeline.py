@@ -69,7 +69,8 @@ def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = Non
     return out
 
 
-def run_optimise(capture: Capture, db: PoseDatabase, player: int, init: InitialResult, positions, settings=None):
+def run_optimise(capture: Capture, db: PoseDatabase, player: int, init: InitialResult, positions, settings=None,
+                 lengths=None):
     import numpy as np
 
     from .optimise import optimise, prepare_views
@@ -78,7 +79,7 @@ def run_optimise(capture: Capture, db: PoseDatabase, player: int, init: InitialR
         raise SpacetimeError(f"player {player} was not fitted in any frame: nothing to optimise")
     settings = settings or _default_optimise()
     views = prepare_views(capture, player, init.frames, init.entries >= 0, settings.cell_stride)
-    return optimise(init.frames, positions, init.shifts, views, np.asarray(db.pose_swing)[:, 1:], settings)
+    return optimise(init.frames, positions, init.shifts, views, np.asarray(db.pose_swing)[:, 1:], settings, lengths)
 
 
 def _default_optimise():
@@ -188,3 +189,78 @@ def flip_in_result(path: Path, player: str, frame: int, arms: bool = False, legs
     shutil.copy2(path, backup)
     write_joints(path, joints)
     return backup
+
+
+def initial_from_result(joints: JointsFile, player: str, camera_names: list[str]) -> InitialResult:
+    """The initial stage of one player as a result file stored it (to rerun later stages without matching again)."""
+    import numpy as np
+
+    from .skeleton import FIT_SKELETON
+
+    stored = joints.extra.get("stages", {}).get("initial", {}).get(str(player))
+    info = joints.players[str(player)].extra.get("initial") if str(player) in joints.players else None
+    if stored is None or info is None:
+        raise SpacetimeError(f"the result has no stored initial stage for player {player}: run all stages")
+    frames = np.asarray(stored["frames"], dtype=np.int64)
+    positions = np.asarray(stored["positions"], dtype=np.float64)
+    cams = info["cameras"]
+    missing = [n for n in camera_names if n not in cams]
+    if missing:
+        raise SpacetimeError(f"the result was fitted without camera(s) {', '.join(missing)} of this capture")
+    entries = np.stack([np.asarray(cams[n]["entries"]) for n in camera_names], axis=1)
+    shifts = np.stack([np.asarray(cams[n]["shifts"], dtype=np.float64) for n in camera_names], axis=1)
+    joints2d = np.stack([np.asarray(cams[n]["joints2d"], dtype=np.float64) for n in camera_names], axis=1)
+    return InitialResult(str(player), frames, positions, FIT_SKELETON.inverse(positions), np.asarray(info["E_t"]),
+                         list(camera_names), entries, shifts, joints2d)
+
+
+def resume(capture_path: Path, previous: Path, out: Path, database: Path, players=None, stages=("optimise",),
+           frames_of: dict | None = None, optimise_settings=None, evidence: str = "temporal") -> JointsFile:
+    """Rerun later stages from a stored result: consistency and/or optimisation, without matching again.
+
+    The optimisation starts from the result's reported joints (so a flip fix is kept). ``frames_of`` limits
+    it to some frames per player (the segment around a fix); the other frames keep their poses.
+    """
+    import numpy as np
+
+    from .joints import read_joints
+
+    if "initial" in stages:
+        raise SpacetimeError("to rerun the initial stage, run estimate without --resume")
+    started = time.perf_counter()
+    capture = Capture.open(capture_path)
+    db = PoseDatabase.load(database)
+    joints = read_joints(previous)
+    ids = [str(p) for p in (players or list(joints.players))]
+    results = {}
+    for pid in ids:
+        init = initial_from_result(joints, pid, capture.camera_names)
+        by_stage = {"initial": init}
+        start = joints.players[pid].positions
+        if "consistency" in stages:
+            from .consistency import PosePrior
+            from .template import template_from_database
+
+            cons = run_consistency(capture, init, template_from_database(db), PosePrior.from_database(db), evidence)
+            by_stage["consistency"] = cons
+            start = cons.positions
+        if "optimise" in stages:
+            keep = np.ones(len(init.frames), bool)
+            if frames_of and pid in frames_of:
+                keep = np.isin(init.frames, frames_of[pid])
+            sub = InitialResult(pid, init.frames[keep], init.positions[keep], init.angles[keep], init.error[keep],
+                                init.cameras, init.entries[keep], init.shifts[keep], init.joints2d[keep])
+            stored_lengths = joints.players[pid].extra.get("final", {}).get("bone_lengths")
+            part = run_optimise(capture, db, int(pid), sub, start[keep], optimise_settings,
+                                stored_lengths if (frames_of and pid in frames_of) else None)
+            merged = start.copy()
+            merged[keep] = part.positions
+            part.frames, part.positions = init.frames, merged
+            by_stage["optimise"] = part
+        results[pid] = by_stage
+    fresh = to_joints_file(results, InitialSettings(), database, time.perf_counter() - started, capture.fps)
+    for pid, track in joints.players.items():  # players not rerun are kept as they were
+        if pid not in fresh.players:
+            fresh.players[pid] = track
+    write_joints(out, fresh)
+    return fresh
