@@ -120,7 +120,11 @@ def test_run_all_stages_in_blender_then_save_reopen_and_export(blender, walks_db
     track = read_joints(tmp_path / "result.json").players["1"]
     keyed_now = armature.armature_joints(obj, track.frames)
     assert np.abs(keyed_now - track.positions).max() < 2e-3  # the optimised lengths are shared: the armature fits
+    # the per-frame error curves are keyed on the armature
+    paths = {fc.data_path for fc in _fcurves(obj.animation_data)}
+    assert {'["spacetime_E_t"]', '["spacetime_E_s"]'} <= paths
     blend = tmp_path / "fit.blend"
+    assert bpy.ops.spacetime.overlays() == {"CANCELLED"}  # this capture has no footage: said, not failed silently
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     bpy.ops.wm.open_mainfile(filepath=str(blend))
     reopened = next(o for o in bpy.data.objects if o.type == "ARMATURE")
@@ -128,3 +132,12 @@ def test_run_all_stages_in_blender_then_save_reopen_and_export(blender, walks_db
     assert np.abs(armature.armature_joints(reopened, track.frames) - keyed_now).max() < 1e-4
     assert bpy.ops.spacetime.export_players(directory=str(tmp_path / "out"), file_format="fbx") == {"FINISHED"}
     assert (tmp_path / "out" / "player_1.fbx").is_file() and (tmp_path / "out" / "result.json").is_file()
+
+
+def _fcurves(anim):
+    action = anim.action
+    if hasattr(action, "layers") and len(action.layers):  # slotted actions (4.4+)
+        from bpy_extras import anim_utils
+
+        return anim_utils.action_get_channelbag_for_slot(action, anim.action_slot).fcurves
+    return action.fcurves

@@ -145,3 +145,21 @@ def test_flip_operator_in_blender(blender, tmp_path, sample_path):
     assert np.allclose(after.positions[:29], before.positions[:29], atol=1e-6)
     with pytest.raises(RuntimeError, match="has no player 5"):
         blender.ops.spacetime.flip_limbs(filepath=str(result), player="5")
+
+
+def test_overlay_operator_draws_the_skeleton_over_footage(blender, run_capture, tmp_path):
+    import shutil
+
+    assert blender.ops.spacetime.import_capture(directory=str(run_capture)) == {"FINISHED"}
+    scene = blender.context.scene
+    shutil.copy2(run_capture / "gt.json", tmp_path / "result.json")
+    scene.spacetime.result_path = str(tmp_path / "result.json")
+    scene.frame_set(10)
+    assert blender.ops.spacetime.overlays() == {"FINISHED"}
+    written = sorted((tmp_path / "overlays").glob("*_000010.png"))
+    assert len(written) == 2
+    import cv2
+
+    drawn = cv2.imread(str(written[0]))[..., ::-1]
+    plain = Capture.open(run_capture).read_footage(Capture.open(run_capture).camera_names[0], 10)
+    assert (np.abs(drawn.astype(int) - plain.astype(int)).sum(axis=2) > 60).sum() > 100  # the skeleton is there

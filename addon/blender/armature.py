@@ -214,6 +214,25 @@ def key_armature(obj, frames: np.ndarray, angles: AnglePose, name: str | None = 
     return action
 
 
+def key_error_curves(obj, action, track) -> None:
+    """Per-frame E_t (triangulation) and E_s (silhouette) as custom properties keyed on the armature, so the
+    Graph Editor shows where a fit is doubtful."""
+    curves = {}
+    initial = track.extra.get("initial", {})
+    if initial.get("E_t") and len(initial["E_t"]) == len(track.frames):
+        curves["spacetime_E_t"] = np.asarray(initial["E_t"], dtype=np.float64)
+    final = track.extra.get("final", {})
+    if final.get("E_s") and len(final["E_s"]) == len(track.frames):
+        curves["spacetime_E_s"] = np.asarray(final["E_s"], dtype=np.float64)
+    frames = np.asarray(track.frames, dtype=np.float64)
+    for prop, values in curves.items():
+        obj[prop] = float(values[0])
+        fc = _fcurve(action, obj, f'["{prop}"]', 0, "Space-Time Pose errors")
+        fc.keyframe_points.add(len(frames))
+        fc.keyframe_points.foreach_set("co", np.c_[frames, values].ravel())
+        fc.update()
+
+
 def armature_joints(obj, frames, scale: float = 1.0) -> np.ndarray:
     """(F, 15, 3) world joint positions read back from an armature with these bone names (pose-bone heads).
 
@@ -245,7 +264,8 @@ def players_from_result(scene, joints, stage: str | None = None) -> list:
         obj = find_armature(pid) or build_armature(scene, pid, lengths)
         rest_lengths = FIT_SKELETON.segment_lengths(_rest_from_armature(obj))
         angles = angles.with_lengths(rest_lengths)  # the armature's own lengths (a rerun keeps the old ones)
-        key_armature(obj, track.frames, angles)
+        action = key_armature(obj, track.frames, angles)
+        key_error_curves(obj, action, track)
         objs.append(obj)
     if objs:
         frames = np.concatenate([t.frames for t in joints.players.values() if len(t.frames)])

@@ -242,4 +242,52 @@ class SPACETIME_OT_reoptimise_segment(bpy.types.Operator):
         return {"FINISHED"}
 
 
-CLASSES = (SPACETIME_OT_load_result, SPACETIME_OT_estimate, SPACETIME_OT_export_players, SPACETIME_OT_reoptimise_segment)
+class SPACETIME_OT_overlays(bpy.types.Operator):
+    """Draw every player's fitted skeleton over each camera's footage at the current frame (images to judge a fit)"""
+
+    bl_idname = "spacetime.overlays"
+    bl_label = "Skeleton Overlays"
+
+    def execute(self, context):
+        import cv2
+
+        from ..core import atomic
+        from ..core.capture import Capture
+        from ..core.joints import read_joints
+        from ..core.overlay import draw_skeleton
+
+        props = context.scene.spacetime
+        frame = context.scene.frame_current
+        try:
+            if not props.result_path or not props.capture_path:
+                raise SpacetimeError("the scene needs a capture folder and a result (run the stages first)")
+            capture = Capture.open(bpy.path.abspath(props.capture_path))
+            result_path = Path(bpy.path.abspath(props.result_path))
+            result = read_joints(result_path)
+            written = []
+            for cam in capture.cameras:
+                image = capture.read_footage(cam.name, frame)
+                if image is None:
+                    continue
+                for pid, track in result.players.items():
+                    pose = track.at(frame)
+                    if pose is not None:
+                        image = draw_skeleton(image, cam, pose)
+                path = result_path.parent / "overlays" / f"{cam.name}_{frame:06d}.png"
+                ok, data = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+                atomic.write_bytes(path, data.tobytes())
+                img = bpy.data.images.load(str(path), check_existing=True)
+                img.reload()
+                written.append(path)
+        except SpacetimeError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        if not written:
+            self.report({"WARNING"}, "no camera has footage for this frame")
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Wrote {len(written)} overlay image(s) in {written[0].parent} (see the Image Editor)")
+        return {"FINISHED"}
+
+
+CLASSES = (SPACETIME_OT_load_result, SPACETIME_OT_estimate, SPACETIME_OT_export_players, SPACETIME_OT_reoptimise_segment,
+           SPACETIME_OT_overlays)

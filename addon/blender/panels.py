@@ -130,6 +130,7 @@ class SPACETIME_PT_review(_SidebarPanel, bpy.types.Panel):
             op = row.operator("spacetime.flip_limbs", text=text)
             op.filepath, op.player, op.limbs = props.result_path, str(player), limbs
         layout.operator("spacetime.reoptimise_segment", icon="FILE_REFRESH").player = str(player)
+        layout.operator("spacetime.overlays", icon="IMAGE_DATA")
         armatures = [o for o in bpy.data.objects if o.type == "ARMATURE" and o.get("spacetime_player")]
         for obj in armatures:
             action = obj.animation_data.action.name if obj.animation_data and obj.animation_data.action else "no action"

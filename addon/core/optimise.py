@@ -96,9 +96,11 @@ class OptimiseResult:
     seconds: float
     terms_before: dict = field(default_factory=dict)
     terms_after: dict = field(default_factory=dict)
+    silhouette_error: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (F,) E_s per frame, final
 
     def extra(self) -> dict:
         return {"energy_before": round(self.energy_before, 5), "energy_after": round(self.energy_after, 5),
+                "E_s": np.round(self.silhouette_error, 6).tolist(),
                 "terms_before": self.terms_before, "terms_after": self.terms_after,
                 "bone_lengths": np.round(self.lengths, 4).tolist(), "seconds": round(self.seconds, 3),
                 "shifts": np.round(self.shifts, 3).tolist()}
@@ -314,9 +316,10 @@ def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, view
     energy_after = _sequence_energy(problem, X, lengths, neighbours)
     pose, out_shifts = problem.unpack(X, lengths)
     final = FIT_SKELETON.forward(pose)
+    e_s = np.array([problem.terms(t, X[t:t + 1], lengths, None, None)["E_s"][0] for t in range(F)])
     return OptimiseResult(np.asarray(frames), final, FIT_SKELETON.inverse(final), lengths, out_shifts,
                           energy_before, energy_after, time.perf_counter() - started,
-                          terms_before, problem.mean_terms(X, lengths, neighbours))
+                          terms_before, problem.mean_terms(X, lengths, neighbours), e_s)
 
 
 def _sequence_energy(problem: Problem, X, lengths, neighbours) -> float:
