@@ -184,6 +184,24 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_billboards(args) -> int:
+    from .core.billboards import export
+    from .core.capture import Capture
+    from .core.database import DEFAULT_DATABASE, PoseDatabase
+    from .core.joints import read_joints
+    from .core.template import template_from_database
+
+    database = Path(args.database) if args.database else DEFAULT_DATABASE
+    if not (database / "header.json").is_file():
+        raise SpacetimeError(f"no pose database at {database} (its template skins the players): pass --database")
+    template = template_from_database(PoseDatabase.load(database))
+    players = args.players.split(",") if args.players else None
+    out = export(Capture.open(args.capture), read_joints(args.result), template, args.out, players,
+                 progress=TextProgress("billboards"))
+    print(f"wrote {out} (index.json and per player, frame and camera an RGBA crop and a part-label image)")
+    return 0
+
+
 def cmd_flip(args) -> int:
     from .core.pipeline import flip_in_result
 
@@ -242,6 +260,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="folder for player_<id>.<format>")
     p.add_argument("--fps", type=float, default=25.0, help="frame rate when the result does not say")
     p.set_defaults(func=cmd_export)
+    p = sub.add_parser("billboards", help="export articulated billboards (per-part crops and camera-facing quads)")
+    p.add_argument("capture")
+    p.add_argument("result")
+    p.add_argument("--out", required=True)
+    p.add_argument("--database", default=None, help="the pose database whose template is used (default: the default one)")
+    p.add_argument("--players", default=None)
+    p.set_defaults(func=cmd_billboards)
     p = sub.add_parser("flip", help="the one-click fix: swap a player's arms and/or legs from a frame to its segment's end")
     p.add_argument("result")
     p.add_argument("--player", required=True)
