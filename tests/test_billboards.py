@@ -66,3 +66,33 @@ def test_an_existing_export_is_kept_not_half_overwritten(exported, walks_db):
     assert done.returncode == 0, done.stderr
     assert list(out.parent.glob("boards.previous-*")) and (out / "index.json").is_file()
     assert not list(out.parent.glob(".boards.partial"))
+
+
+def test_a_novel_view_through_the_billboards_beats_one_flat_billboard(tmp_path, walks_db):
+    """A camera between two capture cameras, not in the capture: its true silhouette against the billboards'."""
+    from bench.generate import CaptureSpec, PlayerSpec, generate_capture
+    from addon.core.billboards import export, render_novel_view
+    from addon.core.camera import Camera
+    from addon.core.capture import Capture
+    from addon.core.joints import read_joints
+    from addon.core.template import template_from_database
+
+    full = generate_capture(CaptureSpec([PlayerSpec(1, "data/mocap/cmu_mb/02_01.bvh", heading_deg=40.0)], n_frames=3,
+                                        n_cameras=3, seed=8, footage=None), tmp_path / "full")
+    truth = {c["name"]: c for c in json.loads((full / "truth_cameras.json").read_text())["cameras"]}
+    held_out = Camera.from_dict({k: truth["cam_centre"][k] for k in ("name", "width", "height", "K", "dist", "R", "t")})
+    # the capture the billboards come from has the two outer cameras only (exact calibration, to test rendering)
+    meta = json.loads((full / "capture.json").read_text())
+    meta["cameras"] = [{k: truth[n][k] for k in ("name", "width", "height", "K", "dist", "R", "t")} for n in ("cam_left", "cam_right")]
+    (full / "capture.json").write_text(json.dumps(meta))
+    gt = read_joints(full / "gt.json")
+    out = export(Capture.open(full), gt, template_from_database(walks_db), tmp_path / "boards")
+    from addon.core.capture import read_label_png
+
+    true_mask = read_label_png(full / "masks" / "cam_centre" / "000002.png") == 1
+    iou = {}
+    for flat in (False, True):
+        seen = render_novel_view(out, "1", 2, held_out, flat=flat)
+        iou[flat] = (seen & true_mask).sum() / (seen | true_mask).sum()
+    print(f"novel-view IoU: articulated {iou[False]:.3f}, one flat billboard {iou[True]:.3f}")
+    assert iou[False] > iou[True] and iou[False] > 0.5, iou

@@ -218,3 +218,78 @@ def export(capture: Capture, result, template: Template, out: str | os.PathLike,
 
 def read_index(path: str | os.PathLike) -> dict:
     return atomic.read_json(Path(path) / "index.json", SpacetimeError)
+
+
+def _nearest_source(index: dict, frame_entry: dict, novel: Camera, joints: np.ndarray) -> str:
+    centre = joints[FIT_JOINTS.index("pelvis")]
+    want = (novel.centre - centre) / np.linalg.norm(novel.centre - centre)
+    best, name = -2.0, None
+    for cam in index["cameras"]:
+        if cam["name"] not in frame_entry["cameras"]:
+            continue
+        source = Camera.from_dict(cam)
+        d = (source.centre - centre) / np.linalg.norm(source.centre - centre)
+        if d @ want > best:
+            best, name = d @ want, cam["name"]
+    return name
+
+
+def _warp_planes(novel: Camera, source: Camera, shift, quads: list, crop) -> np.ndarray:
+    """Novel-view coverage of textured quads: each novel pixel's ray meets a quad; the source camera's alpha there."""
+    x0, y0, w, h = crop
+    out = np.zeros((novel.height, novel.width), bool)
+    for quad, part_alpha in quads:
+        uv = novel.project(quad)
+        bx0, by0 = np.floor(uv.min(axis=0)).astype(int)
+        bx1, by1 = np.ceil(uv.max(axis=0)).astype(int)
+        bx0, by0 = max(bx0, 0), max(by0, 0)
+        bx1, by1 = min(bx1, novel.width - 1), min(by1, novel.height - 1)
+        if bx1 < bx0 or by1 < by0:
+            continue
+        ys, xs = np.mgrid[by0:by1 + 1, bx0:bx1 + 1]
+        pix = np.c_[xs.ravel(), ys.ravel()].astype(np.float64)
+        origin, dirs = novel.rays(pix)
+        a, b, d = quad[0], quad[1] - quad[0], quad[3] - quad[0]
+        normal = np.cross(b, d)
+        t = ((a - origin) @ normal) / (dirs @ normal)
+        hits = origin + dirs * t[:, None]
+        rel = hits - a
+        s1, s2 = rel @ b / (b @ b), rel @ d / (d @ d)
+        inside = (s1 >= 0) & (s1 <= 1) & (s2 >= 0) & (s2 <= 1) & (t > 0)
+        src = np.rint(source.project(hits[inside], shift) - [x0, y0]).astype(int)
+        ok = (src[:, 0] >= 0) & (src[:, 0] < w) & (src[:, 1] >= 0) & (src[:, 1] < h)
+        lit = np.zeros(inside.sum(), bool)
+        lit[ok] = part_alpha[src[ok, 1], src[ok, 0]]
+        flat = np.zeros(len(pix), bool)
+        flat[np.flatnonzero(inside)] = lit
+        out[by0:by1 + 1, bx0:bx1 + 1] |= flat.reshape(ys.shape)
+    return out
+
+
+def render_novel_view(export_dir: str | os.PathLike, player: str, frame: int, novel: Camera,
+                      flat: bool = False) -> np.ndarray:
+    """The player's silhouette seen by ``novel`` through the exported billboards of the nearest source camera.
+
+    ``flat`` uses one billboard for the whole player instead (through the pelvis, upright, facing the source
+    camera, covering the whole mask): the baseline the articulated billboards must beat.
+    """
+    import cv2
+
+    export_dir = Path(export_dir)
+    index = read_index(export_dir)
+    entry = index["players"][str(player)]["frames"][str(int(frame))]
+    joints = np.asarray(entry["joints"])
+    name = _nearest_source(index, entry, novel, joints)
+    source = Camera.from_dict(next(c for c in index["cameras"] if c["name"] == name))
+    cam = entry["cameras"][name]
+    labels = cv2.imread(str(export_dir / cam["parts_image"]), cv2.IMREAD_UNCHANGED)
+    shift = np.asarray(cam["shift"])
+    if flat:
+        ys, xs = np.nonzero(labels)
+        pixels = np.c_[xs + cam["crop"][0], ys + cam["crop"][1]]
+        pelvis = joints[FIT_JOINTS.index("pelvis")]
+        quad = part_quad(source, shift, pelvis - [0, 0, 1.2], pelvis + [0, 0, 1.2], pixels)
+        quads = [(quad, labels > 0)]
+    else:
+        quads = [(np.asarray(p["quad"]), labels == p["label"]) for p in cam["parts"].values()]
+    return _warp_planes(novel, source, shift, quads, cam["crop"])
