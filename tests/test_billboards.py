@@ -96,3 +96,45 @@ def test_a_novel_view_through_the_billboards_beats_one_flat_billboard(tmp_path, 
         iou[flat] = (seen & true_mask).sum() / (seen | true_mask).sum()
     print(f"novel-view IoU: articulated {iou[False]:.3f}, one flat billboard {iou[True]:.3f}")
     assert iou[False] > iou[True] and iou[False] > 0.5, iou
+
+
+def test_blender_billboard_preview_renders_a_novel_view(blender, tmp_path):
+    """Billboards on the armature, textured from the nearest capture camera, rendered from a held-out camera."""
+    from bench.generate import CaptureSpec, PlayerSpec, generate_capture
+    from addon.blender import billboard_preview, scene_io
+    from addon.blender.estimate_ops import load_result
+    from addon.core.camera import Camera
+    from addon.core.capture import read_label_png
+
+    full = generate_capture(CaptureSpec([PlayerSpec(1, "data/mocap/cmu_mb/02_01.bvh", heading_deg=40.0)], n_frames=3,
+                                        n_cameras=3, seed=8, footage="video"), tmp_path / "cap")
+    truth = {c["name"]: c for c in json.loads((full / "truth_cameras.json").read_text())["cameras"]}
+    keys = ("name", "width", "height", "K", "dist", "R", "t")
+    meta = json.loads((full / "capture.json").read_text())
+    meta["cameras"] = [{k: truth[n][k] for k in keys} for n in ("cam_left", "cam_right")]
+    (full / "capture.json").write_text(json.dumps(meta))
+    bpy = blender
+    assert bpy.ops.spacetime.import_capture(directory=str(full), show_masks=False) == {"FINISHED"}
+    scene = bpy.context.scene
+    load_result(scene, full / "gt.json")
+    novel = scene_io.new_camera_object(scene, Camera.from_dict({k: truth["cam_centre"][k] for k in keys}))
+    novel.data.spacetime.capture_name = ""
+    novel.name = "novel view"
+    scene.camera = novel
+    scene.frame_set(2)
+    assert bpy.ops.spacetime.billboard_preview() == {"FINISHED"}
+    assert billboard_preview.show_nearest(scene, novel) in ("cam_left", "cam_right")
+    true_mask = read_label_png(full / "masks" / "cam_centre" / "000002.png") == 1
+    ys, xs = np.nonzero(true_mask)
+    r = scene.render
+    r.engine, r.film_transparent = "CYCLES", True
+    scene.cycles.samples, scene.cycles.device = 2, "CPU"
+    r.use_border, r.use_crop_to_border = True, False
+    r.border_min_x, r.border_max_x = (xs.min() - 60) / 1920, (xs.max() + 60) / 1920
+    r.border_min_y, r.border_max_y = 1 - (ys.max() + 60) / 1080, 1 - (ys.min() - 60) / 1080
+    r.image_settings.color_mode = "RGBA"
+    r.filepath = str(tmp_path / "novel.png")
+    bpy.ops.render.render(write_still=True)
+    seen = cv2.imread(str(tmp_path / "novel.png"), cv2.IMREAD_UNCHANGED)[..., 3] > 127
+    iou = (seen & true_mask).sum() / (seen | true_mask).sum()
+    assert iou > 0.45, iou  # measured 0.65: the billboards show the player where the held-out camera sees it

@@ -291,3 +291,34 @@ class SPACETIME_OT_overlays(bpy.types.Operator):
 
 CLASSES = (SPACETIME_OT_load_result, SPACETIME_OT_estimate, SPACETIME_OT_export_players, SPACETIME_OT_reoptimise_segment,
            SPACETIME_OT_overlays)
+
+
+class SPACETIME_OT_billboard_preview(bpy.types.Operator):
+    """Build articulated billboards on the player armatures, textured from the capture cameras' footage, and show
+    the set of the camera nearest to the scene camera (render from a new camera for a free viewpoint)"""
+
+    bl_idname = "spacetime.billboard_preview"
+    bl_label = "Billboard Preview"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        from ..core.capture import Capture
+        from . import billboard_preview
+
+        scene = context.scene
+        try:
+            if not scene.spacetime.capture_path:
+                raise SpacetimeError("the scene needs its capture folder (import a capture first)")
+            created = billboard_preview.build_preview(scene, Capture.open(bpy.path.abspath(scene.spacetime.capture_path)))
+        except SpacetimeError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        if not created:
+            self.report({"WARNING"}, "no billboards: the preview needs player armatures and cameras with footage")
+            return {"CANCELLED"}
+        nearest = billboard_preview.show_nearest(scene, scene.camera) if scene.camera else None
+        self.report({"INFO"}, f"{len(created)} billboard planes; showing {nearest or 'all'}")
+        return {"FINISHED"}
+
+
+CLASSES = CLASSES + (SPACETIME_OT_billboard_preview,)

@@ -113,6 +113,7 @@ class SPACETIME_PT_export(_SidebarPanel, bpy.types.Panel):
 
     def draw(self, context):
         self.layout.operator("spacetime.export_players", icon="EXPORT")
+        self.layout.operator("spacetime.billboard_preview", icon="IMAGE_PLANE")
 
 
 class SPACETIME_PT_review(_SidebarPanel, bpy.types.Panel):
