@@ -22,6 +22,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..core.skeleton import FIT_JOINTS, FIT_SKELETON, AnglePose, forward_kinematics
+from .engine import basis_matrices, edit_mode
+from .scene_io import collection
 
 ROOT_BONE = "Hips"
 # bone name of the segment ending at each joint (its head is the parent joint)
@@ -75,15 +77,6 @@ def rest_positions(lengths: np.ndarray) -> np.ndarray:
     return FIT_SKELETON.forward(pose)[0]
 
 
-def _collection(scene, name: str):
-    coll = bpy.data.collections.get(name)
-    if coll is None:
-        coll = bpy.data.collections.new(name)
-    if coll.name not in scene.collection.children:
-        scene.collection.children.link(coll)
-    return coll
-
-
 def find_armature(player: str):
     for obj in bpy.data.objects:
         if obj.type == "ARMATURE" and obj.get(PLAYER_PROP) == str(player):
@@ -97,17 +90,16 @@ def build_armature(scene, player: str, lengths: np.ndarray, name: str | None = N
     data = bpy.data.armatures.new(name or f"Player {player}")
     obj = bpy.data.objects.new(name or f"Player {player}", data)
     obj[PLAYER_PROP] = str(player)
-    _collection(scene, "Space-Time Pose Players").objects.link(obj)
-    view_layer = bpy.context.view_layer
-    borrowed = bpy.context.scene.collection.objects.get(obj.name) is None and obj.name not in view_layer.objects
-    if borrowed:
-        bpy.context.scene.collection.objects.link(obj)
-    previous = view_layer.objects.active
-    view_layer.objects.active = obj
-    bpy.ops.object.mode_set(mode="EDIT")
+    collection(scene, "Space-Time Pose Players").objects.link(obj)
+    with edit_mode(obj) as edit_bones:
+        _add_bones(edit_bones, rest)
+    return obj
+
+
+def _add_bones(edit_bones, rest: np.ndarray) -> None:
     bones = []
     for bone_name, joint, parent in bone_order():
-        b = data.edit_bones.new(bone_name)
+        b = edit_bones.new(bone_name)
         if joint == -1:
             b.head = rest[0]
             b.tail = rest[0] + [0.0, 0.0, ROOT_LENGTH]
@@ -123,13 +115,6 @@ def build_armature(scene, player: str, lengths: np.ndarray, name: str | None = N
         if parent >= 0:
             b.parent = bones[parent]
         bones.append(b)
-    bpy.ops.object.mode_set(mode="OBJECT")
-    view_layer.objects.active = previous
-    if borrowed:
-        bpy.context.scene.collection.objects.unlink(obj)
-    for pb in obj.pose.bones:
-        pb.rotation_mode = "QUATERNION"
-    return obj
 
 
 def pose_matrices(obj, angles: AnglePose) -> np.ndarray:
@@ -150,15 +135,7 @@ def pose_matrices(obj, angles: AnglePose) -> np.ndarray:
         else:
             posed[:, b, :3, :3] = frames[:, joint] @ rest[b, :3, :3]
             posed[:, b, :3, 3] = positions[:, FIT_SKELETON.parents[joint]]
-    basis = np.empty_like(posed)
-    inv_rest = np.linalg.inv(rest)
-    inv_posed = np.linalg.inv(posed)
-    for b, (_name, _joint, parent) in enumerate(order):
-        if parent < 0:
-            basis[:, b] = inv_rest[b] @ posed[:, b]
-        else:  # Blender: posed_b = posed_parent @ (rest_parent^-1 @ rest_b) @ basis_b
-            basis[:, b] = inv_rest[b] @ rest[parent] @ inv_posed[:, parent] @ posed[:, b]
-    return basis
+    return basis_matrices(rest, posed, [parent for _name, _joint, parent in order])
 
 
 def _fcurve(action, obj, data_path: str, index: int, group: str):

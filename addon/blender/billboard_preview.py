@@ -79,11 +79,9 @@ def _material(name: str, footage, mask, player: int):
 def build_preview(scene, capture) -> list:
     """Billboard planes for every player armature and capture camera. Returns the created objects."""
     from ..core.capture import frame_name
-    from .scene_io import scene_cameras
+    from .scene_io import collection, scene_cameras
 
-    coll = bpy.data.collections.get(COLLECTION) or bpy.data.collections.new(COLLECTION)
-    if coll.name not in scene.collection.children:
-        scene.collection.children.link(coll)
+    coll = collection(scene, COLLECTION)
     cams = {o.data.spacetime.capture_name or o.name: o for o in scene_cameras(scene)}
     created = []
     for arm in [o for o in bpy.data.objects if o.type == "ARMATURE" and o.get(armature.PLAYER_PROP)]:

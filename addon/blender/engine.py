@@ -8,6 +8,7 @@
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes.util
 import os
 
@@ -33,40 +34,64 @@ def check_egl() -> None:
         raise EngineError("headless rendering needs EGL (libegl1, libegl-mesa0, libgl1-mesa-dri): run `make setup`")
 
 
+@contextlib.contextmanager
+def edit_mode(obj):
+    """Edit an armature's bones: edit mode works on the context's view layer, so the object is linked there for
+    the block only, and the user's active object comes back afterwards."""
+    view_layer = bpy.context.view_layer
+    borrowed = bpy.context.scene.collection.objects.get(obj.name) is None and obj.name not in view_layer.objects
+    if borrowed:
+        bpy.context.scene.collection.objects.link(obj)
+    previous = view_layer.objects.active
+    view_layer.objects.active = obj
+    bpy.ops.object.mode_set(mode="EDIT")
+    try:
+        yield obj.data.edit_bones
+    finally:
+        bpy.ops.object.mode_set(mode="OBJECT")
+        view_layer.objects.active = previous
+        if borrowed:
+            bpy.context.scene.collection.objects.unlink(obj)
+    for pb in obj.pose.bones:
+        pb.rotation_mode = "QUATERNION"
+
+
+def basis_matrices(rest: np.ndarray, posed: np.ndarray, parents) -> np.ndarray:
+    """Pose-bone basis matrices (..., B, 4, 4) giving armature-space matrices ``posed`` (..., B, 4, 4).
+
+    Blender composes posed_b = posed_parent @ (rest_parent^-1 @ rest_b) @ basis_b; ``rest`` (B, 4, 4) are the
+    bones' matrix_local, ``parents`` their parent indices (-1 for a root).
+    """
+    inv_rest = np.linalg.inv(rest)
+    inv_posed = np.linalg.inv(posed)
+    basis = np.empty_like(posed)
+    for b, p in enumerate(parents):
+        if p < 0:
+            basis[..., b, :, :] = inv_rest[b] @ posed[..., b, :, :]
+        else:
+            basis[..., b, :, :] = inv_rest[b] @ rest[p] @ inv_posed[..., p, :, :] @ posed[..., b, :, :]
+    return basis
+
+
 def build_template_objects(template: Template, scene: bpy.types.Scene | None = None):
     """Armature + skinned mesh of the template, linked to ``scene``. Returns (armature, mesh) objects."""
     scene = scene or bpy.context.scene
     arm_data = bpy.data.armatures.new(ARMATURE_NAME)
     arm = bpy.data.objects.new(ARMATURE_NAME, arm_data)
     scene.collection.objects.link(arm)
-    # Edit bones need edit mode, which works on the context's view layer: link the
-    # armature there for this step only, and restore the user's active object.
-    view_layer = bpy.context.view_layer
-    borrowed = bpy.context.scene.collection.objects.get(arm.name) is None
-    if borrowed:
-        bpy.context.scene.collection.objects.link(arm)
-    previous_active = view_layer.objects.active
-    view_layer.objects.active = arm
-    bpy.ops.object.mode_set(mode="EDIT")
-    edit = arm_data.edit_bones
-    bones = []
-    for j, name in enumerate(CMU_SKELETON.joints):
-        b = edit.new(name)
-        b.head = template.heads[j]
-        b.tail = template.tails[j]
-        b.roll = template.rolls[j]
-        bones.append(b)
-    for j, b in enumerate(bones):
-        p = CMU_SKELETON.parents[j]
-        if p >= 0:
-            b.parent = bones[p]
-            b.use_connect = False  # heads are placed explicitly; connection would move them
-    bpy.ops.object.mode_set(mode="OBJECT")
-    view_layer.objects.active = previous_active
-    if borrowed:
-        bpy.context.scene.collection.objects.unlink(arm)
-    for pb in arm.pose.bones:
-        pb.rotation_mode = "QUATERNION"
+    with edit_mode(arm) as edit:
+        bones = []
+        for j, name in enumerate(CMU_SKELETON.joints):
+            b = edit.new(name)
+            b.head = template.heads[j]
+            b.tail = template.tails[j]
+            b.roll = template.rolls[j]
+            bones.append(b)
+        for j, b in enumerate(bones):
+            p = CMU_SKELETON.parents[j]
+            if p >= 0:
+                b.parent = bones[p]
+                b.use_connect = False  # heads are placed explicitly; connection would move them
 
     mesh = bpy.data.meshes.new(MESH_NAME)
     mesh.from_pydata(template.vertices.tolist(), [], template.triangles.tolist())
@@ -93,20 +118,10 @@ def rest_matrices(arm: bpy.types.Object) -> np.ndarray:
 
 def pose_basis(rest: np.ndarray, delta: np.ndarray, positions: np.ndarray) -> np.ndarray:
     """(J, 4, 4) pose-bone basis matrices that give armature-space matrices [delta @ rest_rot | position]."""
-    J = len(rest)
-    posed = np.tile(np.eye(4), (J, 1, 1))
+    posed = np.tile(np.eye(4), (len(rest), 1, 1))
     posed[:, :3, :3] = delta @ rest[:, :3, :3]
     posed[:, :3, 3] = positions
-    basis = np.empty_like(posed)
-    inv_rest = np.linalg.inv(rest)
-    inv_posed = np.linalg.inv(posed)
-    for j in range(J):
-        p = CMU_SKELETON.parents[j]
-        if p < 0:
-            basis[j] = inv_rest[j] @ posed[j]
-        else:  # Blender: posed_j = posed_p @ (rest_p^-1 @ rest_j) @ basis_j
-            basis[j] = inv_rest[j] @ rest[p] @ inv_posed[p] @ posed[j]
-    return basis
+    return basis_matrices(rest, posed, CMU_SKELETON.parents)
 
 
 def apply_pose(arm: bpy.types.Object, basis: np.ndarray) -> None:

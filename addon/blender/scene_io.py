@@ -104,7 +104,8 @@ def scene_cameras(scene: bpy.types.Scene) -> list[bpy.types.Object]:
     return sorted(marked or cams, key=lambda o: o.name)
 
 
-def _collection(scene: bpy.types.Scene, name: str) -> bpy.types.Collection:
+def collection(scene: bpy.types.Scene, name: str) -> bpy.types.Collection:
+    """The named collection, created and linked under the scene when missing."""
     coll = bpy.data.collections.get(name)
     if coll is None:
         coll = bpy.data.collections.new(name)
@@ -117,7 +118,7 @@ def new_camera_object(scene: bpy.types.Scene, camera: Camera) -> bpy.types.Objec
     """A new camera object named after ``camera`` (Blender adds a suffix rather than replace anything)."""
     data = bpy.data.cameras.new(camera.name)
     obj = bpy.data.objects.new(camera.name, data)
-    _collection(scene, CAMERA_COLLECTION).objects.link(obj)
+    collection(scene, CAMERA_COLLECTION).objects.link(obj)
     apply_camera(obj, camera)
     return obj
 
