@@ -313,3 +313,61 @@ def load_clip(path: str | Path, fps: float = 25.0, restore_thorax: bool = True, 
         p = CMU_SKELETON.parents[j]
         positions[:, j] = positions[:, p] + glob_world[:, p] @ rest[j]
     return Clip(Path(path).stem, Path(path), fps, positions, glob_world, rest, has)
+
+
+# --------------------------------------------------------------------------- #
+# Proportions
+# --------------------------------------------------------------------------- #
+# The CMU offsets that make up each capture-format segment (the segment ending at the named joint).
+_SEGMENT_OFFSETS = {
+    "thorax": ("LowerBack", "Spine", "Spine1", "Neck", "LeftShoulder", "RightShoulder"),
+    "head": ("Neck1", "Head"),
+    "l_shoulder": ("LeftArm",), "r_shoulder": ("RightArm",),
+    "l_elbow": ("LeftForeArm",), "r_elbow": ("RightForeArm",),
+    "l_wrist": ("LeftHand", "LeftFingerBase", "LeftHandFinger1", "LThumb"),
+    "r_wrist": ("RightHand", "RightFingerBase", "RightHandFinger1", "RThumb"),
+    "l_hip": ("LHipJoint", "LeftUpLeg"), "r_hip": ("RHipJoint", "RightUpLeg"),
+    "l_knee": ("LeftLeg",), "r_knee": ("RightLeg",),
+    "l_ankle": ("LeftFoot", "LeftToeBase"), "r_ankle": ("RightFoot", "RightToeBase"),
+}
+
+
+def rest_positions(rest_offsets: np.ndarray) -> np.ndarray:
+    """(31, 3) the CMU joints in the zero pose, root at the origin."""
+    out = np.zeros((CMU_SKELETON.n_joints, 3))
+    for j in range(1, CMU_SKELETON.n_joints):
+        out[j] = out[CMU_SKELETON.parents[j]] + rest_offsets[j]
+    return out
+
+
+def segment_lengths(rest_offsets: np.ndarray) -> np.ndarray:
+    """(15,) the capture-format segment lengths of a skeleton (FIT_SKELETON order, 0 for the pelvis)."""
+    from .skeleton import FIT_SKELETON, cmu_to_fit
+
+    return FIT_SKELETON.segment_lengths(cmu_to_fit(rest_positions(rest_offsets))[None])[0]
+
+
+def reproportioned(clip: Clip, lengths: np.ndarray, iterations: int = 6) -> Clip:
+    """The same motion (every joint's rotation, the root's path) on a skeleton with other segment lengths.
+
+    ``lengths`` (15,) are capture-format segment lengths; each one scales the CMU offsets along it. The Daz
+    conversions carry a generic figure's offsets (their SOURCE.md), so the database gives them a real subject's
+    proportions this way, and the benchmark's generator varies its bodies' proportions with it.
+    """
+    from .skeleton import FIT_SKELETON
+
+    target = np.asarray(lengths, dtype=np.float64)
+    rest = clip.rest_offsets.copy()
+    for _ in range(iterations):
+        current = segment_lengths(rest)
+        for segment, joints in _SEGMENT_OFFSETS.items():
+            k = FIT_SKELETON.index(segment)
+            if current[k] > 1e-6:
+                for name in joints:
+                    rest[CMU_SKELETON.index(name)] *= target[k] / current[k]
+    positions = np.empty_like(clip.positions)
+    positions[:, 0] = clip.positions[:, 0]
+    for j in range(1, CMU_SKELETON.n_joints):
+        p = CMU_SKELETON.parents[j]
+        positions[:, j] = positions[:, p] + clip.global_rotations[:, p] @ rest[j]
+    return Clip(clip.name, clip.source, clip.fps, positions, clip.global_rotations, rest, clip.has_joint)

@@ -266,3 +266,202 @@ def skin(template: Template, delta: np.ndarray, positions: np.ndarray) -> np.nda
         mats = np.einsum("vj,jab->vab", template.weights, delta[f])
         out[f] = np.einsum("vab,vb->va", mats, template.vertices) + template.weights @ trans
     return out
+
+
+# --------------------------------------------------------------------------- #
+# The template bound to a motion's own skeleton
+# --------------------------------------------------------------------------- #
+# Bones whose joints the posed body puts exactly on the source skeleton's joints (the limbs, the head).
+_LIMB_BONES = ("LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase", "RightUpLeg", "RightLeg", "RightFoot", "RightToeBase",
+               "LeftArm", "LeftForeArm", "LeftHand", "LeftFingerBase", "LeftHandFinger1", "LThumb",
+               "RightArm", "RightForeArm", "RightHand", "RightFingerBase", "RightHandFinger1", "RThumb", "Head")
+# Limb bones stretched to the source's length of the segment to the named child joint.
+_MEASURED = {"LeftUpLeg": "LeftLeg", "LeftLeg": "LeftFoot", "LeftFoot": "LeftToeBase", "RightUpLeg": "RightLeg",
+             "RightLeg": "RightFoot", "RightFoot": "RightToeBase", "LeftArm": "LeftForeArm", "LeftForeArm": "LeftHand",
+             "RightArm": "RightForeArm", "RightForeArm": "RightHand"}
+# The torso keeps the template's shape (scaled to the source's height between hips and shoulders) ...
+_TORSO_BONES = ("Hips", "LowerBack", "Spine", "Spine1")
+# ... and these bones stretch from the torso to where the source puts the hips, the shoulders and the head.
+_CONNECTORS = {"LHipJoint": "LeftUpLeg", "RHipJoint": "RightUpLeg", "LeftShoulder": "LeftArm",
+               "RightShoulder": "RightArm", "Neck": "Neck1", "Neck1": "Head"}
+
+
+def inflated(template: Template, metres: float) -> Template:
+    """The body grown along its vertex normals (clothing, a heavier build); the bones stay."""
+    if metres == 0:
+        return template
+    a, b, c = (template.vertices[template.triangles[:, k]] for k in range(3))
+    face = np.cross(b - a, c - a)
+    normals = np.zeros_like(template.vertices)
+    for k in range(3):
+        np.add.at(normals, template.triangles[:, k], face)
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    return Template(template.vertices + metres * normals, template.triangles, template.weights, template.heads,
+                    template.tails, template.rolls, template.connected)
+
+
+def _rotations_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) minimal rotations taking unit vectors a (N, 3) onto unit vectors b (N, 3)."""
+    from scipy.spatial.transform import Rotation
+
+    axis = np.cross(a, b)
+    s = np.linalg.norm(axis, axis=-1)
+    angle = np.arctan2(s, np.einsum("nk,nk->n", a, b))
+    axis = np.where(s[:, None] > 1e-12, axis / np.maximum(s, 1e-12)[:, None], 0.0)
+    return Rotation.from_rotvec(axis * angle[:, None]).as_matrix()
+
+
+def bind_to_skeleton(template: Template, positions: np.ndarray, global_rotations: np.ndarray,
+                     rest_offsets: np.ndarray, width: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pose the template on a motion's own skeleton: (rotations (F, J, 3, 3), axial scales (F, J), heads (F, J, 3)).
+
+    The source skeleton (``positions`` (F, 31, 3) of the CMU joints, their world ``global_rotations`` relative to
+    the zero pose, and the zero-pose ``rest_offsets``) keeps its proportions and joint placement: every limb bone
+    and the head start exactly at the source's joint, turned like it (the rest alignment maps MakeHuman's A-pose
+    onto the zero pose) and stretched along its axis to the source's segment length. The torso keeps the
+    template's shape, scaled to the source's height from hips to shoulders, and the hip, clavicle and neck bones
+    stretch from it to the source's hips, shoulders and head. ``width`` thickens or thins every bone across its
+    axis (body builds). Each bone b moves a vertex x to ``heads[b] + R_b S_b (x - template.heads[b])``, S_b the
+    stretch by ``scales[b]`` along the bone and ``width`` across it (:func:`skin_bound`).
+    """
+    index = CMU_SKELETON.index
+    parents = CMU_SKELETON.parents
+    F, J = positions.shape[:2]
+    h = template.heads
+    axes = template.tails - template.heads
+    axes /= np.maximum(np.linalg.norm(axes, axis=1, keepdims=True), 1e-9)
+    delta = global_rotations @ rest_alignment(template, rest_offsets)
+    rotations = delta.copy()
+    scales = np.ones((F, J))
+    heads = np.zeros((F, J, 3))
+    rest_positions = np.zeros((J, 3))
+    for j in range(1, J):
+        rest_positions[j] = rest_positions[parents[j]] + rest_offsets[j]
+
+    def mid(p, a, b):
+        return 0.5 * (p[..., index(a), :] + p[..., index(b), :])
+
+    subject_span = np.linalg.norm(mid(rest_positions, "LeftArm", "RightArm") - mid(rest_positions, "LeftUpLeg", "RightUpLeg"))
+    template_span = np.linalg.norm(mid(h, "LeftArm", "RightArm") - mid(h, "LeftUpLeg", "RightUpLeg"))
+    torso = subject_span / max(template_span, 1e-6)
+    # The pelvis goes where the template's hip midpoint lands on the source's.
+    hip_mid = mid(positions, "LeftUpLeg", "RightUpLeg")
+    heads[:, 0] = hip_mid + torso * (delta[:, 0] @ (h[0] - mid(h, "LeftUpLeg", "RightUpLeg")))
+    scales[:, [index(b) for b in _TORSO_BONES]] = torso
+    connector_of = {index(b): index(t) for b, t in _CONNECTORS.items()}
+    limb = {index(b) for b in _LIMB_BONES}
+    measured = {index(b): index(t) for b, t in _MEASURED.items()}
+    for j in range(1, J):
+        p = parents[j]
+        chained = heads[:, p] + scales[:, p, None] * (delta[:, p] @ (h[j] - h[p]))
+        if j in limb and np.linalg.norm(rest_offsets[j]) > 1e-6 or j == index("Head"):
+            heads[:, j] = positions[:, j]
+        elif j == index("Neck1"):  # part-way from the neck to the head, as in the template
+            neck, head = index("Neck"), index("Head")
+            share = np.linalg.norm(h[j] - h[neck]) / max(np.linalg.norm(h[head] - h[j]) + np.linalg.norm(h[j] - h[neck]), 1e-6)
+            heads[:, j] = heads[:, neck] + share * (positions[:, head] - heads[:, neck])
+        else:
+            heads[:, j] = chained
+        if j in measured:
+            tail = measured[j]
+            if np.linalg.norm(rest_offsets[tail]) > 1e-6:
+                scales[:, j] = np.linalg.norm(rest_offsets[tail]) / max(np.linalg.norm(h[tail] - h[j]), 1e-6)
+            else:  # a source without toes
+                scales[:, j] = scales[:, p]
+        elif j in limb and j != index("Head"):  # hands, fingers, toes: their parent's stretch
+            scales[:, j] = scales[:, p]
+    for j, target in sorted(connector_of.items()):
+        want = (positions[:, target] if target != index("Neck1") else None)
+        if want is None:  # Neck: towards the Neck1 head placed above
+            want = heads[:, target]
+        span = want - heads[:, j]
+        length = np.linalg.norm(span, axis=1)
+        rest_length = max(np.linalg.norm(h[target] - h[j]), 1e-6)
+        direction = span / np.maximum(length, 1e-9)[:, None]
+        rotations[:, j] = _rotations_between(np.einsum("nab,b->na", delta[:, j], axes[j]), direction) @ delta[:, j]
+        scales[:, j] = length / rest_length
+    return rotations, scales, heads
+
+
+def bone_stretch(template: Template, scales: np.ndarray, width: float = 1.0) -> np.ndarray:
+    """(..., J, 3, 3) per-bone stretch: ``scales`` along each template bone's axis, ``width`` across it."""
+    axes = template.tails - template.heads
+    axes /= np.maximum(np.linalg.norm(axes, axis=1, keepdims=True), 1e-9)
+    outer = axes[:, :, None] * axes[:, None, :]
+    return width * np.eye(3) + (np.asarray(scales)[..., None, None] - width) * outer
+
+
+def skin_bound(template: Template, rotations: np.ndarray, scales: np.ndarray, heads: np.ndarray,
+               width: float = 1.0) -> np.ndarray:
+    """Linear blend skinning with stretched bones (:func:`bind_to_skeleton`): (F, V, 3) posed vertices."""
+    linear = rotations @ bone_stretch(template, scales, width)  # (F, J, 3, 3)
+    F = len(linear)
+    out = np.empty((F, len(template.vertices), 3))
+    weights = template.weights.astype(np.float64)
+    for f in range(F):
+        trans = heads[f] - np.einsum("jab,jb->ja", linear[f], template.heads)
+        mats = np.einsum("vj,jab->vab", weights, linear[f])
+        out[f] = np.einsum("vab,vb->va", mats, template.vertices) + weights @ trans
+    return out
+
+
+# Fitted joints the limb bones start at, and the fitted joint their stretch reaches.
+_FIT_LIMBS = {"LeftUpLeg": ("l_hip", "l_knee"), "LeftLeg": ("l_knee", "l_ankle"), "LeftFoot": ("l_ankle", None),
+              "RightUpLeg": ("r_hip", "r_knee"), "RightLeg": ("r_knee", "r_ankle"), "RightFoot": ("r_ankle", None),
+              "LeftArm": ("l_shoulder", "l_elbow"), "LeftForeArm": ("l_elbow", "l_wrist"), "LeftHand": ("l_wrist", None),
+              "RightArm": ("r_shoulder", "r_elbow"), "RightForeArm": ("r_elbow", "r_wrist"), "RightHand": ("r_wrist", None),
+              "Head": ("head", None)}
+_FIT_CONNECTORS = {"LHipJoint": "l_hip", "RHipJoint": "r_hip", "LeftShoulder": "l_shoulder", "RightShoulder": "r_shoulder"}
+
+
+def bind_to_fit(template: Template, fit_positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pose the template on fitted capture-format joints (F, 15, 3) in the fit's own proportions:
+    (rotations (F, J, 3, 3), axial scales (F, J), heads (F, J, 3)) for :func:`skin_bound`.
+
+    :func:`pose_from_fit` turns the bones; then every limb bone starts at its fitted joint and stretches to the
+    next one, the hip and clavicle bones stretch from the torso to the fitted hips and shoulders, and the neck to
+    the fitted head, as :func:`bind_to_skeleton` does for a motion's own skeleton. Label images and billboards of
+    a player with long thighs then show long thighs.
+    """
+    fit_positions = np.asarray(fit_positions, dtype=np.float64)
+    delta, chain = pose_from_fit(template, fit_positions)
+    F, J = delta.shape[:2]
+    index = CMU_SKELETON.index
+    fit = FIT_SKELETON.index
+    h = template.heads
+    axes = template.tails - template.heads
+    axes /= np.maximum(np.linalg.norm(axes, axis=1, keepdims=True), 1e-9)
+    rotations = delta.copy()
+    scales = np.ones((F, J))
+    heads = chain.copy()
+    child_of = {"LeftUpLeg": "LeftLeg", "LeftLeg": "LeftFoot", "RightUpLeg": "RightLeg", "RightLeg": "RightFoot",
+                "LeftArm": "LeftForeArm", "LeftForeArm": "LeftHand", "RightArm": "RightForeArm", "RightForeArm": "RightHand"}
+    for j in range(1, J):
+        name = CMU_SKELETON.joints[j]
+        p = CMU_SKELETON.parents[j]
+        if name in _FIT_LIMBS:
+            start, end = _FIT_LIMBS[name]
+            heads[:, j] = fit_positions[:, fit(start)]
+            if end is not None:
+                span = np.linalg.norm(fit_positions[:, fit(end)] - fit_positions[:, fit(start)], axis=1)
+                scales[:, j] = span / max(np.linalg.norm(h[index(child_of[name])] - h[j]), 1e-6)
+        elif name not in _FIT_CONNECTORS and name not in ("Neck", "Neck1") and p >= 0 and CMU_SKELETON.joints[p] in _FIT_LIMBS:
+            # fingers, thumbs and toes ride on their (moved) parent
+            heads[:, j] = heads[:, p] + delta[:, p] @ (h[j] - h[p])
+    for name, joint in list(_FIT_CONNECTORS.items()) + [("Neck", "head")]:
+        j = index(name)
+        want = fit_positions[:, fit(joint)]
+        span = want - heads[:, j]
+        length = np.linalg.norm(span, axis=1)
+        target_bone = {"Neck": "Head"}.get(name, {"LHipJoint": "LeftUpLeg", "RHipJoint": "RightUpLeg",
+                                                  "LeftShoulder": "LeftArm", "RightShoulder": "RightArm"}.get(name))
+        rest_length = max(np.linalg.norm(h[index(target_bone)] - h[j]), 1e-6)
+        direction = span / np.maximum(length, 1e-9)[:, None]
+        rotations[:, j] = _rotations_between(np.einsum("nab,b->na", delta[:, j], axes[j]), direction) @ delta[:, j]
+        scales[:, j] = length / rest_length
+    # Neck1 sits on the stretched neck, as in the template
+    n1 = index("Neck1")
+    heads[:, n1] = heads[:, index("Neck")] + scales[:, index("Neck"), None] * (rotations[:, index("Neck")] @ (h[n1] - h[index("Neck")]))
+    rotations[:, n1] = rotations[:, index("Neck")]
+    scales[:, n1] = scales[:, index("Neck")]
+    return rotations, scales, heads
