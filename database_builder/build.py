@@ -24,9 +24,9 @@ if str(REPO) not in sys.path:
 # bpy must not write into ~/.config/blender; set before bpy is imported (by addon.blender).
 os.environ.setdefault("BLENDER_USER_RESOURCES", str(REPO / ".cache" / "blender-user"))
 
-from addon.blender.database_build import (DEFAULT_CLIPS, BuildConfig, append_result, build_database,  # noqa: E402
-                                           default_database_path)
-from addon.cli import TextProgress  # noqa: E402
+from addon.blender.database_build import (BUILDS, DEFAULT_CLIPS, BuildConfig, append_result,  # noqa: E402
+                                           build_database, default_database_path)
+from addon.core.progress import TextProgress  # noqa: E402
 from addon.core.errors import SpacetimeError  # noqa: E402
 
 
@@ -35,8 +35,17 @@ def main(argv=None) -> int:
     parser.add_argument("--clips", nargs="*", default=None, help="BVH files (default: every shipped clip)")
     parser.add_argument("--exclude", nargs="*", default=[], help="clip names to leave out (held-out subjects), e.g. 09_* 02_01")
     parser.add_argument("--fps", type=float, default=25.0, choices=[25.0, 30.0, 50.0])
-    parser.add_argument("--azimuths", type=int, default=12)
-    parser.add_argument("--elevations", default="12,28", help="degrees, comma-separated")
+    parser.add_argument("--azimuths", type=int, default=BuildConfig.azimuths, help="views around the player")
+    parser.add_argument("--elevations", default=",".join(f"{e:g}" for e in BuildConfig.elevations),
+                        help="view elevations in degrees, comma-separated")
+    parser.add_argument("--binding", choices=["skeleton", "template"], default=BuildConfig.binding,
+                        help="skeleton: each clip's own proportions (default); template: the template's")
+    parser.add_argument("--no-mirror", action="store_true", help="leave out the mirrored motions")
+    parser.add_argument("--builds", default=",".join(BuildConfig.builds),
+                        help=f"body builds, one per clip in turn (of {', '.join(BUILDS)})")
+    parser.add_argument("--prune-mm", type=float, default=BuildConfig.prune_mm,
+                        help="leave out poses within this RMS joint distance of a pose kept elsewhere (0: keep all)")
+    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="render clips in this many processes")
     parser.add_argument("--out", type=Path, default=None, help="default: .cache/databases/default.stpdb")
     parser.add_argument("--work", type=Path, default=None)
     parser.add_argument("--force", action="store_true", help="rebuild even when up to date")
@@ -62,11 +71,13 @@ def main(argv=None) -> int:
         print("error: no clips to build from", file=sys.stderr)
         return 2
     config = BuildConfig(clips=expanded, fps=args.fps, azimuths=args.azimuths,
-                         elevations=tuple(float(e) for e in args.elevations.split(",")))
+                         elevations=tuple(float(e) for e in args.elevations.split(",")), binding=args.binding,
+                         mirror=not args.no_mirror, builds=tuple(b for b in args.builds.split(",") if b),
+                         prune_mm=args.prune_mm)
     out = args.out or default_database_path()
     try:
         build_database(config, out, args.work, args.force, progress=TextProgress(f"building {out.name}"),
-                       log=lambda line: print(line, file=sys.stderr))
+                       log=lambda line: print(line, file=sys.stderr), jobs=args.jobs)
     except SpacetimeError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -49,12 +49,20 @@ class Query:
 class Matcher:
     """Evaluates queries against a database; keeps the unpacked database in float32 chunks."""
 
-    def __init__(self, db: PoseDatabase, chunk: int = 1 << 16, cache_limit_bytes: int = 1 << 30):
+    def __init__(self, db: PoseDatabase, chunk: int = 1 << 16, cache_limit_bytes: int = 1 << 30,
+                 exhaustive: bool = False):
+        from .index import SilhouetteIndex
+
         self.db = db
         self.chunk = chunk
         self.n_entries = db.n_entries
         self._cache = {} if self.n_entries * GRID_CELLS * 4 <= cache_limit_bytes else None
         self.nonempty = np.asarray(db.bits).any(axis=1)  # entries whose body left the render are never matched
+        self.index = SilhouetteIndex.of(db)
+        self.exhaustive = exhaustive  # scan every entry even where the database has an index
+        pose_of_clip = np.asarray(db.clip_of_pose)
+        self._pose_frame = np.asarray(db.frame_of_pose).astype(np.int64)
+        self._pose_len = np.asarray(db.clip_n_poses)[pose_of_clip].astype(np.int64)
 
     def _matrix(self, start: int) -> np.ndarray:
         if self._cache is not None and start in self._cache:
@@ -88,11 +96,14 @@ class Matcher:
         return out
 
     def window_errors(self, rows: np.ndarray, present: np.ndarray, window: int = DEFAULT_WINDOW,
-                      start: int = 0, halo: int = 0) -> np.ndarray:
+                      start: int = 0, halo: int = 0, stride: int = 1) -> np.ndarray:
         """Eq. 1 for every query frame and entry: (T, E'), +inf where no window term is usable.
 
         ``rows`` cover entries [start - halo, start - halo + rows.shape[1]); the
         result covers the same range less ``halo`` entries at both ends (all of it when halo is 0).
+        The database neighbour i frames on pairs with the query frame ``i * stride`` frames on (a capture at
+        twice the database's frame rate matches with stride 2). A neighbour that does not exist, or whose
+        silhouette is empty (the body left the render), is a missing term: its weight is zero, not its error.
         """
         T, width = rows.shape
         first = start - halo
@@ -105,10 +116,11 @@ class Matcher:
         pose_len = np.asarray(self.db.clip_n_poses)[np.asarray(self.db.clip_of_pose)[pose]]
         total = np.zeros((T, width), np.float32)
         weight = np.zeros((T, width), np.float32)
-        finite_rows = np.where(np.isfinite(rows), rows, 0.0).astype(np.float32)
+        finite = np.isfinite(rows)
+        finite_rows = np.where(finite, rows, 0.0).astype(np.float32)
         for k, i in enumerate(range(-half, half + 1)):
             has_neighbour = (pose_frame + i >= 0) & (pose_frame + i < pose_len)  # (width,)
-            t_src = np.arange(T) + i
+            t_src = np.arange(T) + i * stride
             t_ok = (t_src >= 0) & (t_src < T)
             t_ok[t_ok] &= present[t_src[t_ok]]
             if not t_ok.any():
@@ -118,8 +130,9 @@ class Matcher:
             lo, hi = max(0, -shift), min(width, width - shift)
             targets = np.nonzero(t_ok)[0]
             mask = has_neighbour[lo:hi].astype(np.float32) * theta[k]
-            total[targets, lo:hi] += finite_rows[t_src[targets]][:, lo + shift:hi + shift] * mask
-            weight[targets, lo:hi] += mask
+            usable = finite[t_src[targets]][:, lo + shift:hi + shift] * mask
+            total[targets, lo:hi] += finite_rows[t_src[targets]][:, lo + shift:hi + shift] * usable
+            weight[targets, lo:hi] += usable
         with np.errstate(invalid="ignore", divide="ignore"):
             out = np.where(weight > 0, total / np.maximum(weight, 1e-12), np.inf)
         out[:, ~self.nonempty[first:first + width]] = np.inf
@@ -128,13 +141,15 @@ class Matcher:
         return core.astype(np.float32)
 
     def candidates(self, query: Query, window: int = DEFAULT_WINDOW, count: int = 64,
-                   block: int = 1 << 17) -> tuple[np.ndarray, np.ndarray]:
+                   block: int = 1 << 17, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """The ``count`` best entries per query frame under eq. 1: (T, count) indices and costs, best first.
 
-        The database is scanned in blocks (with a halo of window neighbours),
-        so memory stays bounded by T x block whatever the database size. Ties
+        A database with an index (:mod:`.index`) is searched through it; a small one is scanned in blocks
+        (with a halo of window neighbours), so memory stays bounded by T x block whatever its size. Ties
         break on the lower entry index; -1 / +inf pad frames with fewer usable entries.
         """
+        if self.index is not None and not self.exhaustive:
+            return self._indexed_candidates(query, window, count, stride)
         T = len(query.present)
         halo = (window // 2) * self.db.n_views if window > 1 else 0
         best_idx = np.full((T, 0), -1, np.int64)
@@ -146,7 +161,7 @@ class Matcher:
             if window > 1:
                 padded = np.full((T, (stop - start) + 2 * halo), np.nan, np.float32)
                 padded[:, lo - (start - halo):hi - (start - halo)] = rows
-                errors = self._window_padded(padded, query.present, window, start, halo)
+                errors = self._window_padded(padded, query.present, window, start, halo, stride)
             else:
                 errors = np.where(np.isfinite(rows), rows, np.inf)
             idx = np.arange(start, stop)
@@ -154,19 +169,123 @@ class Matcher:
             part = np.argpartition(errors, m - 1, axis=1)[:, :m]
             best_idx = np.concatenate([best_idx, idx[part]], axis=1)
             best_cost = np.concatenate([best_cost, np.take_along_axis(errors, part, axis=1)], axis=1)
-        order = np.lexsort((best_idx, best_cost), axis=1)[:, :count]
-        idx = np.take_along_axis(best_idx, order, axis=1)
-        cost = np.take_along_axis(best_cost, order, axis=1)
-        idx[~np.isfinite(cost)] = -1
-        return idx, cost
+        return _ranked(best_idx, best_cost, count)
 
-    def _window_padded(self, padded: np.ndarray, present: np.ndarray, window: int, start: int, halo: int) -> np.ndarray:
+    def _row_errors(self, query: Query, rows: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        """(len(frames), len(rows)) exact d_t(e) of the given entries against the given query frames
+        (NaN for an absent frame, +inf for an empty entry)."""
+        q = query.grids[frames].reshape(len(frames), GRID_CELLS).astype(np.float32)
+        v = query.valid[frames].reshape(len(frames), GRID_CELLS).astype(np.float32)
+        n_valid = v.sum(axis=1)
+        block = unpack(np.asarray(self.db.bits)[rows]).reshape(len(rows), GRID_CELLS).astype(np.float32)
+        out = (block @ (v - 2.0 * v * q).T).T + (v * q).sum(axis=1)[:, None]
+        usable = query.present[frames] & (n_valid > 0)
+        out[usable] /= n_valid[usable, None]
+        out[~usable] = np.nan
+        out[:, ~self.nonempty[rows]] = np.inf
+        return out
+
+    def _indexed_candidates(self, query: Query, window: int, count: int, stride: int, frame_block: int = 16,
+                            rerank: int = 128, union: bool = True, neighbour_shortlist: int = 768):
+        """Eq. 1 over the index's survivors (see :mod:`.index`).
+
+        Candidates of frame t: every window frame's shortlist moved back to t. They are ranked by the windowed
+        PCA distance (a cheap stand-in for eq. 1), and the best ``rerank`` of them get the exact eq. 1.
+        """
+        T = len(query.present)
+        V = self.db.n_views
+        half = window // 2 if window > 1 else 0
+        theta = gaussian_weights(window) if window > 1 else np.ones(1)
+        offsets = np.arange(-half, half + 1)
+        pose_frame = self._pose_frame
+        pose_len = self._pose_len
+        z = self.index.project(query.grids, query.valid)
+        lists = self.index.shortlists(z, query.present)
+        best_idx = np.full((T, count), -1, np.int64)
+        best_cost = np.full((T, count), np.inf, np.float32)
+
+        def shifted(entries, k):  # entries + k frames (same clip and view), and which exist
+            p = entries // V
+            ok = (pose_frame[p] + k >= 0) & (pose_frame[p] + k < pose_len[p])
+            return entries + k * V, ok
+
+        def window_sum(t, c, term):  # eq. 1's weighted mean over the window of term(query frame, entries)
+            total = np.zeros(len(c), np.float32)
+            weight = np.zeros(len(c), np.float32)
+            for k, i in enumerate(offsets):
+                s = t + i * stride
+                if not (0 <= s < T and query.present[s]):
+                    continue
+                fwd, ok = shifted(c, i)
+                e = term(s, np.where(ok, fwd, c))
+                use = ok & np.isfinite(e) & self.nonempty[np.where(ok, fwd, c)]
+                total += np.where(use, e, 0.0) * theta[k]
+                weight += use * theta[k]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                return np.where(weight > 0, total / np.maximum(weight, 1e-12), np.inf)
+
+        for b0 in range(0, T, frame_block):
+            b1 = min(T, b0 + frame_block)
+            cands = {}
+            for t in range(b0, b1):
+                if not query.present[t]:
+                    continue
+                parts = []
+                for i in (offsets if union else [0]):
+                    s = t + i * stride
+                    if 0 <= s < T and len(lists[s]):
+                        # the other frames' survivors, best first, moved back to frame t
+                        survivors = lists[s] if i == 0 else lists[s][:neighbour_shortlist]
+                        back, ok = shifted(survivors, -i)
+                        parts.append(back[ok])
+                if not parts:
+                    continue
+                c = np.unique(np.concatenate(parts))
+                if len(c) > rerank:
+                    approx = window_sum(t, c, lambda s, e: self.index.distances(z[s], e))
+                    c = np.sort(c[np.argpartition(approx, rerank - 1)[:rerank]])
+                cands[t] = c
+            if not cands:
+                continue
+            needed = []
+            for t, c in cands.items():
+                for i in offsets:
+                    fwd, ok = shifted(c, i)
+                    needed.append(fwd[ok])
+            rows = np.unique(np.concatenate(needed))
+            qf = np.arange(max(0, b0 - half * stride), min(T, b1 + half * stride))
+            errors = self._row_errors(query, rows, qf)  # (len(qf), len(rows))
+            for t, c in cands.items():
+                cost = window_sum(t, c, lambda s, e: errors[s - qf[0], np.searchsorted(rows, e).clip(0, len(rows) - 1)])
+                cost[~self.nonempty[c]] = np.inf
+                idx, cst = _ranked(c[None], cost[None].astype(np.float32), count)
+                best_idx[t, :idx.shape[1]] = idx[0]
+                best_cost[t, :idx.shape[1]] = cst[0]
+        best_idx[~np.isfinite(best_cost)] = -1
+        return best_idx, best_cost
+
+    def _window_padded(self, padded: np.ndarray, present: np.ndarray, window: int, start: int, halo: int,
+                       stride: int = 1) -> np.ndarray:
         """window_errors over a block whose halo may run past the database's ends (those columns are NaN)."""
         first = start - halo
         clip_lo, clip_hi = max(0, first), min(self.n_entries, first + padded.shape[1])
         # evaluate on the in-range part; the window never reads past a clip, so the NaN padding is never used
-        inner = self.window_errors(padded[:, clip_lo - first:clip_hi - first], present, window, start=clip_lo, halo=0)
+        inner = self.window_errors(padded[:, clip_lo - first:clip_hi - first], present, window, start=clip_lo, halo=0,
+                                   stride=stride)
         return inner[:, start - clip_lo:start - clip_lo + (padded.shape[1] - 2 * halo)]
+
+
+def _ranked(idx: np.ndarray, cost: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``count`` best (lowest cost, then lowest index) of candidate rows (T, N); -1 / +inf pad."""
+    order = np.lexsort((idx, cost), axis=1)[:, :count]
+    idx = np.take_along_axis(idx, order, axis=1)
+    cost = np.take_along_axis(cost, order, axis=1)
+    idx = np.where(np.isfinite(cost), idx, -1)
+    if idx.shape[1] < count:
+        pad = count - idx.shape[1]
+        idx = np.concatenate([idx, np.full((len(idx), pad), -1, np.int64)], axis=1)
+        cost = np.concatenate([cost, np.full((len(cost), pad), np.inf, np.float32)], axis=1)
+    return idx, cost
 
 
 def top_hypotheses(candidates: np.ndarray, costs: np.ndarray, db: PoseDatabase, k: int = 2,
