@@ -38,7 +38,7 @@ import numpy as np
 from .camera import Camera
 from .joints import frame_runs as segments
 from .skeleton import FIT_JOINTS, FIT_SKELETON
-from .template import Template, pose_from_fit, skin
+from .template import Template, bind_to_fit, skin_bound
 
 LAMBDA_DB = 0.15
 LAMBDA_T = 0.3
@@ -57,6 +57,11 @@ _BONE_PART = {
     "RightUpLeg": 9, "RightLeg": 10, "RightFoot": 10, "RightToeBase": 10,
 }
 FLIPS = ((False, False), (True, False), (False, True), (True, True))  # (arms swapped, legs swapped)
+# The labellings the sequence chooses among: arms, legs and the torso (shoulders and hips) each swapped or not.
+# All three swapped is the whole-body mirror: the same points facing the other way, what a silhouette seen
+# from the front or from the back cannot tell apart.
+LABELLINGS = tuple((torso, arms, legs) for torso in (False, True) for arms in (False, True) for legs in (False, True))
+_TORSO_PAIRS = [(FIT_JOINTS.index(a), FIT_JOINTS.index(b)) for a, b in (("l_shoulder", "r_shoulder"), ("l_hip", "r_hip"))]
 
 
 def vertex_parts(template: Template) -> np.ndarray:
@@ -68,9 +73,8 @@ def vertex_parts(template: Template) -> np.ndarray:
 
 
 def posed_vertices(template: Template, positions: np.ndarray) -> np.ndarray:
-    """(F, V, 3) template vertices skinned to capture-format poses (F, 15, 3)."""
-    delta, joints = pose_from_fit(template, positions)
-    return skin(template, delta, joints)
+    """(F, V, 3) template vertices skinned to capture-format poses (F, 15, 3), in the poses' own proportions."""
+    return skin_bound(template, *bind_to_fit(template, positions))
 
 
 def splat_labels(vertices: np.ndarray, parts: np.ndarray, camera: Camera, shift, box) -> np.ndarray:
@@ -133,27 +137,61 @@ def swap(positions: np.ndarray, arms: bool, legs: bool) -> np.ndarray:
     return FIT_SKELETON.swap_limbs(positions, arms=arms, legs=legs)
 
 
+def relabel(positions: np.ndarray, torso: bool, arms: bool, legs: bool) -> np.ndarray:
+    """Poses (..., 15, 3) with the shoulders and hips, the arms and/or the legs exchanged left for right."""
+    out = swap(positions, arms, legs)
+    if torso:
+        for a, b in _TORSO_PAIRS:
+            out[..., [a, b], :] = out[..., [b, a], :]
+    return out
+
+
 _ARM_JOINTS = [FIT_JOINTS.index(j) for j in ("l_elbow", "l_wrist", "r_elbow", "r_wrist")]
 _LEG_JOINTS = [FIT_JOINTS.index(j) for j in ("l_knee", "l_ankle", "r_knee", "r_ankle")]
 
 
 class PosePrior:
-    """E_DB (eq. 3): angle-space distance to the nearest database pose, through a KD-tree."""
+    """E_DB (eq. 3): angle-space distance to the nearest database pose.
+
+    The swings live in 28 dimensions, where a KD-tree visits most of its leaves anyway (measured: 2.6 ms per
+    query on 35k poses); a blocked float32 matrix product finds the nearest pose of thousands of queries at once
+    (about 40x faster here). Above MAX_POSES poses every k-th database frame stands for its neighbours.
+    """
+
+    MAX_POSES = 12000
 
     def __init__(self, swings: np.ndarray):
-        from scipy.spatial import cKDTree
-
-        self.tree = cKDTree(swings.reshape(len(swings), -1))
+        flat = np.asarray(swings, dtype=np.float64).reshape(len(swings), -1)
+        if len(flat) > self.MAX_POSES:
+            # consecutive database frames are a few hundredths of a radian apart: every k-th keeps the coverage
+            flat = flat[::-(-len(flat) // self.MAX_POSES)]
+        self.swings = flat
+        self.points = flat.astype(np.float32)
+        self.sq = (self.points ** 2).sum(axis=1)
 
     @classmethod
     def from_database(cls, db) -> "PosePrior":
-        return cls(np.asarray(db.pose_swing, dtype=np.float64))
+        return cls(np.asarray(db.pose_swing, dtype=np.float64)[:, 1:])
+
+    def nearest(self, swings: np.ndarray, block: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+        """(distances (N,), indices (N,)) of the nearest database swings to ``swings`` (N, 28)."""
+        q = np.asarray(swings, dtype=np.float64).reshape(len(swings), -1)
+        dist = np.empty(len(q))
+        idx = np.empty(len(q), np.int64)
+        for start in range(0, len(q), block):
+            part = q[start:start + block].astype(np.float32)
+            d2 = self.sq[None] - 2.0 * part @ self.points.T  # |q|^2 added after the minimum
+            k = np.argmin(d2, axis=1)
+            idx[start:start + len(part)] = k
+            # the exact distance of the winner, in float64
+            diff = q[start:start + len(part)] - self.swings[k]
+            dist[start:start + len(part)] = np.sqrt((diff ** 2).sum(axis=1))
+        return dist, idx
 
     def distance(self, positions: np.ndarray) -> np.ndarray:
         """(F,) distance of each pose's swing angles to the nearest database pose (radians, Euclidean)."""
-        swings = FIT_SKELETON.inverse(positions).swing
-        d, _ = self.tree.query(swings.reshape(len(swings), -1))
-        return d
+        swings = FIT_SKELETON.inverse(positions).swing[:, 1:]
+        return self.nearest(swings)[0]
 
 
 @dataclass
@@ -163,9 +201,13 @@ class ConsistencyResult:
     flips: np.ndarray  # (F, 2) bool: arms, legs swapped relative to the initial stage
     criterion: list[str]  # per frame: "start", "flow", "temporal"; then "+global" where the global step flipped
     energies: dict = field(default_factory=dict)
+    chosen: np.ndarray | None = None  # (F,) which of the initial stage's candidates each frame took (0: its best)
 
     def extra(self) -> dict:
-        return {"flips_vs_initial": self.flips.astype(int).tolist(), "criterion": self.criterion, "global": self.energies}
+        out = {"flips_vs_initial": self.flips.astype(int).tolist(), "criterion": self.criterion, "global": self.energies}
+        if self.chosen is not None:
+            out["candidate"] = np.asarray(self.chosen).astype(int).tolist()
+        return out
 
 
 def _motion(a: np.ndarray, b: np.ndarray, joints) -> float:
@@ -268,11 +310,135 @@ def flow_pair_costs(frames, positions, cameras, shifts, seen, template, footage,
     return out
 
 
+@dataclass
+class ConsistencyWeights:
+    """Weights of the sequence labelling (eq. 2 with the local evidence): every term is made dimensionless by a
+    typical size, so that a weight of 1 means "one typical unit of this term".
+
+    * ``t``: E_t, the triangulation error of the chosen combination (per 0.01 = 1 px at a 100 px player);
+    * ``db``: E_DB (eq. 3), radians of angle-space distance to the nearest database pose (per 0.3 rad);
+    * ``motion``: how far the body moves between frames, joints relative to the pelvis and the pelvis itself
+      (per 0.03 m, a walk's typical step from frame to frame at 25 fps);
+    * ``heading``: a moving player mostly faces where he goes: 1 - cos of the angle between the torso's facing
+      and the direction of travel, where the player moves faster than 0.6 m/s.
+    """
+
+    t: float = 1.0
+    db: float = 0.5
+    motion: float = 1.0
+    heading: float = 0.5
+    flow: float = 1.0
+
+
+SCALE_T, SCALE_DB, SCALE_MOTION = 0.01, 0.3, 0.03
+MOVING_M_S = 0.6
+
+
+def facing(positions: np.ndarray) -> np.ndarray:
+    """(..., 2) unit horizontal direction the torso faces (left hip minus right hip, crossed with up)."""
+    lateral = positions[..., FIT_JOINTS.index("l_hip"), :] - positions[..., FIT_JOINTS.index("r_hip"), :]
+    lateral = lateral + positions[..., FIT_JOINTS.index("l_shoulder"), :] - positions[..., FIT_JOINTS.index("r_shoulder"), :]
+    f = np.stack([lateral[..., 1], -lateral[..., 0]], axis=-1)  # lateral x up, horizontal part
+    return f / np.maximum(np.linalg.norm(f, axis=-1, keepdims=True), 1e-9)
+
+
+def travel_directions(frames: np.ndarray, pelvis: np.ndarray, fps: float, half: int = 3) -> np.ndarray:
+    """(F, 2) unit direction of travel where the pelvis moves faster than MOVING_M_S (zeros elsewhere), from a
+    track smoothed over +-``half`` frames."""
+    F = len(frames)
+    out = np.zeros((F, 2))
+    for seg in segments(frames):
+        idx = np.arange(seg.start, seg.stop)
+        if len(idx) < 3:
+            continue
+        xy = pelvis[idx, :2]
+        for k, t in enumerate(idx):
+            a, b = max(0, k - half), min(len(idx) - 1, k + half)
+            if b == a:
+                continue
+            v = (xy[b] - xy[a]) * fps / (frames[idx[b]] - frames[idx[a]])
+            speed = np.linalg.norm(v)
+            if speed > MOVING_M_S:
+                out[t] = v / speed
+    return out
+
+
+def _motion_costs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(A, B) mean distance (m) the joints move from poses a (A, 15, 3) to poses b (B, 15, 3), each relative to
+    its pelvis, plus the pelvis's own move."""
+    ra, rb = a - a[:, :1], b - b[:, :1]
+    rel = np.linalg.norm(ra[:, None] - rb[None], axis=-1).mean(axis=-1)
+    root = np.linalg.norm(a[:, None, 0] - b[None, :, 0], axis=-1)
+    return rel + root
+
+
+def choose_sequence(frames, candidates: np.ndarray, errors: np.ndarray, prior: "PosePrior", weights: ConsistencyWeights,
+                    fps: float = 25.0, pair_costs=None):
+    """Per frame the candidate combination and the labelling (arms, legs swapped) that together minimise, over
+    each segment (Viterbi), the unary terms (E_t, E_DB, heading) plus the motion between frames.
+
+    ``candidates`` (F, M, 15, 3) and ``errors`` (F, M) come from the initial stage (NaN / +inf: no candidate).
+    ``pair_costs`` optionally add flow evidence per frame pair and relative flip. Returns (choice (F,),
+    states (F, 3) bool: torso, arms, legs swapped (:data:`LABELLINGS`), how (F,) the evidence that linked each
+    frame to the previous one).
+    """
+    F, M = errors.shape
+    L = len(LABELLINGS)
+    choice = np.zeros(F, np.int64)
+    states = np.zeros((F, 3), bool)
+    how = ["temporal"] * F
+    if F == 0:
+        return choice, states, how
+    flat = np.stack([relabel(candidates[:, m], *lab) for m in range(M) for lab in LABELLINGS], axis=1)  # (F, M*L, 15, 3)
+    valid = np.repeat(np.isfinite(errors), L, axis=1) & np.all(np.isfinite(flat), axis=(2, 3))
+    e_t = np.repeat(np.where(np.isfinite(errors), errors, 0.0), L, axis=1)
+    safe = np.where(valid[..., None, None], flat, 0.0)
+    e_db = prior.distance(safe.reshape(-1, 15, 3)).reshape(F, M * L)
+    best = np.where(np.isfinite(errors[:, 0])[:, None, None], candidates[:, 0], 0.0)
+    travel = travel_directions(np.asarray(frames), best[:, 0], fps)
+    heading = 1.0 - np.einsum("fsk,fk->fs", facing(safe), travel)
+    heading[np.linalg.norm(travel, axis=1) == 0] = 0.0
+    unary = weights.t * e_t / SCALE_T + weights.db * e_db / SCALE_DB + weights.heading * heading
+    unary[~valid] = np.inf
+    # the relative (arms, legs) flip between two labellings, for the flow evidence
+    rel_flip = np.array([[FLIPS.index((a[1] ^ b[1], a[2] ^ b[2])) for b in LABELLINGS] for a in LABELLINGS])
+    for seg in segments(frames):
+        idx = list(range(seg.start, seg.stop))
+        n = len(idx)
+        cost = unary[idx[0]].copy()
+        back = np.zeros((n, M * L), np.int64)
+        for k in range(1, n):
+            a, b = idx[k - 1], idx[k]
+            pair = weights.motion * _motion_costs(safe[a], safe[b]) / SCALE_MOTION
+            evidence = pair_costs.get((a, b)) if pair_costs else None
+            if evidence is not None:
+                table = np.array([evidence[f] for f in FLIPS])
+                pair = pair + weights.flow * table[np.tile(rel_flip, (M, M))]
+                how[b] = "flow"
+            total = cost[:, None] + pair
+            back[k] = np.argmin(total, axis=0)
+            cost = total[back[k], np.arange(M * L)] + unary[b]
+        state = int(np.argmin(cost))
+        for k in range(n - 1, -1, -1):
+            choice[idx[k]], lab = divmod(state, L)
+            states[idx[k]] = LABELLINGS[lab]
+            state = back[k, state] if k > 0 else state
+        how[seg.start] = "start"
+    return choice, states, how
+
+
 def make_consistent(frames: np.ndarray, positions: np.ndarray, error: np.ndarray, cameras: list[Camera],
                     shifts: np.ndarray, seen: np.ndarray, template: Template, prior: PosePrior, footage=None,
                     lambda_db: float = LAMBDA_DB, lambda_t: float = LAMBDA_T, evidence: str = "temporal",
-                    lambda_flow: float = 0.3) -> ConsistencyResult:
+                    lambda_flow: float = 0.3, candidates: np.ndarray | None = None,
+                    candidate_error: np.ndarray | None = None, weights: ConsistencyWeights | None = None,
+                    fps: float = 25.0) -> ConsistencyResult:
     """Consistent left/right labelling of one player's initial poses.
+
+    With ``candidates`` (the initial stage's best combinations per frame, (F, M, 15, 3), and their E_t) the
+    sequence also chooses among them (:func:`choose_sequence`): a flip in one camera alone, or a front/back
+    confusion, is another combination, not a relabelling of the 3D joints. Without them only the labelling of
+    ``positions`` is chosen (:func:`label_sequence`, the paper's eq. 2 over segments).
 
     ``evidence`` "flow" adds the optical-flow votes of the cameras with
     footage (``footage(camera_index, frame)`` returns an RGB image or None) to
@@ -287,15 +453,26 @@ def make_consistent(frames: np.ndarray, positions: np.ndarray, error: np.ndarray
     use_flow = evidence == "flow" and footage is not None
     pair_costs = flow_pair_costs(frames, positions, cameras, shifts, seen, template, footage, lambda_t, lambda_flow) \
         if use_flow else {}
-    states, how = label_sequence(frames, positions, prior, pair_costs, lambda_db, lambda_t)
-    out = np.stack([swap(p, *st) for p, st in zip(positions, states)]) if len(positions) else positions.copy()
+    chosen = np.zeros(len(frames), np.int64)
+    if candidates is not None and candidate_error is not None and len(frames):
+        chosen, states, how = choose_sequence(frames, candidates, candidate_error, prior, weights or ConsistencyWeights(),
+                                              fps, pair_costs)
+        base = candidates[np.arange(len(frames)), chosen]
+        error = candidate_error[np.arange(len(frames)), chosen]
+    else:
+        states, how = label_sequence(frames, positions, prior, pair_costs, lambda_db, lambda_t)
+        base = positions
+    out = np.stack([(relabel(p, *st) if len(st) == 3 else swap(p, *st)) for p, st in zip(base, states)]) \
+        if len(base) else positions.copy()
     energies = {}
     for seg in segments(frames):
         e_db = float(prior.distance(out[seg]).mean())
         e_t = float(np.mean(error[seg])) if len(error) else 0.0
         energies[f"{int(frames[seg.start])}-{int(frames[seg.stop - 1])}"] = {
             "E_DB": round(e_db, 5), "E_t": round(e_t, 5), "E_g": round(lambda_db * e_db + lambda_t * e_t, 5)}
-    return ConsistencyResult(np.asarray(frames), out, states, how, energies)
+    result = ConsistencyResult(np.asarray(frames), out, states, how, energies)
+    result.chosen = chosen
+    return result
 
 
 def _box(camera: Camera, vertex_sets, shift, margin: int = 6):

@@ -21,7 +21,6 @@ frame; a frame seen by fewer than two cameras is not fitted.
 """
 from __future__ import annotations
 
-import itertools
 import time
 from dataclasses import dataclass, field
 
@@ -30,6 +29,7 @@ import numpy as np
 from .camera import Camera
 from .capture import Capture, player_silhouette
 from .database import PoseDatabase
+from .errors import SpacetimeError
 from .matching import DEFAULT_WINDOW, Matcher, Query, top_hypotheses
 from .silhouette import GRID_H, GRID_W, fit_to_grid
 from .skeleton import FIT_JOINTS, FIT_SKELETON, AnglePose
@@ -56,6 +56,10 @@ class InitialSettings:
     hypotheses: int = 2  # k per camera
     shift_iterations: int = 4
     max_shift_px: float = MAX_SHIFT_PX
+    flips: bool = True  # try every camera's hypotheses relabelled left for right before lifting (Fig. 4)
+    labellings: str = "all"  # which relabellings (LABELLING_SETS); "all" measured best on the development set
+    prior_weight: float = 0.5  # the database prior's weight in each frame's choice (0: the lowest E_t alone)
+    candidates: int = 8  # best combinations kept per frame for the consistency stage
 
 
 @dataclass
@@ -70,6 +74,11 @@ class InitialResult:
     shifts: np.ndarray  # (F, C, 2) camera shifts in pixels
     joints2d: np.ndarray  # (F, C, 15, 2) the chosen hypotheses' joints in image pixels (NaN: not used)
     timings: dict = field(default_factory=dict)
+    flips: np.ndarray | None = None  # (F, C, 3) the chosen 2D labelling per camera (torso, arms, legs swapped)
+    candidates: np.ndarray | None = None  # (F, M, 15, 3) the best combinations, best first (NaN: fewer)
+    candidate_error: np.ndarray | None = None  # (F, M) their E_t (+inf: none)
+    candidate_shifts: np.ndarray | None = None  # (F, M, C, 2)
+    candidate_entries: np.ndarray | None = None  # (F, M, C) database entry per camera (-1: camera not used)
 
     def extra(self) -> dict:
         """The per-camera details written beside the joints in result.json."""
@@ -78,8 +87,16 @@ class InitialResult:
             cams[name] = {"entries": self.entries[:, c].tolist(),
                           "shifts": np.round(self.shifts[:, c], 3).tolist(),
                           "joints2d": np.round(np.nan_to_num(self.joints2d[:, c], nan=-1.0), 2).tolist()}
-        return {"E_t": np.round(self.error, 5).tolist(), "cameras": cams,
-                "E_t_definition": "mean joint reprojection error (px) / silhouette height (px), after camera shifts"}
+        out = {"E_t": np.round(self.error, 5).tolist(), "cameras": cams,
+               "E_t_definition": "mean joint reprojection error (px) / silhouette height (px), after camera shifts"}
+        if self.candidates is not None:  # what the consistency stage chooses among, kept for --resume
+            finite = np.isfinite(self.candidate_error)
+            out["candidates"] = {
+                "positions": np.round(np.nan_to_num(self.candidates, nan=0.0), 4).tolist(),
+                "E_t": np.round(np.where(finite, self.candidate_error, -1.0), 6).tolist(),
+                "shifts": np.round(self.candidate_shifts, 3).tolist(),
+                "note": "per frame the best combinations of the cameras' hypotheses, best first; E_t -1: none"}
+        return out
 
 
 def observe(capture: Capture, player_ids: list[int], frames: range | None = None) -> dict:
@@ -111,47 +128,125 @@ def observe(capture: Capture, player_ids: list[int], frames: range | None = None
 
 
 def triangulate(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
-    """Least-squares closest points to rays: origins (C, 3), directions (C, J, 3) unit -> (J, 3)."""
+    """Least-squares closest points to rays: origins (C, 3), directions (..., C, J, 3) unit -> (..., J, 3)."""
     eye = np.eye(3)
-    proj = eye - directions[..., :, None] * directions[..., None, :]  # (C, J, 3, 3)
-    A = proj.sum(axis=0)
-    b = np.einsum("cjab,cb->ja", proj, origins)
+    proj = eye - directions[..., :, None] * directions[..., None, :]  # (..., C, J, 3, 3)
+    A = proj.sum(axis=-4)
+    b = np.einsum("...cjab,cb->...ja", proj, origins)
     return np.linalg.solve(A, b[..., None])[..., 0]
 
 
 def _translation_jacobian(camera: Camera, point: np.ndarray, eps: float = 1e-3) -> np.ndarray:
-    """(2, 3) image motion of ``point`` per metre of 3D translation."""
+    """(..., 2, 3) image motion of ``point`` (..., 3) per metre of 3D translation."""
     base = camera.project(point)
-    return np.stack([(camera.project(point + eps * np.eye(3)[k]) - base) / eps for k in range(3)], axis=1)
+    return np.stack([(camera.project(point + eps * np.eye(3)[k]) - base) / eps for k in range(3)], axis=-1)
 
 
 def lift(cameras: list[Camera], uv: np.ndarray, heights: np.ndarray, settings: InitialSettings):
-    """Triangulate joints seen in C cameras (uv (C, 15, 2)) with camera shifts.
+    """Triangulate joints seen in C cameras with camera shifts, for N combinations at once.
 
-    Returns (points (15, 3), shifts (C, 2), E_t).
+    ``uv`` (C, 15, 2) or (N, C, 15, 2); ``heights`` (C,) the silhouette heights in pixels.
+    Returns (points (..., 15, 3), shifts (..., C, 2), E_t (...)).
     """
-    C = len(cameras)
-    shifts = np.zeros((C, 2))
+    uv = np.asarray(uv, dtype=np.float64)
+    single = uv.ndim == 3
+    if single:
+        uv = uv[None]
+    N, C = uv.shape[:2]
+    origins = np.array([cam.centre for cam in cameras])
+    shifts = np.zeros((N, C, 2))
+
+    def solve(shifts):
+        dirs = np.stack([cam.rays(uv[:, c], shifts[:, c, None, :])[1] for c, cam in enumerate(cameras)], axis=1)
+        return triangulate(origins, dirs)
+
     for _ in range(max(1, settings.shift_iterations)):
-        rays = [cam.rays(uv[c], shifts[c]) for c, cam in enumerate(cameras)]
-        X = triangulate(np.array([r[0] for r in rays]), np.stack([r[1] for r in rays]))
+        X = solve(shifts)
         if settings.shift_iterations <= 0:
             break
-        residual = np.stack([(uv[c] - cam.project(X)).mean(axis=0) for c, cam in enumerate(cameras)])  # (C, 2)
-        J = np.concatenate([_translation_jacobian(cam, X[_PELVIS]) for cam in cameras])  # (2C, 3)
-        s = residual.ravel()
-        s = s - J @ np.linalg.lstsq(J, s, rcond=None)[0]  # drop what a 3D translation explains
-        shifts = np.clip(s.reshape(C, 2), -settings.max_shift_px, settings.max_shift_px)
-    rays = [cam.rays(uv[c], shifts[c]) for c, cam in enumerate(cameras)]
-    X = triangulate(np.array([r[0] for r in rays]), np.stack([r[1] for r in rays]))
-    reproj = np.stack([np.linalg.norm(cam.project(X, shifts[c]) - uv[c], axis=-1) for c, cam in enumerate(cameras)])
-    error = float(reproj.mean() / max(np.mean(heights), 1.0))
+        residual = np.stack([(uv[:, c] - cam.project(X)).mean(axis=1) for c, cam in enumerate(cameras)], axis=1)  # (N, C, 2)
+        J = np.concatenate([_translation_jacobian(cam, X[:, _PELVIS]) for cam in cameras], axis=1)  # (N, 2C, 3)
+        s = residual.reshape(N, 2 * C)
+        # drop what a 3D translation explains: s - J (J^T J)^-1 J^T s
+        JtJ = np.einsum("nka,nkb->nab", J, J) + 1e-9 * np.eye(3)
+        coef = np.linalg.solve(JtJ, np.einsum("nka,nk->na", J, s)[..., None])[..., 0]
+        s = s - np.einsum("nka,na->nk", J, coef)
+        shifts = np.clip(s.reshape(N, C, 2), -settings.max_shift_px, settings.max_shift_px)
+    X = solve(shifts)
+    reproj = np.stack([np.linalg.norm(cam.project(X) + shifts[:, c, None, :] - uv[:, c], axis=-1)
+                       for c, cam in enumerate(cameras)], axis=1)  # (N, C, 15)
+    error = reproj.mean(axis=(1, 2)) / max(float(np.mean(heights)), 1.0)
+    if single:
+        return X[0], shifts[0], float(error[0])
     return X, shifts, error
 
 
+# The 2D labellings tried per camera and hypothesis (paper, Fig. 4), as (torso, arms, legs) swapped left for
+# right: "limbs" the arms and the legs each; "mirror" the whole body at once (a silhouette seen from the back);
+# "all" every combination of the three.
+LABELLINGS = ((False, False, False), (False, True, False), (False, False, True), (False, True, True))
+LABELLING_SETS = {
+    "limbs": LABELLINGS,
+    "mirror": ((False, False, False), (True, True, True)),
+    "all": tuple((t, a, l) for t in (False, True) for a in (False, True) for l in (False, True)),
+    "none": ((False, False, False),),
+}
+_TORSO_2D = [(FIT_JOINTS.index(a), FIT_JOINTS.index(b)) for a, b in (("l_shoulder", "r_shoulder"), ("l_hip", "r_hip"))]
+_ARM_2D = [(FIT_JOINTS.index(a), FIT_JOINTS.index(b)) for a, b in (("l_elbow", "r_elbow"), ("l_wrist", "r_wrist"))]
+_LEG_2D = [(FIT_JOINTS.index(a), FIT_JOINTS.index(b)) for a, b in (("l_knee", "r_knee"), ("l_ankle", "r_ankle"))]
+
+
+def relabel_2d(uv: np.ndarray, torso: bool, arms: bool, legs: bool) -> np.ndarray:
+    """2D joints (..., 15, 2) with the shoulders and hips, the arms and/or the legs exchanged left for right."""
+    out = uv.copy()
+    for a, b in (_TORSO_2D if torso else []) + (_ARM_2D if arms else []) + (_LEG_2D if legs else []):
+        out[..., [a, b], :] = uv[..., [b, a], :]
+    return out
+
+
+def _combinations(sizes: list[int]) -> np.ndarray:
+    """(N, C) every choice of one option per camera."""
+    grids = np.meshgrid(*[np.arange(n) for n in sizes], indexing="ij")
+    return np.stack([g.ravel() for g in grids], axis=1)
+
+
+def lift_frame(cams: list[Camera], options: list[list[tuple]], heights: np.ndarray, settings: InitialSettings):
+    """Every combination of one option per camera, triangulated at once, best first.
+
+    ``options[c]`` are (entry, match cost, labelling (torso, arms, legs), uv (15, 2)) for camera c. Swapping left and right
+    in every camera gives the same points with the labels exchanged, the same error (an exact tie the method
+    notes warn about): of each such pair only the one with fewer swapped cameras is kept (the consistency
+    stage decides the labels). Returns (order of the kept combinations, combos (N, C), X, shifts, E_t, swaps).
+    """
+    combos = _combinations([len(o) for o in options])
+    C = len(cams)
+    uv = np.stack([np.stack([options[c][k][3] for k in combos[:, c]]) for c in range(C)], axis=1)  # (N, C, 15, 2)
+    labels = np.stack([np.array([options[c][k][2] for k in range(len(options[c]))], bool)[combos[:, c]]
+                       for c in range(C)], axis=1)  # (N, C, 3): torso, arms, legs swapped
+    counts = labels.sum(axis=1)  # (N, 3)
+    # of a combination and its all-swapped twin keep the one with fewer swaps (ties: the first camera as matched)
+    canonical = np.all((2 * counts < C) | ((2 * counts == C) & ~labels[:, 0, :]), axis=1)
+    finite = np.all(np.isfinite(uv), axis=(1, 2, 3))
+    keep = np.flatnonzero(canonical & finite)
+    if len(keep) == 0:
+        return keep, combos, None, None, None, None
+    X, shifts, error = lift(cams, uv[keep], heights, settings)
+    match = np.array([sum(options[c][k][1] for c, k in enumerate(combos[i])) for i in keep])
+    swaps = counts[keep].sum(axis=1)
+    order = np.lexsort((keep, np.round(match, 9), swaps, np.round(error, 9)))  # deterministic, never float noise
+    return keep[order], combos, X[order], shifts[order], error[order], labels
+
+
 def estimate_initial(capture: Capture, db: PoseDatabase, player: int, settings: InitialSettings | None = None,
-                     observations: dict | None = None, matcher: Matcher | None = None) -> InitialResult:
-    """The initial 3D poses of one player over the capture's frames."""
+                     observations: dict | None = None, matcher: Matcher | None = None, prior=None) -> InitialResult:
+    """The initial 3D poses of one player over the capture's frames.
+
+    Per frame every combination of the cameras' hypotheses and their relabellings is triangulated; the best
+    ``settings.candidates`` by E_t are kept for the consistency stage. The frame's own pose is the candidate and
+    3D labelling with the lowest E_t / 0.01 + ``settings.prior_weight`` E_DB / 0.3 (:mod:`.consistency`'s units):
+    the exact tie of a whole-body mirror (front or back) is broken by the database prior, a knee bending
+    forward, not by a rule. ``prior`` is the database's PosePrior (made here when not given).
+    """
     settings = settings or InitialSettings()
     matcher = matcher or Matcher(db)
     t0 = time.perf_counter()
@@ -160,13 +255,18 @@ def estimate_initial(capture: Capture, db: PoseDatabase, player: int, settings: 
     cams = capture.cameras
     T = len(capture.frames)
     hyps = {}  # camera -> (entries (T, k), costs (T, k))
+    stride = frame_stride(capture.fps, float(db.header.get("fps", capture.fps)))
     for cam in cams:
         obs = observations[player, cam.name]
-        candidates, costs = matcher.candidates(obs.query, settings.window)
+        candidates, costs = matcher.candidates(obs.query, settings.window, stride=stride)
         hyps[cam.name] = top_hypotheses(candidates, costs, db, settings.hypotheses)
     t2 = time.perf_counter()
     joints2d_grid = np.asarray(db.joints2d)
-    fitted_frames, positions, errs, entries, shifts, uvs = [], [], [], [], [], []
+    labellings = LABELLING_SETS[settings.labellings] if settings.flips else LABELLING_SETS["none"]
+    M = settings.candidates
+    C = len(cams)
+    J = len(FIT_JOINTS)
+    fitted_frames, cand_pos, cand_err, cand_shift, cand_entries, cand_uv, cand_flips = [], [], [], [], [], [], []
     for t in range(T):
         seen = [c for c, cam in enumerate(cams)
                 if observations[player, cam.name].query.present[t] and hyps[cam.name][0][t, 0] >= 0]
@@ -174,43 +274,84 @@ def estimate_initial(capture: Capture, db: PoseDatabase, player: int, settings: 
             continue  # one camera gives no 3D pose: not fitted, never made up
         options = []
         for c in seen:
+            obs = observations[player, cams[c].name]
             entries_t, costs_t = hyps[cams[c].name][0][t], hyps[cams[c].name][1][t]
-            options.append([(int(e), float(cost)) for e, cost in zip(entries_t, costs_t) if e >= 0])
-        best = None
-        for choice in itertools.product(*options):
-            combo = tuple(e for e, _cost in choice)
-            uv = np.stack([observations[player, cams[c].name].fits[t].grid_to_image(joints2d_grid[e])
-                           for c, e in zip(seen, combo)])
-            if not np.all(np.isfinite(uv)):
-                continue
-            heights = np.array([observations[player, cams[c].name].heights[t] for c in seen])
-            X, s, err = lift([cams[c] for c in seen], uv, heights, settings)
-            match_cost = sum(cost for _e, cost in choice)
-            key = (round(err, 9), round(match_cost, 9), combo)  # deterministic tie-break, never float noise
-            if best is None or key < best[0]:
-                best = (key, X, s, uv, combo)
-        if best is None:
+            row = []
+            for e, cost in zip(entries_t, costs_t):
+                if e < 0:
+                    continue
+                uv = obs.fits[t].grid_to_image(joints2d_grid[e])
+                row += [(int(e), float(cost), lab, relabel_2d(uv, *lab)) for lab in labellings]
+            options.append(row)
+        heights = np.array([observations[player, cams[c].name].heights[t] for c in seen])
+        order, combos, X, S, err, labels = lift_frame([cams[c] for c in seen], options, heights, settings)
+        if len(order) == 0:
             continue
-        _key, X, s, uv, combo = best
-        row_entries = np.full(len(cams), -1)
-        row_shifts = np.zeros((len(cams), 2))
-        row_uv = np.full((len(cams), len(FIT_JOINTS), 2), np.nan)
-        for k, (c, e) in enumerate(zip(seen, combo)):
-            row_entries[c], row_shifts[c], row_uv[c] = e, s[k], uv[k]
+        m = min(M, len(order))
+        pos_m = np.full((M, J, 3), np.nan)
+        err_m = np.full(M, np.inf)
+        shift_m = np.zeros((M, C, 2))
+        entries_m = np.full((M, C), -1, np.int64)
+        uv_m = np.full((M, C, J, 2), np.nan)
+        flips_m = np.zeros((M, C, 3), bool)
+        pos_m[:m], err_m[:m] = X[:m], np.round(err[:m], 9)
+        for i in range(m):
+            for k, c in enumerate(seen):
+                e, _cost, lab, uv = options[k][combos[order[i], k]]
+                entries_m[i, c], shift_m[i, c], uv_m[i, c], flips_m[i, c] = e, S[i, k], uv, lab
         fitted_frames.append(capture.frames[t])
-        positions.append(X)
-        errs.append(_key[0])
-        entries.append(row_entries)
-        shifts.append(row_shifts)
-        uvs.append(row_uv)
-    t3 = time.perf_counter()
+        cand_pos.append(pos_m)
+        cand_err.append(err_m)
+        cand_shift.append(shift_m)
+        cand_entries.append(entries_m)
+        cand_uv.append(uv_m)
+        cand_flips.append(flips_m)
     F = len(fitted_frames)
-    positions = np.array(positions).reshape(F, len(FIT_JOINTS), 3)
+    cand_pos = np.array(cand_pos).reshape(F, M, J, 3)
+    cand_err = np.array(cand_err).reshape(F, M)
+    cand_shift = np.array(cand_shift).reshape(F, M, C, 2)
+    cand_entries = np.array(cand_entries, dtype=np.int64).reshape(F, M, C)
+    cand_uv = np.array(cand_uv).reshape(F, M, C, J, 2)
+    cand_flips = np.array(cand_flips, bool).reshape(F, M, C, 3)
+    chosen = np.zeros(F, np.int64)
+    states = np.zeros((F, 3), bool)
+    if F and settings.prior_weight > 0:
+        from .consistency import ConsistencyWeights, PosePrior, choose_sequence
+
+        prior = prior or PosePrior.from_database(db)
+        weights = ConsistencyWeights(t=1.0, db=settings.prior_weight, motion=0.0, heading=0.0)
+        chosen, states, _how = choose_sequence(np.arange(F) * 2, cand_pos, cand_err, prior, weights)  # no two frames linked
+    rows = np.arange(F)
+    positions = np.stack([_relabel_3d(cand_pos[f, chosen[f]], states[f]) for f in range(F)]) if F else np.zeros((0, J, 3))
+    joints2d = np.stack([relabel_2d(cand_uv[f, chosen[f]], *states[f]) for f in range(F)]) if F else np.zeros((0, C, J, 2))
+    flips = cand_flips[rows, chosen] ^ states[:, None, :] if F else np.zeros((0, C, 3), bool)
+    t3 = time.perf_counter()
     return InitialResult(
         player=str(player), frames=np.array(fitted_frames, dtype=np.int64), positions=positions,
         angles=FIT_SKELETON.inverse(positions) if F else AnglePose(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 15, 2)), np.zeros((0, 15))),
-        error=np.array(errs), cameras=[c.name for c in cams],
-        entries=np.array(entries, dtype=np.int64).reshape(F, len(cams)), shifts=np.array(shifts).reshape(F, len(cams), 2),
-        joints2d=np.array(uvs).reshape(F, len(cams), len(FIT_JOINTS), 2),
+        error=cand_err[rows, chosen], cameras=[c.name for c in cams],
+        entries=cand_entries[rows, chosen], shifts=cand_shift[rows, chosen], joints2d=joints2d,
         timings={"observe_s": t1 - t0, "match_s": t2 - t1, "lift_s": t3 - t2, "frames": T},
+        flips=flips, candidates=cand_pos, candidate_error=cand_err, candidate_shifts=cand_shift,
+        candidate_entries=cand_entries,
     )
+
+
+def _relabel_3d(positions: np.ndarray, state) -> np.ndarray:
+    from .consistency import relabel
+
+    return relabel(positions, *state)
+
+
+def frame_stride(capture_fps: float, database_fps: float) -> int:
+    """How many capture frames one database frame spans in eq. 1's window (2 for a 50 fps capture on a 25 fps database).
+
+    A capture slower than the database, or at a rate that is not a whole multiple of it, is refused: its window
+    would compare motions at different speeds.
+    """
+    ratio = capture_fps / database_fps
+    stride = int(round(ratio))
+    if stride < 1 or abs(ratio - stride) > 0.02 * ratio:
+        raise SpacetimeError(f"the capture runs at {capture_fps:g} fps and the database at {database_fps:g} fps: build a "
+                             f"database at the capture's rate (database_builder.build --fps) or one it is a multiple of")
+    return stride
