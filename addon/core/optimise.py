@@ -1,37 +1,35 @@
 """Space-time pose optimisation (paper, section V, eq. 4-9), for whole sequences at once.
 
-Variables: per frame the root position, the root orientation (rotation vector)
-and two swing angles per bone; per sequence the bone lengths, initialised as
-the mean of the per-frame lengths and shared by all frames; per camera and
-frame the 2D camera shift. Energy per frame, Table I weights:
+Variables: per frame the root position, the root orientation (rotation vector) and two swing angles per bone;
+per sequence the bone lengths (left = right, shared by all frames, started from the initial poses' median) and
+one 2D shift per camera (the cameras are static, so is their calibration error). Energy per frame, eq. 4:
 
     E = w_s E_s + w_f E_f + w_DB E_DB + w_rot E_rot + w_p E_p + w_l E_l
 
-* E_s (eq. 5): over the cameras that see the player and the points J+ (the 15
-  joints and the midpoint of every bone), the Euclidean distance transform of
-  the silhouette at the point's projection (with the shift), sampled
-  bilinearly, divided by the larger side of the silhouette's bounding box.
-* E_f (eq. 6): for the silhouette's cells of the 40x32 raster (every
-  ``cell_stride``-th, not possibly occluded), the distance from the cell's
-  back-projected ray to the nearest point, averaged (the minimum inside the
-  sum, as the method notes say). The points are J+ by default: with the
-  joints alone, cells of the torso pull the shoulders and hips inward (the
-  benchmark's run: RR 47 mm with joints, 36 mm with J+; ``filling_points``).
-* E_DB (eq. 3): angle-space distance of the swings to the nearest database pose.
-* E_rot (eq. 7), E_p (eq. 8): squared change of the angles (root orientation
-  included) and of the root position against the neighbouring frames.
-* E_l (eq. 9): squared change of the bone lengths against their initial values.
+on the paper's definitions:
 
-Optimiser. The paper searches lines along random directions, coordinate by
-coordinate (``paper_settings()``: 20 iterations, 10 directions per variable). Here every group of variables (root position, root orientation,
-each bone's two angles, each camera's shift) gets seeded random directions
-and steps of decreasing size; all groups and all frames of one parity (even or
-odd, so that each frame's neighbours stay fixed) are evaluated in one
-vectorised call per frame, and each frame takes the best move of every group
-that lowers its energy (checked together, else the single best). The bone
-lengths can be searched the same way once per sweep against the summed energy
-(``step_length_m``); by default they stay at the sequence mean, which measured
-more accurate (the notes give the numbers). Deterministic for a seed.
+* E_s (eq. 5): the mean over cameras and the points J+ (the 15 joints and every bone's midpoint) of the
+  distance transform at the point's projection (with the camera's shift), divided by the larger side of the
+  silhouette's bounding box. Pixels of other players count as inside: a joint behind another player is not
+  pulled into the part that is visible.
+* E_f (eq. 6): the mean over the silhouette's grid cells (every ``cell_stride``-th, not possibly occluded) of
+  the distance from the cell's back-projected ray (lens distortion included) to the nearest point of J+, the
+  minimum inside the sum (method notes), in pixels at the player's depth divided by the same box side, so
+  that E_s and E_f share a unit.
+* E_DB (eq. 3): the angle-space distance of the swings to the nearest database pose.
+* E_rot (eq. 7): 1 / (2 |J|) times the squared differences of the angles to both neighbouring frames, the root's
+  orientation compared as the angle of the rotation between the two frames, not as a difference of rotation
+  vectors (near a 180 degree heading those jump).
+* E_p (eq. 8): the norm of the root's move to both neighbours.
+* E_l (eq. 9): the mean squared change of the bone lengths from their initial values.
+
+Optimiser: Levenberg-Marquardt on the whole sequence. E_s, E_f, E_DB and E_p are sums of distances, not of
+squares; iteratively reweighted least squares turns each into a weighted sum of squares around the current
+state, so that the minimised energy is the paper's. The Jacobian is numerical: each frame's residuals are
+evaluated for that frame's 34 variables and the shared ones perturbed, all candidates in one vectorised call;
+the temporal terms couple neighbouring frames, so the normal equations are block-tridiagonal with a dense
+border for the shared variables, one sparse solve per iteration. A step is kept only when the true energy
+drops. Deterministic.
 """
 from __future__ import annotations
 
@@ -39,6 +37,7 @@ import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from .camera import Camera
 from .capture import Capture, player_silhouette
@@ -47,28 +46,37 @@ from .skeleton import FIT_SKELETON, AnglePose
 
 N_JOINTS = FIT_SKELETON.n_joints
 _SEGMENTS = np.arange(1, N_JOINTS)
+LOCAL = 34  # root position 3, root rotation 3, swings 28
+# shared bone lengths: one variable per left/right pair (and per unpaired segment)
+_LENGTH_GROUPS = [sorted({j, int(FIT_SKELETON.mirror[j])}) for j in range(1, N_JOINTS) if FIT_SKELETON.mirror[j] >= j]
 
 
 @dataclass
 class OptimiseSettings:
+    """Weights and schedule. The defaults were chosen on the development set (see the notes and ``addon.cli
+    tune``); :func:`paper_settings` gives Table I's weights on the paper's own terms."""
+
     w_s: float = 9.0
     w_f: float = 15.0
     w_db: float = 0.05
-    w_rot: float = 0.1
+    w_rot: float = 2.0
     w_p: float = 1.0
-    w_l: float = 1.0
-    iterations: int = 8
-    directions: int = 1  # random directions per variable group and iteration
-    step_root_m: float = 0.04
-    step_rot_rad: float = 0.08
-    step_swing_rad: float = 0.12
-    step_shift_px: float = 1.5
-    step_length_m: float = 0.0  # 0: lengths stay at the sequence mean (measured better, see notes); paper: searched
-    decay: float = 0.88  # step sizes shrink by this per iteration
+    w_l: float = 20.0
+    iterations: int = 6  # Levenberg-Marquardt iterations over the whole sequence (converged by then, measured)
+    lengths: bool = True  # refine the shared bone lengths
+    length_start: str = "median"  # "median": robust over the frames the cameras agree on; "mean": of every frame
+    shifts: bool = True  # optimise the per-camera shifts
     cell_stride: int = 3
-    # eq. 6 names the joints; the joints and bone midpoints (J+, as E_s uses) measured better on the benchmark
-    filling_points: str = "joints+midpoints"
-    seed: int = 0
+    # what eq. 6 measures a silhouette cell's ray against: "bones", the body around its bones (each bone a
+    # capsule, the skull above the head); "joints+midpoints" (J+) or "joints", the paper's points, which the
+    # truth does not fill better than a distorted fit (measured on the development set)
+    filling_points: str = "bones"
+    irls_floor: float = 0.004  # distances (in box sides) below this are reweighted as this
+    damping: float = 1e-3  # initial Levenberg-Marquardt damping
+    # "velocity": eq. 7 and 8 as printed, on the change from frame to frame; summed over a whole sequence they
+    # shrink the motion (a run's path gets shorter, a swing smaller). "acceleration": the same terms on the
+    # change of that change, which a steady motion does not pay for (measured better, see the notes).
+    temporal: str = "acceleration"
 
 
 @dataclass
@@ -76,11 +84,11 @@ class View:
     """What one camera sees of the player in one frame."""
 
     camera: Camera
-    dt: np.ndarray  # distance transform of the silhouette's complement, over a crop
+    dt: np.ndarray  # distance transform of the complement of the silhouette and its possible occluders, over a crop
     origin: tuple[int, int]  # crop's top-left pixel
     size: float  # larger side of the silhouette's bounding box, px
     cells: np.ndarray  # (M, 2) pixels of the silhouette's grid cells
-    base_dirs: np.ndarray  # (M, 3) unnormalised ray directions at zero shift
+    base_dirs: np.ndarray  # (M, 3) unnormalised ray directions at zero shift (distortion removed)
     shift_dirs: np.ndarray  # (2, 3) change of the directions per pixel of shift
 
 
@@ -97,13 +105,14 @@ class OptimiseResult:
     terms_before: dict = field(default_factory=dict)
     terms_after: dict = field(default_factory=dict)
     silhouette_error: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (F,) E_s per frame, final
+    iterations: int = 0
 
     def extra(self) -> dict:
         return {"energy_before": round(self.energy_before, 5), "energy_after": round(self.energy_after, 5),
                 "E_s": np.round(self.silhouette_error, 6).tolist(),
                 "terms_before": self.terms_before, "terms_after": self.terms_after,
                 "bone_lengths": np.round(self.lengths, 4).tolist(), "seconds": round(self.seconds, 3),
-                "shifts": np.round(self.shifts, 3).tolist()}
+                "iterations": self.iterations, "shifts": np.round(self.shifts, 3).tolist()}
 
 
 def prepare_views(capture: Capture, player: int, frames: np.ndarray, seen: np.ndarray, cell_stride: int = 3):
@@ -118,27 +127,48 @@ def prepare_views(capture: Capture, player: int, frames: np.ndarray, seen: np.nd
                 row.append(None)
                 continue
             mine, others = player_silhouette(capture.read_mask(cam.name, int(frame)), player)
-            ys, xs = np.nonzero(mine)
-            if len(xs) == 0:
-                row.append(None)
-                continue
-            x0, y0, x1, y1 = xs.min(), ys.min(), xs.max(), ys.max()
-            size = float(max(x1 - x0 + 1, y1 - y0 + 1))
-            margin = int(size)
-            cx0, cy0 = max(0, x0 - margin), max(0, y0 - margin)
-            cx1, cy1 = min(cam.width, x1 + margin + 1), min(cam.height, y1 + margin + 1)
-            crop = mine[cy0:cy1, cx0:cx1]
-            dt = cv2.distanceTransform((~crop).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float32)
-            grid, occluded, fit = fit_to_grid(mine, others)
-            rr, cc = np.nonzero(grid & ~occluded)
-            pick = slice(None, None, max(1, cell_stride))
-            cells = fit.grid_to_image(np.stack([cc[pick] + 0.5, rr[pick] + 0.5], axis=-1))
-            K_inv = np.linalg.inv(cam.K)
-            base = np.c_[cells, np.ones(len(cells))] @ K_inv.T @ cam.R  # R^T K^-1 [u, 1]
-            shift_dirs = -(K_inv[:, :2].T @ cam.R)  # d(dir)/d(shift): the ray through u - s
-            row.append(View(cam, dt, (cx0, cy0), size, cells, base, shift_dirs))
+            row.append(view_of(cam, mine, others, cell_stride))
         views.append(row)
     return views
+
+
+def view_of(cam: Camera, mine: np.ndarray, others: np.ndarray | None = None, cell_stride: int = 3) -> View | None:
+    """The View of a silhouette ``mine`` (bool image) with ``others`` the pixels that may occlude it."""
+    import cv2
+
+    ys, xs = np.nonzero(mine)
+    if len(xs) == 0:
+        return None
+    x0, y0, x1, y1 = xs.min(), ys.min(), xs.max(), ys.max()
+    size = float(max(x1 - x0 + 1, y1 - y0 + 1))
+    margin = int(size)
+    cx0, cy0 = max(0, x0 - margin), max(0, y0 - margin)
+    cx1, cy1 = min(cam.width, x1 + margin + 1), min(cam.height, y1 + margin + 1)
+    inside = mine[cy0:cy1, cx0:cx1]
+    if others is not None:  # a point on another player may be this one, hidden
+        inside = inside | others[cy0:cy1, cx0:cx1]
+    dt = cv2.distanceTransform((~inside).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float32)
+    grid, occluded, fit = fit_to_grid(mine, others)
+    rr, cc = np.nonzero(grid & ~occluded)
+    pick = slice(None, None, max(1, cell_stride))
+    cells = fit.grid_to_image(np.stack([cc[pick] + 0.5, rr[pick] + 0.5], axis=-1))
+    return View(cam, dt, (cx0, cy0), size, cells, *_ray_directions(cam, cells))
+
+
+def _ray_directions(cam: Camera, cells: np.ndarray, eps: float = 0.5):
+    """Unnormalised world ray directions through pixels (distortion removed), and their change per pixel of shift."""
+    def dirs(uv):
+        xy = cam.undistort(cam.pixels_to_normalised(uv))
+        return np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1) @ cam.R
+
+    base = dirs(cells)
+    if len(cells) == 0:
+        return base.reshape(0, 3), np.zeros((2, 3))
+    # the ray through u - s: linear in s near the cells (the distortion varies slowly over a player)
+    centre = cells.mean(axis=0, keepdims=True)
+    shift_dirs = np.stack([(dirs(centre - eps * np.eye(2)[k]) - dirs(centre + eps * np.eye(2)[k]))[0] / (2 * eps)
+                           for k in range(2)])
+    return base, shift_dirs
 
 
 def _sample(dt: np.ndarray, origin, uv: np.ndarray) -> np.ndarray:
@@ -161,203 +191,476 @@ def _points_plus(positions: np.ndarray) -> np.ndarray:
     return np.concatenate([positions, mid], axis=1)
 
 
+# The body around its bones, for the filling term: (from joint, to joint, radius in metres). The last one is
+# the skull above the head joint (the base of the skull), along the neck.
+_BONES = [(FIT_SKELETON.parents[j], j) for j in range(1, N_JOINTS)]
+_RADII = {"thorax": 0.12, "head": 0.06, "l_shoulder": 0.06, "r_shoulder": 0.06, "l_elbow": 0.045, "r_elbow": 0.045,
+          "l_wrist": 0.035, "r_wrist": 0.035, "l_hip": 0.09, "r_hip": 0.09, "l_knee": 0.065, "r_knee": 0.065,
+          "l_ankle": 0.045, "r_ankle": 0.045}
+_BONE_RADII = np.array([_RADII[FIT_SKELETON.joints[j]] for _p, j in _BONES] + [0.09])
+SKULL_M = 0.18
+
+
+def _ray_to_bones(origin: np.ndarray, dirs: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """(N, M) distance from each ray (unit ``dirs`` (N, M, 3) from ``origin``) to the body of poses (N, 15, 3): to
+    the nearest bone, less that bone's radius (zero inside)."""
+    a = positions[:, [p for p, _j in _BONES]]
+    b = positions[:, [j for _p, j in _BONES]]
+    head, thorax = positions[:, FIT_SKELETON.index("head")], positions[:, FIT_SKELETON.index("thorax")]
+    up = head - thorax
+    up /= np.maximum(np.linalg.norm(up, axis=-1, keepdims=True), 1e-9)
+    a = np.concatenate([a, head[:, None]], axis=1)
+    b = np.concatenate([b, (head + SKULL_M * up)[:, None]], axis=1)  # (N, S, 3)
+    w0 = a - origin  # (N, S, 3)
+    u0 = b - a
+    # components perpendicular to each ray: w = w0 - (w0.d) d, u = u0 - (u0.d) d
+    wd = np.einsum("nsk,nmk->nms", w0, dirs)
+    ud = np.einsum("nsk,nmk->nms", u0, dirs)
+    ww = (w0 ** 2).sum(-1)[:, None, :] - wd ** 2
+    uu = (u0 ** 2).sum(-1)[:, None, :] - ud ** 2
+    wu = np.einsum("nsk,nsk->ns", w0, u0)[:, None, :] - wd * ud
+    s_star = np.clip(-wu / np.maximum(uu, 1e-12), 0.0, 1.0)
+    dist2 = ww + 2.0 * s_star * wu + s_star ** 2 * uu
+    dist = np.sqrt(np.maximum(dist2, 0.0)) - _BONE_RADII
+    return np.maximum(dist.min(axis=2), 0.0)
+
+
 class Problem:
+    """Eq. 4 on one player's sequence: the data terms of a frame for many candidate states at once."""
+
     def __init__(self, views, prior_swings: np.ndarray, lengths0: np.ndarray, settings: OptimiseSettings):
+        from .consistency import PosePrior
+
         self.views = views
-        self.prior = prior_swings.reshape(len(prior_swings), -1)
-        self.prior_sq = (self.prior ** 2).sum(axis=1)
-        self.lengths0 = lengths0
+        self.prior = PosePrior(np.asarray(prior_swings, dtype=np.float64).reshape(len(prior_swings), -1))
+        self.lengths0 = np.asarray(lengths0, dtype=np.float64)
         self.s = settings
         self.C = len(views[0]) if views else 0
 
-    # x layout per frame: root position 3, root rotation 3, swings 28 (segments 1..14), shifts 2C
-    def unpack(self, x: np.ndarray, lengths: np.ndarray):
+    # x layout per frame: root position 3, root rotation 3, swings 28 (segments 1..14)
+    @staticmethod
+    def unpack(x: np.ndarray, lengths: np.ndarray) -> AnglePose:
         n = len(x)
         swing = np.zeros((n, N_JOINTS, 2))
-        swing[:, 1:] = x[:, 6:34].reshape(n, N_JOINTS - 1, 2)
-        # lengths: (J,) shared, or (n, J) when candidates try different lengths
-        pose = AnglePose(x[:, :3], x[:, 3:6], swing, np.broadcast_to(lengths, (n, N_JOINTS)).copy())
-        return pose, x[:, 34:].reshape(n, self.C, 2)
+        swing[:, 1:] = x[:, 6:LOCAL].reshape(n, N_JOINTS - 1, 2)
+        return AnglePose(x[:, :3], x[:, 3:6], swing, np.broadcast_to(lengths, (n, N_JOINTS)).copy())
 
-    def pack(self, pose: AnglePose, shifts: np.ndarray) -> np.ndarray:
+    @staticmethod
+    def pack(pose: AnglePose) -> np.ndarray:
         n = len(pose)
-        return np.concatenate([pose.root_position, pose.root_rotation, pose.swing[:, 1:].reshape(n, -1),
-                               shifts.reshape(n, -1)], axis=1)
+        return np.concatenate([pose.root_position, pose.root_rotation, pose.swing[:, 1:].reshape(n, -1)], axis=1)
 
-    def terms(self, t: int, x: np.ndarray, lengths: np.ndarray, prev: np.ndarray | None, nxt: np.ndarray | None) -> dict:
-        """Energy terms (each (N,)) of candidates x (N, D) for frame t, neighbours fixed."""
-        pose, shifts = self.unpack(x, lengths)
+    def distances(self, t: int, x: np.ndarray, lengths: np.ndarray, shifts: np.ndarray) -> dict:
+        """Per candidate the unsummed distances of the data terms at frame t: ``s`` (N, P_s), ``f`` (N, P_f) in box
+        sides, and per-point weights (P_s,), (P_f,) that make their weighted sums E_s and E_f.
+
+        ``lengths`` (15,) or (N, 15); ``shifts`` (C, 2) or (N, C, 2).
+        """
+        pose = self.unpack(x, lengths)
         positions = FIT_SKELETON.forward(pose)
         points = _points_plus(positions)
+        targets = points if self.s.filling_points == "joints+midpoints" else positions
         n = len(x)
-        e_s = np.zeros(n)
-        e_f = np.zeros(n)
-        used = 0
-        for c, view in enumerate(self.views[t]):
-            if view is None:
-                continue
-            used += 1
-            uv = view.camera.project(points) + shifts[:, c][:, None, :]
-            e_s += _sample(view.dt, view.origin, uv).mean(axis=1) / view.size
+        shifts = np.broadcast_to(shifts, (n, self.C, 2))
+        used = [c for c, v in enumerate(self.views[t]) if v is not None]
+        s_parts, f_parts, s_w, f_w = [], [], [], []
+        for c in used:
+            view = self.views[t][c]
+            cam = view.camera
+            uv = cam.project(points) + shifts[:, c][:, None, :]
+            s_parts.append(_sample(view.dt, view.origin, uv) / view.size)
+            s_w.append(np.full(points.shape[1], 1.0 / (len(used) * points.shape[1])))
             if len(view.cells):
                 dirs = view.base_dirs[None] + np.einsum("nk,kd->nd", shifts[:, c], view.shift_dirs)[:, None]
                 dirs = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)  # (N, M, 3)
-                targets = points if self.s.filling_points == "joints+midpoints" else positions
-                rel = targets - view.camera.centre  # (N, 15 or 29, 3)
-                # squared distance of a joint to a ray: |v|^2 - (v . d)^2, as one batched product
-                along = np.einsum("nmk,njk->nmj", dirs, rel)  # (N, M, 15)
-                dist2 = (rel ** 2).sum(-1)[:, None, :] - along ** 2
-                e_f += np.sqrt(np.maximum(dist2.min(axis=2), 0.0)).mean(axis=1)
-        if used:
-            e_s /= used
-            e_f /= used
-        flat = x[:, 6:34]
-        d2 = (flat ** 2).sum(1)[:, None] + self.prior_sq[None] - 2 * flat @ self.prior.T
-        e_db = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
-        e_rot = np.zeros(n)
-        e_p = np.zeros(n)
-        for other in (prev, nxt):
-            if other is not None:
-                e_rot += ((x[:, 3:34] - other[3:34]) ** 2).sum(axis=1)
-                e_p += ((x[:, :3] - other[:3]) ** 2).sum(axis=1)
-        return {"E_s": e_s, "E_f": e_f, "E_DB": e_db, "E_rot": e_rot, "E_p": e_p}
+                if self.s.filling_points == "bones":
+                    metres = _ray_to_bones(cam.centre, dirs, positions)
+                else:
+                    rel = targets - cam.centre
+                    along = np.einsum("nmk,njk->nmj", dirs, rel)
+                    dist2 = (rel ** 2).sum(-1)[:, None, :] - along ** 2
+                    metres = np.sqrt(np.maximum(dist2.min(axis=2), 0.0))
+                depth = cam.to_camera(positions[:, 0])[:, 2]
+                f_parts.append(metres * (cam.K[0, 0] / np.maximum(depth, 1e-3))[:, None] / view.size)
+                f_w.append(np.full(len(view.cells), 1.0 / (len(used) * len(view.cells))))
+        empty = np.zeros((n, 0))
+        return {"s": np.concatenate(s_parts, axis=1) if s_parts else empty,
+                "f": np.concatenate(f_parts, axis=1) if f_parts else empty,
+                "s_w": np.concatenate(s_w) if s_w else np.zeros(0), "f_w": np.concatenate(f_w) if f_w else np.zeros(0)}
 
-    def energy(self, t, x, lengths, prev, nxt) -> np.ndarray:
-        s = self.s
-        k = self.terms(t, x, lengths, prev, nxt)
-        return s.w_s * k["E_s"] + s.w_f * k["E_f"] + s.w_db * k["E_DB"] + s.w_rot * k["E_rot"] + s.w_p * k["E_p"]
-
-    def mean_terms(self, X, lengths, neighbours) -> dict:
-        acc = {}
-        for t in range(len(X)):
-            prev, nxt = neighbours(t)
-            for key, val in self.terms(t, X[t:t + 1], lengths, prev, nxt).items():
-                acc[key] = acc.get(key, 0.0) + float(val[0]) / len(X)
-        acc["E_l"] = float(((lengths - self.lengths0) ** 2).sum())
-        return {k: round(v, 6) for k, v in acc.items()}
+    def prior_distance(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """E_DB (N,) and the nearest database swings (N, 28)."""
+        d, i = self.prior.nearest(x[:, 6:LOCAL])
+        return d, self.prior.swings[i]
 
 
-def _groups(C: int) -> list[np.ndarray]:
-    groups = [np.arange(0, 3), np.arange(3, 6)]
-    groups += [np.arange(6 + 2 * k, 8 + 2 * k) for k in range(N_JOINTS - 1)]
-    groups += [np.arange(34 + 2 * c, 36 + 2 * c) for c in range(C)]
-    return groups
+def _rotation_angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(N,) angle of the rotation between rotation vectors a and b (N, 3)."""
+    return (Rotation.from_rotvec(a).inv() * Rotation.from_rotvec(b)).magnitude()
+
+
+def temporal_terms(xa: np.ndarray, xb: np.ndarray, xc: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """E_rot's sum of squared angle changes (N,) and the root's move (N,) between consecutive frames a, b; with a
+    third frame c, of the change of change (a, b, c)."""
+    if xc is None:
+        swings = ((xb[:, 6:LOCAL] - xa[:, 6:LOCAL]) ** 2).sum(axis=1)
+        root = _rotation_angles(xa[:, 3:6], xb[:, 3:6]) ** 2
+        return (swings + root) / (2.0 * N_JOINTS), np.linalg.norm(xb[:, :3] - xa[:, :3], axis=1)
+    swings = ((xa[:, 6:LOCAL] - 2.0 * xb[:, 6:LOCAL] + xc[:, 6:LOCAL]) ** 2).sum(axis=1)
+    root = _rotation_change(xa[:, 3:6], xb[:, 3:6], xc[:, 3:6]) ** 2
+    return (swings + root) / (2.0 * N_JOINTS), np.linalg.norm(xa[:, :3] - 2.0 * xb[:, :3] + xc[:, :3], axis=1)
+
+
+def _rotation_change(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(N,) angle between the turn from a to b and the turn from b to c (rotation vectors (N, 3))."""
+    ra, rb, rc = Rotation.from_rotvec(a), Rotation.from_rotvec(b), Rotation.from_rotvec(c)
+    return ((ra.inv() * rb).inv() * (rb.inv() * rc)).magnitude()
+
+
+def _shift_basis(problem: "Problem", X: np.ndarray) -> np.ndarray:
+    """(2C, K) an orthonormal basis of the camera-shift changes that no 3D translation of the player explains.
+
+    Moving the player by d and every camera's shift by minus the image motion of d changes no silhouette term:
+    a gauge freedom that would let the player drift in the world (the initial stage removes it the same way).
+    The shifts move only in the complement of the translations' image motion at the player's median position.
+    """
+    C = problem.C
+    seen = [c for c in range(C) if any(row[c] is not None for row in problem.views)]
+    if len(seen) < 2:
+        return np.zeros((2 * C, 0))
+    centre = np.median(X[:, :3], axis=0)
+    J = np.zeros((2 * C, 3))
+    for c in seen:
+        cam = next(row[c].camera for row in problem.views if row[c] is not None)
+        base = cam.project(centre)
+        J[2 * c:2 * c + 2] = np.stack([(cam.project(centre + 1e-3 * np.eye(3)[k]) - base) / 1e-3 for k in range(3)], axis=1)
+    used = np.concatenate([[2 * c, 2 * c + 1] for c in seen])
+    u, _sv, _vt = np.linalg.svd(J[used], full_matrices=True)
+    complement = u[:, 3:]  # orthogonal to the columns of J
+    basis = np.zeros((2 * C, complement.shape[1]))
+    basis[used] = complement
+    return basis
+
+
+def _lengths_from_groups(base: np.ndarray, values: np.ndarray) -> np.ndarray:
+    out = np.array(base, dtype=np.float64, copy=True)
+    for g, joints in enumerate(_LENGTH_GROUPS):
+        out[..., joints] = values[..., g, None]
+    return out
+
+
+def robust_lengths(positions: np.ndarray, errors: np.ndarray | None = None) -> np.ndarray:
+    """(15,) bone lengths of a sequence of poses: the median over the frames where the cameras agree best (the
+    better half by triangulation error E_t, when given), left and right taken together. The paper averages the
+    triangulated lengths; the median ignores the frames where the cameras disagree."""
+    per_frame = FIT_SKELETON.segment_lengths(positions)
+    if errors is not None and len(errors) >= 4 and np.all(np.isfinite(errors)):
+        per_frame = per_frame[errors <= np.median(errors)]
+    out = np.zeros(N_JOINTS)
+    for joints in _LENGTH_GROUPS:
+        out[joints] = np.median(per_frame[:, joints])
+    return out
+
+
+class _Sequence:
+    """The state of the optimisation and the energy of eq. 4 summed over the sequence."""
+
+    def __init__(self, problem: Problem, frames: np.ndarray, X: np.ndarray, lengths: np.ndarray, shifts: np.ndarray):
+        from .joints import frame_runs
+
+        self.p = problem
+        self.F = len(X)
+        self.X = X
+        self.lengths = lengths
+        self.shifts = shifts  # (C, 2)
+        self.shift_basis = _shift_basis(problem, X)  # (2C, K): the shift changes a 3D translation cannot make
+        run_of = np.zeros(self.F, np.int64)
+        for k, run in enumerate(frame_runs(frames)):
+            run_of[run] = k
+        pairs = np.flatnonzero(run_of[1:] == run_of[:-1])  # pair k links frames k and k + 1
+        if problem.s.temporal == "acceleration":
+            triples = pairs[np.isin(pairs + 1, pairs)]
+            self.tuples = np.stack([triples, triples + 1, triples + 2], axis=1)
+        else:
+            self.tuples = np.stack([pairs, pairs + 1], axis=1)
+        # every tuple appears in the energy of each of its frames (eq. 7 and 8 are per frame)
+        self.tuple_weight = float(self.tuples.shape[1]) if len(self.tuples) else 0.0
+
+    def energy(self, X=None, lengths=None, shifts=None, per_term: bool = False):
+        """The sequence's energy (the sum over frames of eq. 4; a temporal pair appears in both its frames)."""
+        s = self.p.s
+        X = self.X if X is None else X
+        lengths = self.lengths if lengths is None else lengths
+        shifts = self.shifts if shifts is None else shifts
+        acc = {"E_s": 0.0, "E_f": 0.0, "E_DB": 0.0, "E_rot": 0.0, "E_p": 0.0}
+        for t in range(self.F):
+            d = self.p.distances(t, X[t:t + 1], lengths, shifts)
+            acc["E_s"] += float(d["s"][0] @ d["s_w"])
+            acc["E_f"] += float(d["f"][0] @ d["f_w"])
+        acc["E_DB"] = float(self.p.prior_distance(X)[0].sum())
+        if len(self.tuples):
+            rot, move = temporal_terms(*(X[self.tuples[:, k]] for k in range(self.tuples.shape[1])))
+            acc["E_rot"] = self.tuple_weight * float(rot.sum())
+            acc["E_p"] = self.tuple_weight * float(move.sum())
+        acc["E_l"] = self.F * float(((lengths - self.p.lengths0)[1:] ** 2).mean())
+        total = (s.w_s * acc["E_s"] + s.w_f * acc["E_f"] + s.w_db * acc["E_DB"] + s.w_rot * acc["E_rot"]
+                 + s.w_p * acc["E_p"] + s.w_l * acc["E_l"])
+        if per_term:
+            return total, {k: round(v / max(self.F, 1), 6) for k, v in acc.items()}
+        return total
+
+    def step(self, damping: float):
+        """The Levenberg-Marquardt step (dX (F, 34), d_length_groups, d_shifts (C, 2)) at the current state."""
+        p, s = self.p, self.p.s
+        F, C = self.F, p.C
+        G_len = len(_LENGTH_GROUPS) if s.lengths else 0
+        G_sh = self.shift_basis.shape[1] if s.shifts else 0
+        G = G_len + G_sh
+        n = F * LOCAL + G
+        h = 1e-4
+        floor = s.irls_floor
+        group_values = np.array([self.lengths[j[0]] for j in _LENGTH_GROUPS])
+        A = {}  # (block row, block col) -> dense block; block F is the shared variables
+        g = np.zeros(n)
+
+        def add(i, j, block):
+            A[i, j] = A.get((i, j), 0.0) + block
+
+        for t in range(F):
+            base = self.X[t]
+            cands = [base] + [base + h * np.eye(LOCAL)[k] for k in range(LOCAL)]
+            lens = [self.lengths] * (1 + LOCAL)
+            shf = [self.shifts] * (1 + LOCAL)
+            for k in range(G_len):
+                cands.append(base)
+                lens.append(_lengths_from_groups(self.lengths, group_values + h * np.eye(G_len)[k]))
+                shf.append(self.shifts)
+            for k in range(G_sh):
+                cands.append(base)
+                lens.append(self.lengths)
+                shf.append(self.shifts + 1e-2 * self.shift_basis[:, k].reshape(C, 2))
+            d = p.distances(t, np.array(cands), np.array(lens), np.array(shf))
+            steps = np.r_[np.full(LOCAL, h), np.full(G_len, h), np.full(G_sh, 1e-2)]
+            rows = []
+            for key, weight in (("s", s.w_s), ("f", s.w_f)):
+                e = d[key]
+                if e.shape[1] == 0:
+                    continue
+                # IRLS: w * sum(e) ~ sum(w / max(e0, floor) * e^2) around the current e0
+                scale = np.sqrt(weight * d[key + "_w"] / np.maximum(e[0], floor))
+                rows.append(e * scale)
+            if not rows:
+                continue
+            r = np.concatenate(rows, axis=1)  # (1 + LOCAL + G, R)
+            J = (r[1:] - r[0]) / steps[:, None]  # (LOCAL + G, R)
+            r0 = r[0]
+            JJ = J @ J.T
+            Jr = J @ r0
+            add(t, t, JJ[:LOCAL, :LOCAL])
+            g[t * LOCAL:(t + 1) * LOCAL] += Jr[:LOCAL]
+            if G:
+                add(t, F, JJ[:LOCAL, LOCAL:])
+                add(F, t, JJ[LOCAL:, :LOCAL])
+                add(F, F, JJ[LOCAL:, LOCAL:])
+                g[F * LOCAL:] += Jr[LOCAL:]
+        # E_DB: w * d ~ w / max(d0, floor) * |swings - nearest|^2 (the nearest pose held)
+        d0, nearest = p.prior_distance(self.X)
+        wdb = s.w_db / np.maximum(d0, 0.05)
+        for t in range(F):
+            block = np.zeros((LOCAL, LOCAL))
+            block[6:, 6:] = np.eye(LOCAL - 6) * wdb[t]
+            add(t, t, block)
+            g[t * LOCAL + 6:(t + 1) * LOCAL] += wdb[t] * (self.X[t, 6:] - nearest[t])
+        # temporal tuples (each counted in every one of its frames' energies): numerical Jacobians of the
+        # E_rot and E_p residuals with respect to each frame of the tuple
+        if len(self.tuples):
+            tw = self.tuple_weight
+            frames_of = [self.tuples[:, k] for k in range(self.tuples.shape[1])]
+            xs = [self.X[f] for f in frames_of]
+            _rot0, move0 = temporal_terms(*xs)
+            norm = np.maximum(move0, 0.01)
+            rot_scale = np.sqrt(tw * s.w_rot / (2.0 * N_JOINTS))
+
+            def residuals(states):
+                if len(states) == 2:
+                    dsw = states[1][:, 6:] - states[0][:, 6:]
+                    ang = _rotation_angles(states[0][:, 3:6], states[1][:, 3:6])
+                    move = states[1][:, :3] - states[0][:, :3]
+                else:
+                    dsw = states[0][:, 6:] - 2.0 * states[1][:, 6:] + states[2][:, 6:]
+                    ang = _rotation_change(states[0][:, 3:6], states[1][:, 3:6], states[2][:, 3:6])
+                    move = states[0][:, :3] - 2.0 * states[1][:, :3] + states[2][:, :3]
+                return np.concatenate([rot_scale * dsw, rot_scale * ang[:, None],
+                                       np.sqrt(tw * s.w_p / norm)[:, None] * move], axis=1)
+
+            r0 = residuals(xs)
+            jac = []
+            for k in range(len(xs)):
+                cols = []
+                for v in range(LOCAL):
+                    moved = list(xs)
+                    moved[k] = xs[k] + h * np.eye(LOCAL)[v]
+                    cols.append((residuals(moved) - r0) / h)
+                jac.append(np.stack(cols, axis=1))  # (N, LOCAL, R)
+            for n_ in range(len(r0)):
+                for ka, fa in enumerate(frames_of):
+                    ta = fa[n_]
+                    g[ta * LOCAL:(ta + 1) * LOCAL] += jac[ka][n_] @ r0[n_]
+                    for kb, fb in enumerate(frames_of):
+                        add(ta, fb[n_], jac[ka][n_] @ jac[kb][n_].T)
+        # E_l on the length groups: F * w_l * mean over the 14 segments of (l - l0)^2
+        if G_len:
+            counts = np.array([len(j) for j in _LENGTH_GROUPS], dtype=np.float64)
+            w = F * s.w_l * counts / (N_JOINTS - 1)
+            l0 = np.array([self.p.lengths0[j[0]] for j in _LENGTH_GROUPS])
+            block = np.zeros((G, G))
+            block[:G_len, :G_len] = np.diag(w)
+            add(F, F, block)
+            g[F * LOCAL:F * LOCAL + G_len] += w * (group_values - l0)
+        delta = _solve_banded_bordered(A, g, F, G, damping)
+        dX = delta[:F * LOCAL].reshape(F, LOCAL)
+        d_len = delta[F * LOCAL:F * LOCAL + G_len]
+        d_sh = (self.shift_basis @ delta[F * LOCAL + G_len:]).reshape(C, 2) if G_sh else np.zeros((C, 2))
+        return dX, d_len, d_sh
+
+    def apply(self, step):
+        dX, d_len, d_sh = step
+        X = self.X + dX
+        lengths = self.lengths
+        if len(d_len):
+            values = np.array([self.lengths[j[0]] for j in _LENGTH_GROUPS]) + d_len
+            lengths = _lengths_from_groups(self.lengths, np.maximum(values, 0.02))
+        return X, lengths, self.shifts + d_sh
+
+
+def _solve_banded_bordered(blocks: dict, g: np.ndarray, F: int, G: int, damping: float) -> np.ndarray:
+    """Solve (A + damping diag(A)) d = -g for the Levenberg-Marquardt step.
+
+    A's frame blocks couple frames at most two apart (the temporal tuples), so its frame part is banded; the
+    shared variables (lengths, shifts) border it. Banded Cholesky on the frame part and a Schur complement for
+    the border: linear in the number of frames.
+    """
+    from scipy.linalg import cho_factor, cho_solve, solveh_banded
+
+    n = F * LOCAL
+    reach = max([abs(i - j) for (i, j) in blocks if i < F and j < F] + [0])
+    u = (reach + 1) * LOCAL - 1  # upper bandwidth
+    ab = np.zeros((u + 1, n))
+    E = np.zeros((n, G))
+    D = np.zeros((G, G))
+    for (i, j), block in blocks.items():
+        block = np.asarray(block)
+        if i < F and j < F:
+            if j < i:
+                continue  # the upper half holds it
+            rows = np.arange(LOCAL) + i * LOCAL
+            cols = np.arange(LOCAL) + j * LOCAL
+            r, c = np.meshgrid(rows, cols, indexing="ij")
+            keep = r <= c
+            ab[u + r[keep] - c[keep], c[keep]] += block[keep]
+        elif i < F:
+            E[i * LOCAL:(i + 1) * LOCAL] += block
+        elif j == F and i == F:
+            D += block
+    diag = ab[u].copy()
+    ab[u] += damping * np.maximum(diag, 1e-6) + 1e-9
+    D = D + np.diag(damping * np.maximum(np.diag(D), 1e-6) + 1e-9)
+    gl, gg = g[:n], g[n:]
+    if G == 0:
+        return -solveh_banded(ab, gl)
+    X = solveh_banded(ab, np.concatenate([gl[:, None], E], axis=1))
+    y, BE = X[:, 0], X[:, 1:]
+    S = D - E.T @ BE
+    dg = cho_solve(cho_factor(S), -(gg - E.T @ y))
+    dl = -y - BE @ dg
+    return np.concatenate([dl, dg])
 
 
 def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, views, prior_swings: np.ndarray,
-             settings: OptimiseSettings | None = None, lengths: np.ndarray | None = None) -> OptimiseResult:
+             settings: OptimiseSettings | None = None, lengths: np.ndarray | None = None,
+             errors: np.ndarray | None = None) -> OptimiseResult:
     """Minimise eq. 4 over one player's sequence (frames in runs; neighbours only within a run).
 
-    ``lengths`` are the sequence's bone lengths when known (re-optimising a segment of a fitted sequence);
-    by default the mean of the per-frame lengths.
+    ``shifts`` (F, C, 2) are the earlier stages' per-frame camera shifts; the optimisation keeps one per camera,
+    started from their median. ``lengths`` are the sequence's bone lengths when known (re-optimising a segment of
+    a fitted sequence); by default the robust median of the per-frame lengths (:func:`robust_lengths`, over the
+    frames whose triangulation ``errors`` are lowest).
     """
-    from .joints import frame_runs
-
     settings = settings or OptimiseSettings()
+    if settings.filling_points not in ("bones", "joints+midpoints", "joints"):
+        raise ValueError(f"filling_points must be bones, joints+midpoints or joints, not {settings.filling_points!r}")
+    if settings.temporal not in ("acceleration", "velocity"):
+        raise ValueError(f"temporal must be acceleration or velocity, not {settings.temporal!r}")
     started = time.perf_counter()
-    rng = np.random.default_rng(settings.seed)
     F = len(frames)
-    angles = FIT_SKELETON.inverse(positions)
-    lengths0 = angles.lengths.mean(axis=0) if lengths is None else np.asarray(lengths, dtype=np.float64)
-    angles = angles.with_lengths(lengths0)
-    lengths = lengths0.copy()
+    if lengths is not None:
+        lengths0 = np.asarray(lengths, dtype=np.float64)
+    elif settings.length_start == "mean":
+        lengths0 = FIT_SKELETON.segment_lengths(positions).mean(axis=0)
+    else:
+        lengths0 = robust_lengths(positions, errors)
+    angles = FIT_SKELETON.inverse(positions).with_lengths(lengths0)
     problem = Problem(views, prior_swings, lengths0, settings)
     C = problem.C
-    X = problem.pack(angles, np.nan_to_num(shifts))
-    run_of = np.zeros(F, np.int64)
-    for k, run in enumerate(frame_runs(frames)):
-        run_of[run] = k
-
-    def neighbours(t):
-        prev = X[t - 1] if t > 0 and run_of[t - 1] == run_of[t] else None
-        nxt = X[t + 1] if t + 1 < F and run_of[t + 1] == run_of[t] else None
-        return prev, nxt
-
-    terms_before = problem.mean_terms(X, lengths, neighbours)
-    groups = _groups(C)
-    steps = np.array([settings.step_root_m, settings.step_rot_rad] + [settings.step_swing_rad] * (N_JOINTS - 1)
-                     + [settings.step_shift_px] * C)
-    scale = 1.0
-    energy_before = _sequence_energy(problem, X, lengths, neighbours)
-    for _iteration in range(settings.iterations):
-        for parity in (0, 1):
-            for t in range(parity, F, 2):
-                prev, nxt = neighbours(t)
-                base = X[t]
-                cands, owners = [], []
-                for g, idx in enumerate(groups):
-                    for _d in range(settings.directions):
-                        direction = rng.normal(size=len(idx))
-                        direction /= np.linalg.norm(direction)
-                        for step in (1.0, -1.0, 0.35, -0.35):
-                            cand = base.copy()
-                            cand[idx] += direction * step * steps[g] * scale
-                            cands.append(cand)
-                            owners.append(g)
-                cands = np.array(cands)
-                owners = np.array(owners)
-                energies = problem.energy(t, np.vstack([base[None], cands]), lengths, prev, nxt)
-                e0, e = energies[0], energies[1:]
-                combined = base.copy()
-                improved = []
-                for g in range(len(groups)):
-                    mine = np.flatnonzero(owners == g)
-                    best = mine[np.argmin(e[mine])]
-                    if e[best] < e0:
-                        combined[groups[g]] = cands[best][groups[g]]
-                        improved.append(best)
-                if not improved:
-                    continue
-                e_comb = problem.energy(t, combined[None], lengths, prev, nxt)[0]
-                single = int(np.argmin(e))
-                X[t] = combined if e_comb <= e[single] else cands[single]
-        lengths = _search_lengths(problem, X, lengths, neighbours, rng, settings.step_length_m * scale)
-        scale *= settings.decay
-    energy_after = _sequence_energy(problem, X, lengths, neighbours)
-    pose, out_shifts = problem.unpack(X, lengths)
+    seen = np.array([[v is not None for v in row] for row in views]).reshape(F, C)
+    camera_shifts = np.zeros((C, 2))
+    shifts = np.nan_to_num(np.asarray(shifts, dtype=np.float64)).reshape(F, C, 2)
+    for c in range(C):
+        if seen[:, c].any():
+            camera_shifts[c] = np.median(shifts[seen[:, c], c], axis=0)
+    seq = _Sequence(problem, np.asarray(frames), problem.pack(angles), lengths0.copy(), camera_shifts)
+    energy_before, terms_before = seq.energy(per_term=True)
+    energy = energy_before
+    damping = settings.damping
+    done = 0
+    for _ in range(settings.iterations):
+        step = seq.step(damping)
+        for _attempt in range(4):
+            X, lengths_new, shifts_new = seq.apply(step)
+            trial = seq.energy(X, lengths_new, shifts_new)
+            if trial < energy:
+                seq.X, seq.lengths, seq.shifts, energy = X, lengths_new, shifts_new, trial
+                damping = max(damping / 3.0, 1e-6)
+                break
+            damping *= 8.0
+            step = seq.step(damping)
+        else:
+            break  # no step lowers the energy: a minimum
+        done += 1
+    energy_after, terms_after = seq.energy(per_term=True)
+    pose = problem.unpack(seq.X, seq.lengths)
     final = FIT_SKELETON.forward(pose)
-    e_s = np.array([problem.terms(t, X[t:t + 1], lengths, None, None)["E_s"][0] for t in range(F)])
-    return OptimiseResult(np.asarray(frames), final, FIT_SKELETON.inverse(final), lengths, out_shifts,
-                          energy_before, energy_after, time.perf_counter() - started,
-                          terms_before, problem.mean_terms(X, lengths, neighbours), e_s)
+    e_s = np.array([float(d["s"][0] @ d["s_w"]) for d in (problem.distances(t, seq.X[t:t + 1], seq.lengths, seq.shifts)
+                                                          for t in range(F))])
+    out_shifts = np.where(seen[..., None], seq.shifts[None], 0.0)
+    return OptimiseResult(np.asarray(frames), final, FIT_SKELETON.inverse(final), seq.lengths, out_shifts,
+                          energy_before / max(F, 1), energy_after / max(F, 1), time.perf_counter() - started,
+                          terms_before, terms_after, e_s, done)
 
 
-def _sequence_energy(problem: Problem, X, lengths, neighbours) -> float:
-    total = problem.s.w_l * float(((lengths - problem.lengths0) ** 2).sum())
-    for t in range(len(X)):
-        prev, nxt = neighbours(t)
-        # each temporal pair appears in both frames' terms: count it once
-        k = problem.terms(t, X[t:t + 1], lengths, prev, nxt)
-        s = problem.s
-        total += float(s.w_s * k["E_s"][0] + s.w_f * k["E_f"][0] + s.w_db * k["E_DB"][0]
-                       + 0.5 * (s.w_rot * k["E_rot"][0] + s.w_p * k["E_p"][0]))
-    return total
-
-
-def _search_lengths(problem: Problem, X, lengths, neighbours, rng, step: float) -> np.ndarray:
-    """One pass over the shared bone lengths: every +-step trial is evaluated on all frames at once
-    (a trial is one more candidate row per frame); the best trial is kept if it lowers the summed energy."""
-    trials = [lengths.copy()]
-    for j in np.arange(1, N_JOINTS):
-        mirror = FIT_SKELETON.mirror[j]
-        if mirror < j:
-            continue  # left and right bones keep one length
-        for delta in (step, -step):
-            trial = lengths.copy()
-            trial[[j, mirror]] = np.maximum(0.02, lengths[j] + delta)
-            trials.append(trial)
-    trials = np.array(trials)
-    totals = problem.s.w_l * ((trials - problem.lengths0) ** 2).sum(axis=1)
-    for t in range(len(X)):
-        prev, nxt = neighbours(t)
-        totals += problem.energy(t, np.repeat(X[t:t + 1], len(trials), axis=0), trials, prev, nxt)
-    best = int(np.argmin(totals))
-    return trials[best] if totals[best] < totals[0] else lengths
+def sequence_energy(frames, positions, shifts, views, prior_swings, settings: OptimiseSettings | None = None,
+                    lengths: np.ndarray | None = None) -> tuple[float, dict]:
+    """Eq. 4 per frame (and its terms) of given poses, e.g. of the truth beside a fit's: says whether the energy or
+    the search is at fault when a fit is far from the truth."""
+    settings = settings or OptimiseSettings()
+    F = len(frames)
+    lengths = robust_lengths(positions) if lengths is None else lengths
+    problem = Problem(views, prior_swings, lengths, settings)
+    C = problem.C
+    seen = np.array([[v is not None for v in row] for row in views]).reshape(F, C)
+    shifts = np.nan_to_num(np.asarray(shifts, dtype=np.float64)).reshape(F, C, 2)
+    camera_shifts = np.array([np.median(shifts[seen[:, c], c], axis=0) if seen[:, c].any() else np.zeros(2)
+                              for c in range(C)])
+    seq = _Sequence(problem, np.asarray(frames), problem.pack(FIT_SKELETON.inverse(positions).with_lengths(lengths)),
+                    np.asarray(lengths, dtype=np.float64), camera_shifts)
+    total, terms = seq.energy(per_term=True)
+    return total / max(F, 1), terms
 
 
 def paper_settings() -> OptimiseSettings:
-    """The paper's schedule: 20 global iterations, 10 directions per variable, the bone lengths searched too."""
-    return OptimiseSettings(iterations=20, directions=10, step_length_m=0.015)
+    """Table I's weights on the paper's terms as printed: J+ for the filling, changes from frame to frame."""
+    return OptimiseSettings(w_s=9.0, w_f=15.0, w_db=0.05, w_rot=0.1, w_p=1.0, w_l=1.0, filling_points="joints+midpoints",
+                            temporal="velocity")
 
 
 def settings_dict(settings: OptimiseSettings) -> dict:

@@ -36,7 +36,8 @@ def check_stages(stages: list[str]) -> list[str]:
 
 def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = None, stages=("initial",),
              initial: InitialSettings | None = None, progress: Callable[[int, int], None] | None = None,
-             evidence: str = "temporal", optimise_settings=None, lambdas=None) -> dict:
+             evidence: str = "temporal", optimise_settings=None, lambdas=None, consistency_weights=None,
+             matcher: Matcher | None = None) -> dict:
     """{player id: {stage: result}} for the chosen players (default: every listed player)."""
     check_stages(list(stages))
     ids = players or [p.id for p in capture.players]
@@ -44,33 +45,57 @@ def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = Non
         capture.player(pid)  # a clear error for an unknown player
     if not ids:
         raise SpacetimeError(f"{capture.root} lists no players; pass --players")
-    matcher = Matcher(db)
+    matcher = matcher or Matcher(db)
     started = time.perf_counter()
     observations = observe(capture, ids)
     observe_each = (time.perf_counter() - started) / len(ids)  # the masks are read once for all players
-    template = prior = None
+    from .consistency import PosePrior
+
+    template = None
+    prior = PosePrior.from_database(db)
     if "consistency" in stages:
-        from .consistency import PosePrior
         from .template import template_from_database
 
-        template, prior = template_from_database(db), PosePrior.from_database(db)
+        template = template_from_database(db)
     out = {}
     for k, pid in enumerate(ids):
-        init = estimate_initial(capture, db, pid, initial, observations, matcher)
+        init = estimate_initial(capture, db, pid, initial, observations, matcher, prior)
         init.timings["observe_s"] = observe_each
         out[str(pid)] = {"initial": init}
         if "consistency" in stages:
-            out[str(pid)]["consistency"] = run_consistency(capture, init, template, prior, evidence, lambdas)
+            out[str(pid)]["consistency"] = run_consistency(capture, init, template, prior, evidence, lambdas,
+                                                           consistency_weights)
         if "optimise" in stages:
             start = out[str(pid)].get("consistency", init)
-            out[str(pid)]["optimise"] = run_optimise(capture, db, pid, init, start.positions, optimise_settings)
+            out[str(pid)]["optimise"] = run_optimise(capture, db, pid, init, start.positions, optimise_settings,
+                                                     shifts=chosen_shifts(init, start), errors=chosen_errors(init, start))
         if progress:
             progress(k + 1, len(ids))
     return out
 
 
+def chosen_shifts(init: InitialResult, consistent=None):
+    """The camera shifts of the combination each frame ended with (the consistency stage may pick another one)."""
+    import numpy as np
+
+    chosen = getattr(consistent, "chosen", None)
+    if chosen is None or init.candidate_shifts is None or len(chosen) != len(init.frames):
+        return init.shifts
+    return init.candidate_shifts[np.arange(len(chosen)), chosen]
+
+
+def chosen_errors(init: InitialResult, consistent=None):
+    """E_t of the combination each frame ended with."""
+    import numpy as np
+
+    chosen = getattr(consistent, "chosen", None)
+    if chosen is None or init.candidate_error is None or len(chosen) != len(init.frames):
+        return init.error
+    return init.candidate_error[np.arange(len(chosen)), chosen]
+
+
 def run_optimise(capture: Capture, db: PoseDatabase, player: int, init: InitialResult, positions, settings=None,
-                 lengths=None):
+                 lengths=None, shifts=None, errors=None):
     import numpy as np
 
     from .optimise import optimise, prepare_views
@@ -78,8 +103,13 @@ def run_optimise(capture: Capture, db: PoseDatabase, player: int, init: InitialR
     if len(init.frames) == 0:
         raise SpacetimeError(f"player {player} was not fitted in any frame: nothing to optimise")
     settings = settings or _default_optimise()
+    if lengths is not None:  # a segment of a fitted sequence keeps the sequence's lengths (one armature fits all)
+        from dataclasses import replace
+
+        settings = replace(settings, lengths=False)
     views = prepare_views(capture, player, init.frames, init.entries >= 0, settings.cell_stride)
-    return optimise(init.frames, positions, init.shifts, views, np.asarray(db.pose_swing)[:, 1:], settings, lengths)
+    return optimise(init.frames, positions, init.shifts if shifts is None else shifts, views,
+                    np.asarray(db.pose_swing)[:, 1:], settings, lengths, errors=errors)
 
 
 def _default_optimise():
@@ -88,7 +118,8 @@ def _default_optimise():
     return OptimiseSettings()
 
 
-def run_consistency(capture: Capture, init: InitialResult, template, prior, evidence: str = "temporal", lambdas=None):
+def run_consistency(capture: Capture, init: InitialResult, template, prior, evidence: str = "temporal", lambdas=None,
+                    weights=None):
     from .consistency import make_consistent
 
     started = time.perf_counter()
@@ -96,7 +127,8 @@ def run_consistency(capture: Capture, init: InitialResult, template, prior, evid
     footage = (lambda c, frame: capture.read_footage(init.cameras[c], frame)) if has_footage else None
     result = make_consistent(init.frames, init.positions, init.error, [capture.camera(n) for n in init.cameras],
                              init.shifts, init.entries >= 0, template, prior, footage, evidence=evidence,
-                             **({"lambda_db": lambdas[0], "lambda_t": lambdas[1]} if lambdas else {}))
+                             candidates=init.candidates, candidate_error=init.candidate_error, weights=weights,
+                             fps=capture.fps, **({"lambda_db": lambdas[0], "lambda_t": lambdas[1]} if lambdas else {}))
     result.energies["seconds"] = round(time.perf_counter() - started, 3)
     return result
 
@@ -118,15 +150,15 @@ def to_joints_file(results: dict, settings: InitialSettings, database: Path, sec
 
 
 def _one_player(args):
-    capture_path, database, pid, stages, settings, evidence, optimise_settings = args
+    capture_path, database, pid, stages, settings, evidence, optimise_settings, consistency_weights = args
     capture = Capture.open(capture_path)
     return estimate(capture, PoseDatabase.load(database, verify=False), [pid], stages, settings, None, evidence,
-                    optimise_settings)
+                    optimise_settings, consistency_weights=consistency_weights)
 
 
 def run(capture_path: Path, out: Path, database: Path, players=None, stages=("initial",),
         settings: InitialSettings | None = None, progress=None, evidence: str = "temporal",
-        optimise_settings=None, jobs: int = 1) -> JointsFile:
+        optimise_settings=None, jobs: int = 1, consistency_weights=None) -> JointsFile:
     """Fit the players and write result.json (atomically). ``jobs`` > 1 fits players in that many processes
     (players are independent; the paper ran one thread per player)."""
     started = time.perf_counter()
@@ -143,14 +175,16 @@ def run(capture_path: Path, out: Path, database: Path, players=None, stages=("in
         for pid in ids:
             capture.player(pid)  # clear errors before any process starts
         results = {}
-        tasks = [(capture_path, database, pid, tuple(stages), settings, evidence, optimise_settings) for pid in ids]
+        tasks = [(capture_path, database, pid, tuple(stages), settings, evidence, optimise_settings, consistency_weights)
+                 for pid in ids]
         with ProcessPoolExecutor(max_workers=min(jobs, len(ids))) as pool:
             for k, part in enumerate(pool.map(_one_player, tasks)):
                 results.update(part)
                 if progress:
                     progress(k + 1, len(ids))
     else:
-        results = estimate(capture, db, players, stages, settings, progress, evidence, optimise_settings)
+        results = estimate(capture, db, players, stages, settings, progress, evidence, optimise_settings,
+                           consistency_weights=consistency_weights)
     joints = to_joints_file(results, settings, database, time.perf_counter() - started, capture.fps)
     write_joints(out, joints)
     return joints
@@ -207,15 +241,43 @@ def initial_from_result(joints: JointsFile, player: str, camera_names: list[str]
     missing = [n for n in camera_names if n not in cams]
     if missing:
         raise SpacetimeError(f"the result was fitted without camera(s) {', '.join(missing)} of this capture")
-    entries = np.stack([np.asarray(cams[n]["entries"]) for n in camera_names], axis=1)
-    shifts = np.stack([np.asarray(cams[n]["shifts"], dtype=np.float64) for n in camera_names], axis=1)
-    joints2d = np.stack([np.asarray(cams[n]["joints2d"], dtype=np.float64) for n in camera_names], axis=1)
-    return InitialResult(str(player), frames, positions, FIT_SKELETON.inverse(positions), np.asarray(info["E_t"]),
-                         list(camera_names), entries, shifts, joints2d)
+    F, C = len(frames), len(camera_names)
+    try:
+        entries = np.stack([np.asarray(cams[n]["entries"], dtype=np.int64) for n in camera_names], axis=1)
+        shifts = np.stack([np.asarray(cams[n]["shifts"], dtype=np.float64) for n in camera_names], axis=1)
+        joints2d = np.stack([np.asarray(cams[n]["joints2d"], dtype=np.float64) for n in camera_names], axis=1)
+        error = np.asarray(info["E_t"], dtype=np.float64)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise SpacetimeError(f"the result's stored initial stage of player {player} is damaged ({exc}): run all stages") from None
+    shapes = {"positions": (positions.shape, (F, 15, 3)), "entries": (entries.shape, (F, C)), "shifts": (shifts.shape, (F, C, 2)),
+              "joints2d": (joints2d.shape, (F, C, 15, 2)), "E_t": (error.shape, (F,))}
+    bad = [k for k, (have, want) in shapes.items() if have != want]
+    if bad or not all(np.all(np.isfinite(a)) for a in (positions, shifts, error)):
+        raise SpacetimeError(f"the result's stored initial stage of player {player} is inconsistent "
+                             f"({', '.join(bad) or 'numbers that are not finite'}): run all stages")
+    result = InitialResult(str(player), frames, positions, FIT_SKELETON.inverse(positions), error,
+                           list(camera_names), entries, shifts, joints2d)
+    stored_cands = info.get("candidates")
+    if isinstance(stored_cands, dict):
+        try:
+            cand = np.asarray(stored_cands["positions"], dtype=np.float64)
+            cand_err = np.asarray(stored_cands["E_t"], dtype=np.float64)
+            cand_shifts = np.asarray(stored_cands["shifts"], dtype=np.float64)
+        except (KeyError, TypeError, ValueError):
+            cand = None
+        if cand is not None and cand.ndim == 4 and cand.shape[0] == F and cand.shape[2:] == (15, 3) \
+                and cand_err.shape == cand.shape[:2] and cand_shifts.shape == cand.shape[:2] + (len(cams), 2):
+            order = [list(cams).index(n) for n in camera_names]
+            cand_err = np.where(cand_err < 0, np.inf, cand_err)
+            cand[~np.isfinite(cand_err)] = np.nan
+            result.candidates, result.candidate_error = cand, cand_err
+            result.candidate_shifts = cand_shifts[:, :, order]
+    return result
 
 
 def resume(capture_path: Path, previous: Path, out: Path, database: Path, players=None, stages=("optimise",),
-           frames_of: dict | None = None, optimise_settings=None, evidence: str = "temporal") -> JointsFile:
+           frames_of: dict | None = None, optimise_settings=None, evidence: str = "temporal",
+           consistency_weights=None) -> JointsFile:
     """Rerun later stages from a stored result: consistency and/or optimisation, without matching again.
 
     The optimisation starts from the result's reported joints (so a flip fix is kept). ``frames_of`` limits
@@ -241,7 +303,8 @@ def resume(capture_path: Path, previous: Path, out: Path, database: Path, player
             from .consistency import PosePrior
             from .template import template_from_database
 
-            cons = run_consistency(capture, init, template_from_database(db), PosePrior.from_database(db), evidence)
+            cons = run_consistency(capture, init, template_from_database(db), PosePrior.from_database(db), evidence,
+                                   weights=consistency_weights)
             by_stage["consistency"] = cons
             start = cons.positions
         if "optimise" in stages:
