@@ -1,62 +1,112 @@
-"""Benchmark: eq. 1 matching time per camera-frame against databases of 20k, 200k and 1M entries.
+"""Benchmark: eq. 1 matching at scale, the index (PCA, clusters, exact re-ranking) against the exhaustive scan.
 
-    .venv/bin/python bench/bench_matching.py [--sizes 20000,200000,1000000] [--frames 150] [--window 5]
+    .venv/bin/python bench/bench_matching.py [--database bench/out/bench.stpdb] [--sizes 50000,200000,1000000]
+        [--frames 24] [--window 5]
 
-Databases are synthetic (random silhouettes laid out as clips of 100 frames x 24 views): the cost depends only on
-the entry count. A query sequence of T frames is matched in one call, as the estimator does.
+Databases of the given sizes are cut from a real one (its first segments, so that clips keep their temporal
+neighbours) and indexed; the queries are the development set's silhouettes (``../shared/samples``), or, where it
+is missing, the database's own silhouettes with cells flipped at random. Per size: recall of the exhaustive top-2
+in the index's top-2, and milliseconds per camera-frame of both, on one thread (set OPENBLAS_NUM_THREADS=1; the
+script does before numpy loads).
 """
 import argparse
+import os
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+import numpy as np  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
 
 from addon.core.database import PoseDatabase, save_database  # noqa: E402
+from addon.core.index import INDEX_ARRAYS, build_index  # noqa: E402
 from addon.core.matching import Matcher, Query  # noqa: E402
-from addon.core.silhouette import GRID_H, GRID_W  # noqa: E402
+from addon.core.silhouette import unpack  # noqa: E402
+
+PER_POSE = ("pose_root_position", "pose_root_rotation", "pose_swing", "pose_lengths", "fit_positions", "clip_of_pose",
+            "frame_of_pose", "source_frame_of_pose")
+PER_SEGMENT = ("segment_source", "segment_mirrored", "segment_first_frame", "segment_build")
 
 
-def synthetic_db(path: Path, n_entries: int, views: int = 24, clip_len: int = 100, seed: int = 0) -> PoseDatabase:
-    rng = np.random.default_rng(seed)
-    poses = n_entries // views
-    clips = int(np.ceil(poses / clip_len))
-    sizes = [clip_len] * (poses // clip_len) + ([poses % clip_len] if poses % clip_len else [])
-    arrays = {
-        "bits": rng.integers(0, 256, (poses * views, 160), dtype=np.uint8),
-        "joints2d": np.zeros((poses * views, 15, 2), np.float32),
-        "pose_root_position": np.zeros((poses, 3)), "pose_root_rotation": np.zeros((poses, 3)),
-        "pose_swing": np.zeros((poses, 15, 2)), "pose_lengths": np.zeros((poses, 15)), "fit_positions": np.zeros((poses, 15, 3)),
-        "clip_of_pose": np.repeat(np.arange(len(sizes)), sizes), "frame_of_pose": np.concatenate([np.arange(s) for s in sizes]),
-        "clip_first_pose": np.cumsum([0] + sizes[:-1]), "clip_n_poses": np.array(sizes),
-        "view_azimuth": np.arange(views) * 360.0 / views, "view_elevation": np.full(views, 20.0),
-    }
-    assert clips == len(sizes)
-    return save_database(path, {"synthetic": True}, arrays)
+def cut(db: PoseDatabase, entries: int, path: Path) -> PoseDatabase:
+    """The database's first whole segments holding about ``entries`` entries, indexed."""
+    V = db.n_views
+    sizes = np.asarray(db.clip_n_poses)
+    segments = int(np.searchsorted(np.cumsum(sizes) * V, entries)) + 1
+    segments = min(segments, len(sizes))
+    poses = int(sizes[:segments].sum())
+    arrays = {}
+    for name, arr in db.arrays.items():
+        if name in INDEX_ARRAYS:
+            continue
+        if name in ("bits", "joints2d"):
+            arrays[name] = np.asarray(arr[:poses * V])
+        elif name in PER_POSE:
+            arrays[name] = np.asarray(arr[:poses])
+        elif name in PER_SEGMENT or name in ("clip_first_pose", "clip_n_poses"):
+            arrays[name] = np.asarray(arr[:segments])
+        else:
+            arrays[name] = np.asarray(arr)
+    arrays.update(build_index(arrays["bits"]))
+    header = {k: v for k, v in db.header.items() if k not in ("arrays", "counts", "format", "version", "grid")}
+    return save_database(path, header, arrays)
+
+
+def queries(db: PoseDatabase, frames: int) -> list[Query]:
+    try:
+        from bench.devset import available
+        from addon.core.capture import Capture
+        from addon.core.initial import observe
+
+        out = []
+        for path in available():
+            cap = Capture.open(path)
+            obs = observe(cap, [1], range(cap.frame_start, min(cap.frame_end, cap.frame_start + frames - 1) + 1))
+            out += [obs[1, c.name].query for c in cap.cameras]
+        if out:
+            return out
+    except Exception as exc:  # noqa: BLE001 - a benchmark falls back, and says so
+        print(f"development set not usable ({exc}); querying the database's own silhouettes", file=sys.stderr)
+    rng = np.random.default_rng(0)
+    picks = rng.choice(db.n_entries, size=frames, replace=False)
+    grids = unpack(np.asarray(db.bits)[np.sort(picks)]) ^ (rng.random((frames, 40, 32)) < 0.03)
+    return [Query(grids, np.ones_like(grids), np.ones(frames, bool))]
 
 
 def main():
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--sizes", default="20000,200000,1000000")
-    parser.add_argument("--frames", type=int, default=150)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--database", type=Path, default=REPO / "bench" / "out" / "bench.stpdb")
+    parser.add_argument("--sizes", default="50000,200000,1000000")
+    parser.add_argument("--frames", type=int, default=24, help="query frames per camera")
     parser.add_argument("--window", type=int, default=5)
     args = parser.parse_args()
-    rng = np.random.default_rng(1)
-    T = args.frames
-    query = Query(rng.random((T, GRID_H, GRID_W)) < 0.3, rng.random((T, GRID_H, GRID_W)) < 0.95, np.ones(T, bool))
+    source = PoseDatabase.load(args.database, verify=False)
+    qs = queries(source, args.frames)
+    n_frames = sum(int(q.present.sum()) for q in qs)
+    print(f"{len(qs)} query sequences, {n_frames} camera-frames, window {args.window}; source {source.n_entries} entries")
+    print("| entries | recall of the exhaustive top-2 | index ms / camera-frame | exhaustive ms / camera-frame |")
+    print("|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for n in [int(s) for s in args.sizes.split(",")]:
-            db = synthetic_db(Path(tmp) / f"db{n}.stpdb", n)
+            db = cut(source, n, Path(tmp) / f"db{n}.stpdb")
             matcher = Matcher(db)
-            matcher.candidates(query, args.window)  # first call unpacks the database (cached when it fits in 1 GB)
             t0 = time.perf_counter()
-            matcher.candidates(query, args.window)
-            dt = time.perf_counter() - t0
-            print(f"{db.n_entries:>8} entries: {dt:.3f} s for {T} frames -> {dt / T * 1000:.2f} ms per camera-frame "
-                  f"(window {args.window}, 64 candidates)")
+            indexed = [matcher.candidates(q, args.window, count=8) for q in qs]
+            t_index = time.perf_counter() - t0
+            matcher.exhaustive = True
+            t0 = time.perf_counter()
+            exact = [matcher.candidates(q, args.window, count=8) for q in qs]
+            t_exact = time.perf_counter() - t0
+            hits = []
+            for q, (a, _ac), (e, _ec) in zip(qs, indexed, exact):
+                for t in np.flatnonzero(q.present):
+                    hits += list(np.isin(e[t, :2], a[t, :2]))
+            print(f"| {db.n_entries} | {np.mean(hits):.4f} | {t_index / n_frames * 1000:.2f} | {t_exact / n_frames * 1000:.2f} |",
+                  flush=True)
             del matcher, db
 
 

@@ -2,9 +2,13 @@
 
 A capture folder per ``capture-format.md`` (masks, colour footage,
 capture.json with optionally loosened calibration) plus ``gt.json`` and
-``truth_cameras.json``. The body is the MakeHuman template made to differ from
-the database's (scaled, inflated like clothing); motion comes from BVH clips
-that the database used to fit it should not contain.
+``truth_cameras.json``. Every player is a body unlike the database's: the
+clip's own skeleton with its segments lengthened or shortened independently
+(thigh, shin, upper arm, forearm, torso, shoulders, +-12 %), scaled, and a
+build of its own (thicker or thinner, inflated 5-25 mm like clothing); the
+template is bound to that skeleton and the truth is that skeleton's joints, as
+CMU places them. Motion comes from BVH clips that the database used to fit it
+should not contain.
 
     .venv/bin/python -m bench.generate OUT --clip data/mocap/cmu_mb/09_01.bvh --cameras 3 --frames 60
 """
@@ -31,7 +35,7 @@ from addon.core.camera import Camera, look_at  # noqa: E402
 from addon.core.capture import UNKNOWN_LABEL, Capture, Player  # noqa: E402
 from addon.core.joints import JointsFile, PlayerTrack, write_joints  # noqa: E402
 from addon.core.skeleton import CMU_SKELETON  # noqa: E402
-from addon.core.template import Template, load_template, pose_template, rest_alignment, skin, template_joints  # noqa: E402
+from addon.core.template import Template, load_template  # noqa: E402
 
 PLAYER_HEIGHT_M = 1.8
 
@@ -45,6 +49,17 @@ class PlayerSpec:
     start_time: float = 0.0
     shirt: tuple[float, float, float] = (0.15, 0.25, 0.75)
     shorts: tuple[float, float, float] = (0.05, 0.05, 0.25)
+    # the body: segment factors on the clip's own skeleton, build (width across the bones, inflation in metres);
+    # None draws them from the capture's seed
+    proportions: dict | None = None
+    width: float | None = None
+    inflate_m: float | None = None
+
+
+# which capture-format segments each proportion factor lengthens (both sides)
+PROPORTIONS = {"thigh": ("l_knee", "r_knee"), "shin": ("l_ankle", "r_ankle"), "upper_arm": ("l_elbow", "r_elbow"),
+               "forearm": ("l_wrist", "r_wrist"), "torso": ("thorax",), "shoulders": ("l_shoulder", "r_shoulder")}
+PROPORTION_SPREAD = 0.12
 
 
 @dataclass
@@ -62,15 +77,33 @@ class CaptureSpec:
     footage: str | None = "video"  # "video", "images" or None
     leave_frame_camera: int | None = None  # this camera's view is narrowed so the player walks out of it
     body_scale: float = 1.04
-    inflate_m: float = 0.017
+    inflate_m: float = 0.017  # used where a player's own inflation is not drawn (vary_bodies False)
+    vary_bodies: bool = True  # per-segment proportions and builds per player (False: the clip's skeleton as it is)
     extra: dict = field(default_factory=dict)
 
 
-def vary_body(template: Template, scale: float, inflate_m: float) -> Template:
-    """Another body: scaled, and inflated along its normals like loose clothing."""
-    normals = vertex_normals(template.vertices, template.triangles)
-    return Template((template.vertices + inflate_m * normals) * scale, template.triangles, template.weights,
-                    template.heads * scale, template.tails * scale, template.rolls, template.connected)
+def player_body(spec: CaptureSpec, player: PlayerSpec, rng: np.random.Generator) -> dict:
+    """The player's body: segment factors, overall scale, width and inflation (drawn unless the spec sets them)."""
+    if not spec.vary_bodies:
+        return {"proportions": {k: 1.0 for k in PROPORTIONS}, "scale": spec.body_scale, "width": 1.0,
+                "inflate_m": spec.inflate_m}
+    proportions = player.proportions or {k: float(1.0 + rng.uniform(-PROPORTION_SPREAD, PROPORTION_SPREAD))
+                                         for k in PROPORTIONS}
+    width = player.width if player.width is not None else float(rng.uniform(0.94, 1.08))
+    inflate = player.inflate_m if player.inflate_m is not None else float(rng.uniform(0.005, 0.025))
+    return {"proportions": proportions, "scale": spec.body_scale, "width": width, "inflate_m": inflate}
+
+
+def subject_clip(clip, body: dict):
+    """The clip on the player's skeleton: its own segment lengths times the body's factors and scale."""
+    from addon.core.bvh import reproportioned, segment_lengths
+    from addon.core.skeleton import FIT_JOINTS
+
+    lengths = segment_lengths(clip.rest_offsets) * body["scale"]
+    for name, segments in PROPORTIONS.items():
+        for seg in segments:
+            lengths[FIT_JOINTS.index(seg)] *= body["proportions"][name]
+    return reproportioned(clip, lengths)
 
 
 def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -198,29 +231,38 @@ def generate_capture(spec: CaptureSpec, out: str | os.PathLike, progress=None) -
     """Render ``spec`` into the capture folder ``out`` (replaced if it exists). Returns its path."""
     import cv2
 
-    from addon.blender.engine import Engine, SceneRenderer, apply_pose, evaluated_vertices, pose_basis
+    from addon.blender.engine import Engine, SceneRenderer
+
+    from addon.core.skeleton import cmu_to_fit
+    from addon.core.template import bind_to_skeleton, inflated, skin_bound
 
     out = Path(out)
     rng = np.random.default_rng(spec.seed)
-    body = vary_body(load_template(), spec.body_scale, spec.inflate_m)
+    template = load_template()
     tracks = []
+    bodies = {}
     for player in spec.players:
         clip = load_clip(REPO / player.clip if not Path(player.clip).is_absolute() else player.clip, spec.fps,
                          start_time=player.start_time)
+        body_spec = player_body(spec, player, rng)
+        clip = subject_clip(clip, body_spec)
+        body = inflated(template, body_spec["inflate_m"])
         n = min(spec.n_frames, clip.n_frames)
         turn = Rotation.from_euler("z", player.heading_deg, degrees=True).as_matrix()
         p0 = clip.positions[0, 0] * [1.0, 1.0, 0.0]
-        root = (clip.positions[:n, 0] - p0) @ turn.T + [player.start_xy[0], player.start_xy[1], 0.0]
+        joints = (clip.positions[:n] - p0) @ turn.T + [player.start_xy[0], player.start_xy[1], 0.0]
         rotations = turn @ clip.global_rotations[:n]
-        delta, positions = pose_template(body, rotations, root, rest_alignment(body, clip.rest_offsets))
+        bound = bind_to_skeleton(body, joints, rotations, clip.rest_offsets)
         # ground contact: the median over frames of the body's lowest point sits on the pitch
         low = body.vertices[:, 2] < body.vertices[:, 2].min() + 0.2
         sub = Template(body.vertices[low], np.zeros((0, 3), np.int32), body.weights[low], body.heads, body.tails,
                        body.rolls, body.connected)
-        lowest = skin(sub, delta, positions)[:, :, 2].min(axis=1)
-        positions[:, :, 2] -= np.median(lowest)
-        tracks.append((player, delta, positions))
-    n_frames = min(len(t[1]) for t in tracks)
+        lowest = skin_bound(sub, *bound, width=body_spec["width"])[:, :, 2].min(axis=1)
+        drop = np.array([0.0, 0.0, np.median(lowest)])
+        rot, scales, heads = bound
+        tracks.append((player, (rot, scales, heads - drop), cmu_to_fit(joints - drop), body_spec))
+        bodies[player.id] = body
+    n_frames = min(len(t[2]) for t in tracks)
     first_path = tracks[0][2][:n_frames, 0]
     centre = np.median(first_path, axis=0) * [1.0, 1.0, 0.0]
     travel = float(np.linalg.norm(first_path[-1, :2] - first_path[0, :2]))
@@ -237,9 +279,10 @@ def generate_capture(spec: CaptureSpec, out: str | os.PathLike, progress=None) -
     players = [Player(p.id, f"player_{p.id}") for p in spec.players]
     capture = Capture.create(staging, spec.fps, 1, n_frames, [c for c, _ in loose], players,
                              extra={"generator": "spacetime-pose bench.generate", **spec.extra})
-    engine = Engine(body, 64)
+    engines = {pid: Engine(body, 64) for pid, body in bodies.items()}
     renderer = SceneRenderer()
-    colours = [np.c_[part_colours(body, p), np.ones(len(body.vertices))] for p, _, _ in tracks]
+    triangles = template.triangles
+    colours = [np.c_[part_colours(template, p), np.ones(len(template.vertices))] for p, *_ in tracks]
     backgrounds = [grass(spec.width, spec.height, rng) for _ in truth]
     writers = {}
     if spec.footage == "video":
@@ -251,10 +294,9 @@ def generate_capture(spec: CaptureSpec, out: str | os.PathLike, progress=None) -
     try:
         for f in range(n_frames):
             meshes = []
-            for (player, delta, positions), colour in zip(tracks, colours):
-                apply_pose(engine.arm, pose_basis(engine.rest, delta[f], positions[f]))
-                vertices = evaluated_vertices(engine.body).astype(np.float64)
-                shade = 0.45 + 0.55 * np.clip(vertex_normals(vertices, body.triangles) @ light, 0, 1)
+            for (player, (rot, scales, heads), _joints, body_spec), colour in zip(tracks, colours):
+                vertices = engines[player.id].posed_vertices(rot[f], heads[f], scales[f], body_spec["width"]).astype(np.float64)
+                shade = 0.45 + 0.55 * np.clip(vertex_normals(vertices, triangles) @ light, 0, 1)
                 lit = colour.copy()
                 lit[:, :3] *= shade[:, None]
                 label = np.c_[np.full((len(vertices), 1), player.id / 255.0), np.zeros((len(vertices), 2)), np.ones((len(vertices), 1))]
@@ -270,8 +312,8 @@ def generate_capture(spec: CaptureSpec, out: str | os.PathLike, progress=None) -
                 if x1 > x0 and y1 > y0:
                     w, h = x1 - x0 + 1, y1 - y0 + 1
                     proj = _crop_projection(cam, x0, y0, w, h)
-                    lab = renderer.render([(m[0], body.triangles, m[2]) for m in meshes], proj, w, h)
-                    rgba = renderer.render([(m[0], body.triangles, m[1]) for m in meshes], proj, w, h)
+                    lab = renderer.render([(m[0], triangles, m[2]) for m in meshes], proj, w, h)
+                    rgba = renderer.render([(m[0], triangles, m[1]) for m in meshes], proj, w, h)
                     ids = np.rint(lab[..., 0].astype(np.float32)).astype(np.uint16)
                     ids[lab[..., 3] == 0] = 0
                     labels[y0:y1 + 1, x0:x1 + 1] = ids
@@ -291,10 +333,12 @@ def generate_capture(spec: CaptureSpec, out: str | os.PathLike, progress=None) -
         for wr in writers.values():
             wr.release()
         renderer.free()
-        engine.close()
-    gt = JointsFile({str(p.id): PlayerTrack(np.arange(1, n_frames + 1), template_joints(body, delta[:n_frames], positions[:n_frames]))
-                     for p, delta, positions in tracks},
-                    extra={"note": "truth of a synthetic capture made by bench.generate"})
+        for engine in engines.values():
+            engine.close()
+    gt = JointsFile({str(p.id): PlayerTrack(np.arange(1, n_frames + 1), joints[:n_frames]) for p, _b, joints, _s in tracks},
+                    extra={"note": "truth of a synthetic capture made by bench.generate: the joints of each player's "
+                                   "own skeleton, as CMU places them",
+                           "bodies": {str(p.id): body_spec for p, _b, _j, body_spec in tracks}})
     write_joints(staging / "gt.json", gt)
     truth_doc = {"format": "spacetime-truth-cameras/1", "note": "exact cameras used for rendering (capture.json holds the loose ones)",
                  "cameras": [{**c.to_dict(), **({"calibration_noise": noise} if noise else {})} for c, (_l, noise) in zip(truth, loose)]}
@@ -307,7 +351,7 @@ def generate_capture(spec: CaptureSpec, out: str | os.PathLike, progress=None) -
 
 
 def main(argv=None) -> int:
-    from addon.cli import TextProgress
+    from addon.core.progress import TextProgress
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("out", type=Path)

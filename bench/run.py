@@ -1,13 +1,16 @@
-"""The benchmark: synthetic broadcast captures with truth, every stage scored and timed, one report.
+"""The benchmark: the development set and synthetic broadcast captures with truth, every stage scored and timed.
 
-    .venv/bin/python -m bench.run            # the full suite (make bench), about 15 minutes here
-    .venv/bin/python -m bench.run --quick    # two short captures (make bench-quick), about 2 minutes
+    .venv/bin/python -m bench.run            # the full suite (make bench)
+    .venv/bin/python -m bench.run --quick    # two development captures and two short own ones (make bench-quick)
     .venv/bin/python -m bench.run --suite smoke --out DIR   # one tiny capture (the CI smoke test)
 
-Held out of the benchmark database: all of subject 2 and subject 9's runs 09_01-09_04; the captures use only those
-clips, on a body that differs from the template (scaled, inflated like clothing). Writes ``bench/out/report.md``,
-``bench/out/results.json`` and plots (error per frame per stage, error per joint) beside them. Captures and the
-database are cached under ``bench/out/`` and rebuilt when their settings change.
+First the development set: the five independent captures of ``../shared/samples`` (bodies unlike the template,
+CMU's joint placement; see ``bench.devset``), beside their naive reference, the database's coverage floor, the
+calibration floor and the energy of the truth. Then the project's own captures (``bench.generate``: bodies with
+their own proportions and builds). Held out of the benchmark database: all of subject 2 and subject 9's runs
+09_01-09_04, the motion of every capture. Writes ``bench/out/report.md``, ``bench/out/results.json`` and plots
+(error per frame per stage, error per joint) beside them. Captures and the database are cached under
+``bench/out/`` and rebuilt when their settings change. Without ``../shared`` the report says so and runs the rest.
 """
 from __future__ import annotations
 
@@ -67,14 +70,15 @@ def clip_path(name: str) -> str:
 def benchmark_database(out_dir: Path, suite: str):
     """Every shipped clip but the held-out ones (the smoke suite: two walks, few views, to stay fast)."""
     from addon.blender.database_build import DEFAULT_CLIPS, BuildConfig, build_database
-    from addon.cli import TextProgress
+    from addon.core.progress import TextProgress
 
     clips = [c for c in DEFAULT_CLIPS if not any(fnmatch.fnmatch(Path(c).stem, pat) for pat in HELD_OUT)]
     config = BuildConfig(clips=clips)
     if suite == "smoke":
-        config = BuildConfig(clips=[c for c in clips if Path(c).stem in ("07_01", "08_01")], azimuths=8, elevations=(20.0,))
+        config = BuildConfig(clips=[c for c in clips if Path(c).stem in ("07_01", "08_01")], azimuths=8, elevations=(20.0,),
+                             mirror=False, builds=("average",))
     return build_database(config, out_dir / "bench.stpdb", progress=TextProgress("benchmark database"),
-                          log=lambda line: print(line, file=sys.stderr))
+                          log=lambda line: print(line, file=sys.stderr), jobs=os.cpu_count() or 1)
 
 
 def make_capture(out_dir: Path, entry, seed: int) -> Path:
@@ -171,18 +175,41 @@ def plots(results: dict, out_dir: Path) -> list[str]:
     return names
 
 
-def report(results: dict, out_dir: Path, db, seconds: float, peak_mb: float, plot_names: list[str]) -> str:
+def report(results: dict, out_dir: Path, db, seconds: float, peak_mb: float, plot_names: list[str],
+           dev: dict | None = None, dev_note: str = "", ablation: dict | None = None) -> str:
+    from bench import devset
+
     lines = ["# Space-Time Pose benchmark", "",
              f"Database: {db.n_entries} entries ({db.n_poses} poses x {db.n_views} views) without the held-out clips "
-             f"({', '.join(HELD_OUT)}). Captures: broadcast rigs behind the near touchline, 1920x1080, a body 4-6 % larger "
-             "and inflated 17 mm against the template; noisy = loose calibration (about 0.5 deg, 1.5 % focal, 3 px, "
-             "centre re-fitted to the pitch) and mask noise (1 px erosion/dilation, specks).", ""]
+             f"({', '.join(HELD_OUT)}).", "", "## Development set (`../shared/samples`, independent captures)", ""]
+    if dev:
+        lines += ["Pelvis-relative MPJPE (mm) of every stage beside the naive reference (a standing pose at the "
+                  "silhouettes' centroid), the coverage floor (the database pose nearest the truth in every frame, with the "
+                  "database's lengths and with the subject's), and for the final stage PCK@150, flip rates, world MPJPE "
+                  "beside the calibration floor (the truth's own 2D joints triangulated with the given cameras) and eq. 4 "
+                  "per frame of the fit and of the truth (a lower truth means the search is at fault, a higher one the "
+                  "energy). Seconds per player-frame of the whole pipeline.", ""]
+        lines += devset.table(dev) + [""]
+    else:
+        lines += [dev_note or "The development set was not run.", ""]
+    if ablation:
+        lines += ["### Ablation on the development set (final pelvis-relative MPJPE, mm)", "",
+                  "| variant | " + " | ".join(next(iter(ablation.values())).keys()) + " | mean |",
+                  "|" + "---|" * (2 + len(next(iter(ablation.values()))))]
+        for name, row in ablation.items():
+            lines.append(f"| {name} | " + " | ".join(f"{v:.1f}" for v in row.values()) + f" | {np.mean(list(row.values())):.1f} |")
+        lines.append("")
+    lines += ["## The project's own captures (bench.generate)", "",
+              "Broadcast rigs behind the near touchline, 1920x1080; every player on the clip's own skeleton with its "
+              "segments lengthened or shortened independently (+-12 %), 4 % larger, a build of its own (width, 5-25 mm "
+              "inflation); noisy = loose calibration (about 0.5 deg, 1.5 % focal, 3 px, centre re-fitted to the pitch) and "
+              "mask noise (1 px erosion/dilation, specks).", ""]
     header = "| stage | MPJPE mm | RR-MPJPE mm | PCK@150 | flips arms | flips legs | coverage | s / player-frame |"
     rule = "|---|---|---|---|---|---|---|---|"
     pooled = {stage: {k: [] for k in ("mpjpe_mm", "rr_mpjpe_mm", "pck150", "flip_rate_arms", "flip_rate_legs", "coverage")}
               for stage, _ in STAGE_LABELS}
     for cap, res in results.items():
-        lines += [f"## {cap} ({res['cameras']} cameras, {res['frames']} frames, {res['players']} player(s))", "", header, rule]
+        lines += [f"### {cap} ({res['cameras']} cameras, {res['frames']} frames, {res['players']} player(s))", "", header, rule]
         for stage, label in STAGE_LABELS:
             s = res["scores"][stage]
             spf = res["seconds_per_player_frame"][stage]
@@ -191,7 +218,7 @@ def report(results: dict, out_dir: Path, db, seconds: float, peak_mb: float, plo
             for k in pooled[stage]:
                 pooled[stage][k].append(s[k])
         lines.append("")
-    lines += ["## Overall (mean over captures)", "", header, rule]
+    lines += ["### Overall (mean over the own captures)", "", header, rule]
     for stage, label in STAGE_LABELS:
         m = {k: float(np.mean(v)) for k, v in pooled[stage].items()}
         spf = np.mean([res["seconds_per_player_frame"][stage] for res in results.values()])
@@ -208,6 +235,34 @@ def report(results: dict, out_dir: Path, db, seconds: float, peak_mb: float, plo
     return text
 
 
+def ablation_settings() -> dict:
+    """The four pieces of the generalisation work, each switched off in turn (issue 13)."""
+    from addon.core.initial import InitialSettings
+    from addon.core.optimise import OptimiseSettings
+
+    return {
+        "all on": {},
+        "proportions off (mean lengths, not refined)": {"optimise_settings": OptimiseSettings(lengths=False, length_start="mean")},
+        "consistency off (no per-camera flips, no candidates)": {"initial": InitialSettings(flips=False, candidates=1)},
+        "optimisation as printed (J+ filling, frame-to-frame terms)": {
+            "optimise_settings": OptimiseSettings(filling_points="joints+midpoints", temporal="velocity")},
+        "tuning off (Table I weights on these terms)": {"optimise_settings": OptimiseSettings(
+            w_s=9.0, w_f=15.0, w_db=0.05, w_rot=0.1, w_p=1.0, w_l=1.0)},
+    }
+
+
+def run_ablation(db, captures) -> dict:
+    from bench import devset
+
+    out = {}
+    for name, kwargs in ablation_settings().items():
+        init = kwargs.pop("initial", None)
+        results = devset.run_dev(db, captures, single_frame=False, floors=False, initial=init, **kwargs,
+                                 log=lambda line, n=name: print(f"ablation {n}: {line}", file=sys.stderr))
+        out[name] = {cap: r["scores"]["final"]["rr_mpjpe_mm"] for cap, r in results.items()}
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--suite", choices=list(SUITES), default="full")
@@ -219,6 +274,20 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     db = benchmark_database(out, suite)
+    from bench import devset
+
+    dev, dev_note, ablation = None, "", None
+    wanted = {"full": devset.DEV_CAPTURES, "quick": devset.QUICK_CAPTURES}.get(suite, [])
+    if wanted:
+        captures = devset.available(wanted)
+        if captures:
+            dev = devset.run_dev(db, captures, log=lambda line: print(line, file=sys.stderr))
+            if suite == "full":
+                ablation = run_ablation(db, captures)
+        else:
+            dev_note = (f"The development set is missing ({devset.SAMPLES} holds no capture): it was not run. It lives "
+                        "in `../shared/samples` beside a checkout in CI; the scores below are the project's own captures only.")
+            print(dev_note, file=sys.stderr)
     results = {}
     for seed, entry in enumerate(SUITES[suite]):
         path = make_capture(out, entry, seed + 1)
@@ -227,8 +296,10 @@ def main(argv=None) -> int:
     seconds = time.perf_counter() - started
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     names = plots(results, out)
-    (out / "results.json").write_text(json.dumps(results, indent=1))
-    text = report(results, out, db, seconds, peak_mb, names)
+    dev_json = {k: {kk: vv for kk, vv in v.items() if kk != "raw"} for k, v in (dev or {}).items()}
+    (out / "results.json").write_text(json.dumps({"development": dev_json, "ablation": ablation, "own": results},
+                                                 indent=1, default=float))
+    text = report(results, out, db, seconds, peak_mb, names, dev, dev_note, ablation)
     print(text)
     return 0
 

@@ -15,7 +15,7 @@ def test_benchmark_smoke_suite(tmp_path):
     for label in ("single-frame lookup", "space-time initial", "+ consistency", "+ optimisation", "Overall"):
         assert label in report
     results = json.loads((out / "results.json").read_text())
-    scores = results["smoke_walk_2cam"]["scores"]
+    scores = results["own"]["smoke_walk_2cam"]["scores"]
     assert scores["final"]["coverage"] == 1.0 and scores["final"]["rr_mpjpe_mm"] < 120
     assert (out / "error_per_frame.png").stat().st_size > 1000 and (out / "error_per_joint.png").is_file()
     truth = json.loads((out / "captures" / "smoke_walk_2cam" / "truth_cameras.json").read_text())
