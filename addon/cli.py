@@ -25,32 +25,10 @@ if __package__ in (None, ""):  # run as a script, e.g. `blender -b --python addo
     __package__ = "addon"
 
 from .core.errors import SpacetimeError  # noqa: E402
+from .core.progress import TextProgress  # noqa: E402,F401  (the progress bar of every command)
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
-
-
-class TextProgress:
-    """A one-line progress bar with ETA on stderr."""
-
-    def __init__(self, label: str, stream=sys.stderr):
-        self.label = label
-        self.stream = stream
-        self.start = time.monotonic()
-        self._last = 0.0
-
-    def __call__(self, done: int, total: int) -> None:
-        now = time.monotonic()
-        if done < total and now - self._last < 0.2:
-            return
-        self._last = now
-        frac = done / total if total else 1.0
-        elapsed = now - self.start
-        eta = elapsed / frac - elapsed if frac > 0 else 0.0
-        bar = "#" * int(frac * 30)
-        end = "\n" if done >= total else ""
-        self.stream.write(f"\r{self.label} [{bar:<30}] {done}/{total} {elapsed:5.1f}s ETA {eta:5.1f}s{end}")
-        self.stream.flush()
 
 
 def cmd_check(args) -> int:
@@ -107,19 +85,30 @@ def cmd_estimate(args) -> int:
     stages = [s.strip() for s in args.stages.split(",") if s.strip()]
     from .core.optimise import OptimiseSettings, paper_settings
 
+    from .core.tuning import load_weights
+
+    if args.window < 1 or args.window > 31 or args.window % 2 == 0:
+        raise SpacetimeError(f"--window must be an odd number of frames from 1 to 31, not {args.window}")
+    if not 1 <= args.hypotheses <= 6:
+        raise SpacetimeError(f"--hypotheses must be from 1 to 6, not {args.hypotheses}")
     settings = InitialSettings(window=args.window, hypotheses=args.hypotheses)
-    optimise_settings = paper_settings() if args.paper_optimiser else OptimiseSettings()
+    weights = load_weights("paper" if args.paper_optimiser else args.weights)
+    optimise_settings = weights.optimise_settings(paper_settings() if args.paper_optimiser else OptimiseSettings())
     if args.iterations is not None:
+        if not 0 <= args.iterations <= 200:
+            raise SpacetimeError(f"--iterations must be from 0 to 200, not {args.iterations}")
         optimise_settings.iterations = args.iterations
     if args.resume:
         from .core.pipeline import resume
 
         joints = resume(Path(args.capture), Path(args.resume), Path(args.out), database, players,
-                        [s for s in stages if s != "initial"], optimise_settings=optimise_settings, evidence=args.evidence)
+                        [s for s in stages if s != "initial"], optimise_settings=optimise_settings, evidence=args.evidence,
+                        consistency_weights=weights.consistency_weights())
     else:
         joints = run(Path(args.capture), Path(args.out), database, players, stages, settings,
                      progress=TextProgress("fitting players"), evidence=args.evidence,
-                     optimise_settings=optimise_settings, jobs=args.jobs)
+                     optimise_settings=optimise_settings, jobs=args.jobs,
+                     consistency_weights=weights.consistency_weights())
     fitted = {pid: len(t.frames) for pid, t in joints.players.items()}
     print(f"wrote {args.out}: " + ", ".join(f"player {p}: {n} frames" for p, n in fitted.items())
           + f" in {joints.extra['timings']['total_s']:.1f} s")
@@ -211,6 +200,35 @@ def cmd_flip(args) -> int:
     return 0
 
 
+def cmd_tune(args) -> int:
+    from .core.database import DEFAULT_DATABASE, PoseDatabase
+    from .core.tuning import load_weights, save_weights, tune
+
+    database = Path(args.database) if args.database else DEFAULT_DATABASE
+    if not (database / "header.json").is_file():
+        raise SpacetimeError(f"no pose database at {database}: build it with `make database` or pass --database")
+    if args.budget < 1 or args.budget > 10000:
+        raise SpacetimeError(f"--budget must be from 1 to 10000 evaluations, not {args.budget}")
+    annotations = {}
+    for item in args.annotations or []:
+        name, sep, path = item.partition("=")
+        if not sep:
+            raise SpacetimeError(f"--annotations takes CAPTURE_NAME=FILE, not {item!r}")
+        annotations[name] = Path(path)
+    weights = tune([Path(c) for c in args.captures], PoseDatabase.load(database), folds=args.folds, budget=args.budget,
+                   start=load_weights(args.start), annotations=annotations,
+                   log=lambda line: print(line, file=sys.stderr))
+    save_weights(args.out, weights)
+    tuned = weights.tuned
+    print(f"wrote {args.out}: 2D joint error {tuned['start_objective']:.3f} % -> {tuned['objective_percent_of_height']:.3f} % "
+          f"of the player's height on {len(tuned['captures'])} capture(s) in {tuned['seconds']:.0f} s")
+    for fold in tuned["cross_validation"]:
+        before = sum(fold["held_out_before"].values()) / len(fold["held_out_before"])
+        after = sum(fold["held_out_after"].values()) / len(fold["held_out_after"])
+        print(f"  held out {', '.join(fold['held_out'])}: {before:.3f} % -> {after:.3f} %")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from .demo import run_demo
 
@@ -248,9 +266,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", default=None, metavar="RESULT_JSON",
                    help="rerun the later stages of --stages (consistency, optimise) from a stored result, "
                         "without matching again; the optimisation starts from its reported joints")
-    p.add_argument("--iterations", type=int, default=None, help="optimisation sweeps (default 8)")
+    p.add_argument("--iterations", type=int, default=None, help="Levenberg-Marquardt iterations of the optimisation (default 6)")
+    p.add_argument("--weights", default="default", metavar="default|paper|WEIGHTS_JSON",
+                   help="weights of eq. 2 and eq. 4: the shipped (tuned) set, Table I of the paper, or a file from `tune`")
     p.add_argument("--paper-optimiser", action="store_true",
-                   help="the paper's schedule: 20 iterations, 10 directions per variable, bone lengths searched (slow)")
+                   help="the optimisation as printed: Table I's weights, J+ filling, frame-to-frame temporal terms")
     p.add_argument("--evidence", choices=["temporal", "flow"], default="temporal",
                    help="what links consecutive frames in the consistency stage: 3D motion, or optical flow votes too")
     p.set_defaults(func=cmd_estimate)
@@ -274,6 +294,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--arms", action="store_true")
     p.add_argument("--legs", action="store_true")
     p.set_defaults(func=cmd_flip)
+    p = sub.add_parser("tune", help="tune the weights of eq. 2 and eq. 4 against annotated 2D joints (paper, section VI)",
+                       description="Tune the weights on captures with annotated 2D joints (joints2d.json in the capture, "
+                                   "--annotations, or a gt.json projected through truth_cameras.json). The objective is "
+                                   "the mean 2D joint error of the fit, in percent of the player's height.")
+    p.add_argument("captures", nargs="+", help="capture folders")
+    p.add_argument("--out", required=True, help="weights.json to write (use it with estimate --weights)")
+    p.add_argument("--database", default=None, help="pose database (hold the captures' motion out of it)")
+    p.add_argument("--annotations", nargs="*", metavar="CAPTURE_NAME=FILE", help="joints2d.json files per capture")
+    p.add_argument("--folds", type=int, default=0, help="cross-validate over this many folds (0: no cross-validation)")
+    p.add_argument("--budget", type=int, default=40, help="objective evaluations per search (each fits every capture)")
+    p.add_argument("--start", default="default", metavar="default|paper|WEIGHTS_JSON", help="weights to start from")
+    p.set_defaults(func=cmd_tune)
     p = sub.add_parser("demo", help="run the pipeline on the embedded default capture")
     p.add_argument("--out", default="demo")
     p.set_defaults(func=cmd_demo)
@@ -290,6 +322,10 @@ def main(argv=None) -> int:
         return args.func(args)
     except SpacetimeError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except OSError as exc:  # permission denied, disk full, a folder where a file should be: one line, not a traceback
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        print(f"error: {where}{exc.strerror or exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("\ninterrupted", file=sys.stderr)

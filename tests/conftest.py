@@ -49,9 +49,10 @@ def blender():
         layer.unregister()
 
 
-# Walks and a run of other subjects' clips than the test captures' (02_01 and 09_01 are left out).
-WALKS_DB_CLIPS = ["data/mocap/cmu_mb/02_02.bvh", "data/mocap/cmu_mb/07_01.bvh", "data/mocap/cmu_mb/08_01.bvh",
-                  "data/mocap/cmu_mb/02_03.bvh"]
+# Walks and a run of other subjects than the test captures' (those use subject 2 and 09_01): motion and proportions
+# the database has not seen, as a user's players.
+WALKS_DB_CLIPS = ["data/mocap/cmu_mb/07_01.bvh", "data/mocap/cmu_mb/08_01.bvh", "data/mocap/cmu_mb/07_04.bvh",
+                  "data/mocap/cmu_mb/09_05.bvh"]
 
 
 @pytest.fixture(scope="session")

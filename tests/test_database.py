@@ -114,10 +114,15 @@ def test_rerendering_an_entry_reproduces_its_bits(small_db):
         again = render_clip(engine, config, CLIPS[0])
     finally:
         engine.close()
-    first = db.clip_first_pose[0]
+    first = db.clip_first_pose[0]  # segment 0: the first clip's own motion, every frame (nothing pruned)
     n = db.clip_n_poses[0]
+    assert db.segment_source[0] == 0 and not db.segment_mirrored[0] and n == len(again["bits"])
     stored = np.asarray(db.bits[first * 8:(first + n) * 8])
-    assert np.array_equal(again["bits"], stored)
+    assert np.array_equal(again["bits"].reshape(-1, 160), stored)
+    # the mirrored motion's entries are the same renders flipped left to right, from the mirrored views
+    mirror = int(np.flatnonzero(np.asarray(db.segment_mirrored) & (np.asarray(db.segment_source) == 0))[0])
+    m_first = db.clip_first_pose[mirror]
+    assert np.array_equal(again["mirror_bits"].reshape(-1, 160), np.asarray(db.bits[m_first * 8:(m_first + n) * 8]))
 
 
 def test_temporal_neighbour_lookup(small_db):
@@ -229,7 +234,7 @@ def test_operators_build_a_database_and_add_poses(blender, tmp_path, sample_path
     result = blender.ops.spacetime.build_database(directory=str(clip.parent), files=[{"name": clip.name}])
     assert result == {"FINISHED"}
     db = PoseDatabase.load(tmp_path / "ui.stpdb")
-    assert db.header["clips"] == ["09_03"] and db.n_views == 24
+    assert db.header["clips"] == ["09_03"] and db.n_views == 32
     from addon.blender.database_ops import database_summary
 
     assert database_summary(db.path).startswith(f"{db.n_entries} entries")
@@ -255,7 +260,8 @@ def test_an_interrupted_build_continues_from_its_finished_clips(tmp_path):
     resumed = []
     db = build_database(config, tmp_path / "r.stpdb", progress=lambda done, total: resumed.append(done))
     assert resumed[0] == first_clip  # the finished clip counts at once, without rendering
-    assert len(db.clip_n_poses) == 2 and not work.exists()
+    # two clips, each with its mirrored motion: four segments of temporal neighbours
+    assert sorted(np.asarray(db.segment_source).tolist()) == [0, 0, 1, 1] and not work.exists()
 
 
 def test_a_second_build_of_the_same_database_is_refused_while_one_runs(tmp_path):

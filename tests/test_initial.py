@@ -42,9 +42,9 @@ def truth_cameras(path):
     return {c["name"]: Camera.from_dict({k: c[k] for k in ("name", "width", "height", "K", "dist", "R", "t")}) for c in doc["cameras"]}
 
 
-def run(capture_path, db, window=5):
+def run(capture_path, db, window=5, **settings):
     cap = Capture.open(capture_path)
-    return cap, estimate_initial(cap, db, 1, InitialSettings(window=window))
+    return cap, estimate_initial(cap, db, 1, InitialSettings(window=window, **settings))
 
 
 def test_2d_joints_land_within_a_few_grid_cells_of_the_truth(walk_capture, test_db):
@@ -78,8 +78,8 @@ def test_3d_error_is_bounded_and_every_frame_is_fitted(walk_capture, test_db):
 def test_space_time_window_beats_the_single_frame_match(walk_capture, test_db):
     gt = read_joints(walk_capture / "gt.json")
     rr = {}
-    for window in (1, 5):
-        _cap, res = run(walk_capture, test_db, window)
+    for window in (1, 5):  # each frame's pose by triangulation alone, so that the window's matching decides
+        _cap, res = run(walk_capture, test_db, window, prior_weight=0.0)
         rr[window] = score(gt, JointsFile({"1": PlayerTrack(res.frames, res.positions)}))["rr_mpjpe_mm"]
     assert rr[5] < rr[1], rr
 

@@ -20,18 +20,19 @@ CAM = look_at("c", (0.0, -40.0, 1.0), (0.0, 0.0, 1.0), 400, 300, 1000.0)
 
 
 def view_of(mask: np.ndarray, cells: np.ndarray) -> View:
+    from addon.core.optimise import _ray_directions
+
     dt = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float32)
     ys, xs = np.nonzero(mask)
     size = float(max(xs.max() - xs.min() + 1, ys.max() - ys.min() + 1))
-    K_inv = np.linalg.inv(CAM.K)
-    base = np.c_[cells, np.ones(len(cells))] @ K_inv.T @ CAM.R
-    return View(CAM, dt, (0, 0), size, cells.astype(float), base, -(K_inv[:, :2].T @ CAM.R))
+    return View(CAM, dt, (0, 0), size, cells.astype(float), *_ray_directions(CAM, cells.astype(float)))
 
 
-def candidate(problem: Problem, positions: np.ndarray):
-    """x and per-candidate lengths for joint positions (15, 3)."""
+def terms(problem: Problem, positions: np.ndarray) -> dict:
+    """E_s and E_f (box sides) of one pose (15, 3) on frame 0, no camera shift."""
     pose = FIT_SKELETON.inverse(positions)
-    return problem.pack(pose, np.zeros((1, 1, 2))), pose.lengths
+    d = problem.distances(0, problem.pack(pose), pose.lengths, np.zeros((1, 2)))
+    return {"E_s": float(d["s"][0] @ d["s_w"]), "E_f": float(d["f"][0] @ d["f_w"]) if d["f"].shape[1] else 0.0}
 
 
 def world_at(u: float, v: float) -> np.ndarray:
@@ -45,26 +46,43 @@ def test_silhouette_term_costs_the_distance_outside_and_nothing_inside():
     mask[100:200, 180:220] = True  # a 40 x 100 px silhouette
     problem = Problem([[view_of(mask, np.zeros((0, 2)))]], np.zeros((1, 28)), np.zeros(15), OptimiseSettings())
     inside = np.tile(world_at(200, 150), (15, 1))
-    x, lengths = candidate(problem, inside)
-    assert problem.terms(0, x, lengths, None, None)["E_s"][0] == pytest.approx(0.0, abs=1e-6)
+    assert terms(problem, inside)["E_s"] == pytest.approx(0.0, abs=1e-6)
     outside = np.tile(world_at(250, 150), (15, 1))  # 31 px right of the silhouette's edge (x = 219)
-    x, lengths = candidate(problem, outside)
-    assert problem.terms(0, x, lengths, None, None)["E_s"][0] == pytest.approx(31.0 / 100.0, abs=0.01)
+    assert terms(problem, outside)["E_s"] == pytest.approx(31.0 / 100.0, abs=0.01)
 
 
-def test_filling_drops_when_a_limb_joint_moves_into_an_empty_limb():
+@pytest.mark.parametrize("filling", ["bones", "joints+midpoints"])
+def test_filling_drops_when_a_limb_joint_moves_into_an_empty_limb(filling):
     mask = np.zeros((300, 400), bool)
     mask[100:200, 180:220] = True  # body
     mask[140:150, 220:280] = True  # an arm stretched out to the right
     ys, xs = np.nonzero(mask)
     cells = np.stack([xs, ys], axis=1)[::7]
-    problem = Problem([[view_of(mask, cells)]], np.zeros((1, 28)), np.zeros(15), OptimiseSettings())
+    problem = Problem([[view_of(mask, cells)]], np.zeros((1, 28)), np.zeros(15), OptimiseSettings(filling_points=filling))
     body = np.tile(world_at(200, 150), (15, 1))
+    body[FIT_JOINTS.index("head")] = world_at(200, 110)  # a body along the silhouette's axis
+    body[[FIT_JOINTS.index(j) for j in ("l_knee", "l_ankle", "r_knee", "r_ankle")]] = world_at(200, 195)
     arm_out = body.copy()
+    arm_out[FIT_JOINTS.index("l_elbow")] = world_at(245, 145)
     arm_out[FIT_JOINTS.index("l_wrist")] = world_at(275, 145)
-    e_in = problem.terms(0, *candidate(problem, body), None, None)["E_f"][0]
-    e_out = problem.terms(0, *candidate(problem, arm_out), None, None)["E_f"][0]
-    assert e_out < 0.95 * e_in  # the arm holds 13 % of the cells: their distance drops from metres to centimetres
+    e_in, e_out = terms(problem, body)["E_f"], terms(problem, arm_out)["E_f"]
+    assert e_out < 0.9 * e_in, (e_in, e_out)  # the arm's cells are far from every bone until one lies in the arm
+
+
+def test_the_energy_prefers_the_truth_to_a_distorted_pose_on_exact_cameras(walk, walks_db):
+    """Eq. 4 must rank the truth above a clearly wrong pose before any search can find it."""
+    from addon.core.optimise import sequence_energy
+
+    cap, stages, gt = walk
+    init = stages["initial"]
+    views = prepare_views(cap, 1, init.frames, init.entries >= 0)
+    truth = gt.players["1"].positions[np.searchsorted(gt.players["1"].frames, init.frames)]
+    wrong = FIT_SKELETON.swap_limbs(truth, legs=True)
+    wrong[:, FIT_JOINTS.index("l_wrist")] += [0.0, 0.0, 0.25]  # a wrist 25 cm off
+    prior = np.asarray(walks_db.pose_swing)[:, 1:]
+    e_truth, _ = sequence_energy(init.frames, truth, np.zeros_like(init.shifts), views, prior)
+    e_wrong, _ = sequence_energy(init.frames, wrong, np.zeros_like(init.shifts), views, prior)
+    assert e_truth < e_wrong, (e_truth, e_wrong)
 
 
 @pytest.fixture(scope="module")

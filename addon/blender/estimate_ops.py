@@ -44,6 +44,91 @@ class SPACETIME_OT_load_result(bpy.types.Operator):
         return {"FINISHED"}
 
 
+_PROP_OF = {("consistency", "t"): "c_t", ("consistency", "db"): "c_db", ("consistency", "motion"): "c_motion",
+            ("consistency", "heading"): "c_heading"}
+
+
+def weights_of(props):
+    """The weight set the Estimate panel shows."""
+    from ..core.tuning import default_weights
+
+    weights = default_weights()
+    for (part, key), name in _PROP_OF.items():
+        getattr(weights, part)[key] = getattr(props, name)
+    for key in weights.optimise:
+        weights.optimise[key] = getattr(props, key)
+    return weights
+
+
+def set_weights(props, weights) -> None:
+    for (part, key), name in _PROP_OF.items():
+        setattr(props, name, getattr(weights, part)[key])
+    for key, value in weights.optimise.items():
+        setattr(props, key, value)
+
+
+class SPACETIME_OT_load_weights(bpy.types.Operator):
+    """Set the Estimate panel's weights from a weight set (a weights.json from `addon.cli tune`, the shipped set or
+    Table I of the paper)"""
+
+    bl_idname = "spacetime.load_weights"
+    bl_label = "Load Weights"
+    bl_options = {"REGISTER", "UNDO"}
+    filepath: bpy.props.StringProperty(subtype="FILE_PATH")
+    filter_glob: bpy.props.StringProperty(default="*.json", options={"HIDDEN"})
+    preset: bpy.props.EnumProperty(items=[("FILE", "File", "A weights.json"), ("default", "Shipped", "The shipped weights"),
+                                          ("paper", "Table I", "The paper's weights")], default="FILE")
+
+    def invoke(self, context, event):
+        if self.preset != "FILE":
+            return self.execute(context)
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        from ..core.tuning import load_weights
+
+        if self.preset == "FILE" and not self.filepath:
+            self.report({"ERROR"}, "choose a weights.json (Estimate panel > Load Weights)")
+            return {"CANCELLED"}
+        try:
+            weights = load_weights(self.preset if self.preset != "FILE" else bpy.path.abspath(self.filepath))
+        except SpacetimeError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        set_weights(context.scene.spacetime, weights)
+        self.report({"INFO"}, f"weights: {self.preset if self.preset != 'FILE' else self.filepath}")
+        return {"FINISHED"}
+
+
+class SPACETIME_OT_save_weights(bpy.types.Operator):
+    """Write the Estimate panel's weights to a weights.json (for `estimate --weights` or another scene)"""
+
+    bl_idname = "spacetime.save_weights"
+    bl_label = "Save Weights"
+    filepath: bpy.props.StringProperty(subtype="FILE_PATH", default="weights.json")
+    filter_glob: bpy.props.StringProperty(default="*.json", options={"HIDDEN"})
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        from ..core.tuning import save_weights
+
+        if not self.filepath:
+            self.report({"ERROR"}, "choose where to write the weights (Estimate panel > Save Weights)")
+            return {"CANCELLED"}
+        path = Path(bpy.path.abspath(self.filepath))
+        try:
+            save_weights(path, weights_of(context.scene.spacetime))
+        except OSError as exc:
+            self.report({"ERROR"}, f"cannot write {path}: {exc.strerror or exc}")
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"wrote {path}")
+        return {"FINISHED"}
+
+
 class SPACETIME_OT_estimate(bpy.types.Operator):
     """Fit the players of the scene's capture with every stage, write result.json and key the armatures.
 
@@ -80,20 +165,19 @@ class SPACETIME_OT_estimate(bpy.types.Operator):
 
     def _settings(self, props):
         from ..core.initial import InitialSettings
-        from ..core.optimise import OptimiseSettings
 
-        initial = InitialSettings(window=props.window, hypotheses=props.hypotheses)
-        optimise = OptimiseSettings(w_s=props.w_s, w_f=props.w_f, w_db=props.w_db, w_rot=props.w_rot, w_p=props.w_p,
-                                    w_l=props.w_l, iterations=props.iterations)
-        return initial, optimise, (props.lambda_db, props.lambda_t)
+        weights = weights_of(props)
+        optimise = weights.optimise_settings()
+        optimise.iterations = props.iterations
+        return InitialSettings(window=props.window, hypotheses=props.hypotheses), optimise, weights.consistency_weights()
 
     def _step(self):
         from ..core.pipeline import estimate
 
         pid = self._pending.pop(0)
-        initial, optimise, lambdas = self._settings_used
+        initial, optimise, consistency = self._settings_used
         self._results.update(estimate(self._capture, self._db, [pid], self._stages, initial,
-                                      optimise_settings=optimise, lambdas=lambdas))
+                                      optimise_settings=optimise, consistency_weights=consistency))
 
     def _finish(self, context):
         from ..core.joints import write_joints
@@ -289,7 +373,7 @@ class SPACETIME_OT_overlays(bpy.types.Operator):
         return {"FINISHED"}
 
 
-CLASSES = (SPACETIME_OT_load_result, SPACETIME_OT_estimate, SPACETIME_OT_export_players, SPACETIME_OT_reoptimise_segment,
+CLASSES = (SPACETIME_OT_load_result, SPACETIME_OT_load_weights, SPACETIME_OT_save_weights, SPACETIME_OT_estimate, SPACETIME_OT_export_players, SPACETIME_OT_reoptimise_segment,
            SPACETIME_OT_overlays)
 
 

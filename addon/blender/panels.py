@@ -92,19 +92,29 @@ class SPACETIME_PT_estimate(_SidebarPanel, bpy.types.Panel):
         layout.operator("spacetime.load_result", icon="FILE_FOLDER")
         props = context.scene.spacetime
         box = layout.box()
-        box.label(text="Parameters (paper defaults)")
+        box.label(text="Parameters")
         row = box.row(align=True)
         row.prop(props, "window")
         row.prop(props, "hypotheses")
-        row = box.row(align=True)
-        row.prop(props, "lambda_db")
-        row.prop(props, "lambda_t")
+        box.label(text="Consistency (eq. 2)")
+        col = box.column(align=True)
+        for a, b in (("c_t", "c_db"), ("c_motion", "c_heading")):
+            row = col.row(align=True)
+            row.prop(props, a)
+            row.prop(props, b)
+        box.label(text="Optimisation (eq. 4)")
         col = box.column(align=True)
         for a, b in (("w_s", "w_f"), ("w_db", "w_rot"), ("w_p", "w_l")):
             row = col.row(align=True)
             row.prop(props, a)
             row.prop(props, b)
         box.prop(props, "iterations")
+        row = box.row(align=True)
+        row.operator("spacetime.load_weights", text="Load Weights", icon="FILE_FOLDER")
+        row.operator("spacetime.save_weights", text="Save Weights", icon="FILE_TICK")
+        row = box.row(align=True)
+        row.operator("spacetime.load_weights", text="Shipped").preset = "default"
+        row.operator("spacetime.load_weights", text="Table I").preset = "paper"
 
 
 class SPACETIME_PT_export(_SidebarPanel, bpy.types.Panel):

@@ -1,7 +1,13 @@
 """Data the add-on keeps on the scene and on cameras (saved with the .blend)."""
 import bpy
+
+from ..core.consistency import ConsistencyWeights
+from ..core.optimise import OptimiseSettings
 from bpy.props import (CollectionProperty, FloatProperty, FloatVectorProperty, IntProperty,
                        PointerProperty, StringProperty)
+
+
+_C, _O = ConsistencyWeights(), OptimiseSettings()  # the defaults shown are the core's
 
 
 class SpacetimeCameraProps(bpy.types.PropertyGroup):
@@ -34,15 +40,20 @@ class SpacetimeSceneProps(bpy.types.PropertyGroup):
     window: IntProperty(name="Window", default=5, min=1, max=15,
                         description="Frames in the space-time window of eq. 1 (1: the single-frame match of Germann et al. 2010)")
     hypotheses: IntProperty(name="Hypotheses", default=2, min=1, max=6, description="Database hypotheses kept per camera")
-    lambda_db: FloatProperty(name="lambda DB", default=0.15, min=0.0, description="Table I: weight of the database prior in eq. 2")
-    lambda_t: FloatProperty(name="lambda t", default=0.3, min=0.0, description="Table I: weight of the temporal term in eq. 2")
-    w_s: FloatProperty(name="w_s", default=9.0, min=0.0, description="Table I: silhouette distance term (eq. 5)")
-    w_f: FloatProperty(name="w_f", default=15.0, min=0.0, description="Table I: silhouette filling term (eq. 6)")
-    w_db: FloatProperty(name="w_DB", default=0.05, min=0.0, description="Table I: database prior (eq. 3)")
-    w_rot: FloatProperty(name="w_rot", default=0.1, min=0.0, description="Table I: angle smoothness (eq. 7)")
-    w_p: FloatProperty(name="w_p", default=1.0, min=0.0, description="Table I: root position smoothness (eq. 8)")
-    w_l: FloatProperty(name="w_l", default=1.0, min=0.0, description="Table I: bone length constancy (eq. 9)")
-    iterations: IntProperty(name="Iterations", default=8, min=0, max=100, description="Optimisation sweeps over the sequence")
+    # eq. 2 (consistency) and eq. 4 (optimisation): the shipped weights by default; Load Weights sets a file's or Table I
+    c_t: FloatProperty(name="E_t", default=_C.t, min=0.0, description="Eq. 2: triangulation error of the chosen combination")
+    c_db: FloatProperty(name="E_DB", default=_C.db, min=0.0, description="Eq. 2: database prior (eq. 3)")
+    c_motion: FloatProperty(name="Motion", default=_C.motion, min=0.0, description="Eq. 2: motion between frames")
+    c_heading: FloatProperty(name="Heading", default=_C.heading, min=0.0,
+                             description="Eq. 2: a moving player faces where he goes")
+    w_s: FloatProperty(name="w_s", default=_O.w_s, min=0.0, description="Eq. 4: silhouette distance term (eq. 5); Table I: 9")
+    w_f: FloatProperty(name="w_f", default=_O.w_f, min=0.0, description="Eq. 4: silhouette filling term (eq. 6); Table I: 15")
+    w_db: FloatProperty(name="w_DB", default=_O.w_db, min=0.0, description="Eq. 4: database prior (eq. 3); Table I: 0.05")
+    w_rot: FloatProperty(name="w_rot", default=_O.w_rot, min=0.0, description="Eq. 4: angle smoothness (eq. 7); Table I: 0.1")
+    w_p: FloatProperty(name="w_p", default=_O.w_p, min=0.0, description="Eq. 4: root position smoothness (eq. 8); Table I: 1")
+    w_l: FloatProperty(name="w_l", default=_O.w_l, min=0.0, description="Eq. 4: bone length constancy (eq. 9); Table I: 1")
+    iterations: IntProperty(name="Iterations", default=_O.iterations, min=0, max=100,
+                            description="Levenberg-Marquardt iterations of the optimisation over the whole sequence")
     result_path: StringProperty(name="Result", subtype="FILE_PATH", description="result.json of the fitted players")
     players: CollectionProperty(type=SpacetimePlayer)
     active_player: IntProperty(name="Active player", default=0)

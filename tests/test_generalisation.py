@@ -1,0 +1,195 @@
+"""The pieces that carry accuracy to players and motion the database has not seen: bodies on a motion's own
+skeleton, re-proportioned clips, mirrored poses and pruning, frame rates, per-camera relabelling before lifting,
+the front/back labelling, weight sets and their tuning."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from addon.core.bvh import load_clip, reproportioned, segment_lengths
+from addon.core.errors import SpacetimeError
+from addon.core.skeleton import CMU_SKELETON, FIT_JOINTS, FIT_SKELETON, cmu_to_fit
+from addon.core.template import bind_to_fit, bind_to_skeleton, load_template, skin_bound
+
+WALK = ROOT / "data" / "mocap" / "cmu_mb" / "07_01.bvh"
+DAZ = ROOT / "data" / "mocap" / "cmu_daz" / "13_11.bvh"
+
+
+def test_the_body_follows_the_motions_own_skeleton():
+    """Every limb bone starts on the source's joint; the stretched mesh keeps the knee inside the leg."""
+    template = load_template()
+    clip = load_clip(WALK, 25.0)
+    rot, scales, heads = bind_to_skeleton(template, clip.positions[:5], clip.global_rotations[:5], clip.rest_offsets)
+    for name in ("LeftUpLeg", "LeftLeg", "LeftFoot", "RightArm", "RightForeArm", "RightHand", "Head"):
+        j = CMU_SKELETON.index(name)
+        assert np.abs(heads[:, j] - clip.positions[:5, j]).max() < 1e-9
+    # the thigh is stretched to the subject's femur: the template's knee lands on the subject's knee
+    j, knee = CMU_SKELETON.index("LeftUpLeg"), CMU_SKELETON.index("LeftLeg")
+    tip = heads[:, j] + scales[:, j, None] * np.einsum("fab,b->fa", rot[:, j], template.heads[knee] - template.heads[j])
+    assert np.abs(tip - clip.positions[:5, knee]).max() < 1e-6
+    vertices = skin_bound(template, rot[:1], scales[:1], heads[:1])[0]
+    nearest = np.linalg.norm(vertices - clip.positions[0, knee], axis=1).min()
+    assert nearest < 0.08  # a knee joint sits a few centimetres inside the skin
+
+
+def test_a_clip_takes_other_proportions_and_keeps_its_rotations():
+    clip = load_clip(DAZ, 25.0)
+    donor = segment_lengths(load_clip(WALK, 25.0).rest_offsets)
+    moved = reproportioned(clip, donor)
+    assert np.abs(segment_lengths(moved.rest_offsets) - donor)[1:].max() < 1e-4
+    assert np.array_equal(moved.global_rotations, clip.global_rotations)
+    fit = cmu_to_fit(moved.positions)
+    assert np.abs(FIT_SKELETON.segment_lengths(fit) - donor).max() < 0.02  # the thorax bends a little
+
+
+def test_a_fit_poses_the_template_in_its_own_proportions():
+    template = load_template()
+    clip = load_clip(WALK, 25.0)
+    fit = cmu_to_fit(clip.positions[:3])
+    fit[:, FIT_JOINTS.index("l_ankle")] += 0.05 * (fit[:, FIT_JOINTS.index("l_ankle")] - fit[:, FIT_JOINTS.index("l_knee")])
+    rot, scales, heads = bind_to_fit(template, fit)
+    for fit_joint, bone in (("l_knee", "LeftLeg"), ("l_ankle", "LeftFoot"), ("r_elbow", "RightForeArm")):
+        assert np.abs(heads[:, CMU_SKELETON.index(bone)] - fit[:, FIT_JOINTS.index(fit_joint)]).max() < 1e-9
+    assert scales[:, CMU_SKELETON.index("LeftLeg")].min() > 1.0  # the longer shin stretched the template's
+
+
+def test_mirrored_views_and_pruning():
+    from addon.blender.database_build import BuildConfig, canonical_poses, mirrored_fit, prune
+
+    config = BuildConfig(clips=[], azimuths=16, elevations=(12.0, 28.0))
+    mirror = config.mirror_views()
+    views = config.views()
+    for v, m in enumerate(mirror):  # azimuth a <-> -a, same elevation; an involution
+        assert views[m][1] == views[v][1] and (views[m][0] + views[v][0]) % 360.0 == 0.0 and mirror[m] == v
+    fit = cmu_to_fit(load_clip(WALK, 25.0).positions)
+    twin = mirrored_fit(fit)
+    assert np.allclose(twin[:, FIT_JOINTS.index("l_knee"), 2], fit[:, FIT_JOINTS.index("r_knee"), 2])
+    assert np.allclose(FIT_SKELETON.segment_lengths(twin), FIT_SKELETON.segment_lengths(fit)[:, FIT_SKELETON.mirror])
+    # a walk repeats its cycle: the second cycle is pruned, nearby frames of one motion never prune each other
+    poses = canonical_poses(fit)
+    keep = prune(poses, np.zeros(len(fit), int), np.arange(len(fit)), threshold_m=0.04)
+    assert 0.2 < keep.mean() < 0.9 and keep[:13].all()
+    assert prune(poses, np.zeros(len(fit), int), np.arange(len(fit)), threshold_m=0.0).all()
+
+
+def test_a_capture_at_another_frame_rate_matches_in_time():
+    from addon.core.initial import frame_stride
+
+    assert frame_stride(25.0, 25.0) == 1 and frame_stride(50.0, 25.0) == 2 and frame_stride(60.0, 30.0) == 2
+    with pytest.raises(SpacetimeError, match="capture runs at 30 fps and the database at 25 fps"):
+        frame_stride(30.0, 25.0)
+    with pytest.raises(SpacetimeError):
+        frame_stride(12.5, 25.0)
+
+
+def test_an_empty_database_neighbour_is_a_missing_term(walks_db):
+    """Eq. 1's window: a neighbour whose silhouette is empty must not count as a perfect match."""
+    from addon.core.matching import Matcher, Query
+
+    matcher = Matcher(walks_db, exhaustive=True)
+    V = walks_db.n_views
+    e = int(walks_db.clip_first_pose[0]) * V + 3 * V  # frame 3 of the first segment, view 0
+    grids = np.stack([np.unpackbits(np.asarray(walks_db.bits[e + i * V])).reshape(40, 32).astype(bool) for i in range(-2, 3)])
+    query = Query(grids, np.ones_like(grids), np.ones(5, bool))
+    rows = matcher.frame_errors(query, e - 2 * V - 5, e + 2 * V + 6)  # entry e and its window, with a margin
+    rows[:, 5 + 4 * V] = np.inf  # as an empty entry: the neighbour 2 frames on
+    window = matcher.window_errors(rows, query.present, 5, start=e, halo=2 * V + 5)
+    assert window[2, 0] == pytest.approx(0.0, abs=1e-6)  # the four real terms still match exactly
+    rows[:, 5:5 + 5 * V:V] = np.inf  # every term missing: no cost at all, not zero
+    window = matcher.window_errors(rows, query.present, 5, start=e, halo=2 * V + 5)
+    assert np.isinf(window[2, 0])
+
+
+def test_front_and_back_are_told_apart_by_the_database_prior(walks_db):
+    """The whole-body mirror of a pose (shoulders, hips and limbs relabelled) is the same points facing back; with
+    knees bent, only the labelling that bends them forward is a database pose."""
+    from addon.core.consistency import ConsistencyWeights, PosePrior, choose_sequence, relabel
+
+    prior = PosePrior.from_database(walks_db)
+    fit = cmu_to_fit(load_clip(ROOT / "data" / "mocap" / "cmu_mb" / "09_02.bvh", 25.0).positions)[:20]
+    backwards = relabel(fit, True, True, True)
+    assert (prior.distance(backwards) > prior.distance(fit)).mean() > 0.8
+    candidates = backwards[:, None]
+    chosen, states, _ = choose_sequence(np.arange(20), candidates, np.full((20, 1), 0.01), prior, ConsistencyWeights())
+    assert states.all(axis=1).mean() > 0.9  # relabelled back: facing forward again
+
+
+def test_weight_sets_round_trip_and_refuse_bad_values(tmp_path):
+    from addon.core.tuning import default_weights, load_weights, paper_weights, save_weights
+
+    w = default_weights()
+    w.optimise["w_rot"] = 3.5
+    save_weights(tmp_path / "w.json", w)
+    again = load_weights(tmp_path / "w.json")
+    assert again.optimise == w.optimise and again.consistency == w.consistency
+    assert again.optimise_settings().w_rot == 3.5 and again.consistency_weights().db == w.consistency["db"]
+    assert paper_weights().optimise["w_rot"] == 0.1 and load_weights("paper").optimise["w_l"] == 1.0
+    for bad, message in (({"format": "x"}, "is not a weight set"),
+                         ({"format": "spacetime-weights/1", "optimise": {"w_q": 1.0}}, "unknown optimise weight"),
+                         ({"format": "spacetime-weights/1", "optimise": {"w_s": -1}}, "from 0 to 1e6"),
+                         ({"format": "spacetime-weights/1", "optimise": {"w_s": "9"}}, "from 0 to 1e6")):
+        (tmp_path / "bad.json").write_text(json.dumps(bad))
+        with pytest.raises(SpacetimeError, match=message):
+            load_weights(tmp_path / "bad.json")
+
+
+def test_annotated_2d_joints_are_read_and_checked(tmp_path):
+    from addon.core.tuning import read_annotations
+
+    points = [[[float(10 + j), 20.0] for j in range(15)], [None] * 15]
+    doc = {"format": "spacetime-joints2d/1", "joints": list(FIT_JOINTS),
+           "players": {"1": {"cam_a": {"frames": [3, 4], "points": points}}}}
+    (tmp_path / "j.json").write_text(json.dumps(doc))
+    ann = read_annotations(tmp_path / "j.json", ["cam_a", "cam_b"])
+    frames, pts = ann["1"]["cam_a"]
+    assert frames.tolist() == [3, 4] and pts.shape == (2, 15, 2) and np.isnan(pts[1]).all() and pts[0, 2, 0] == 12.0
+    with pytest.raises(SpacetimeError, match="no camera 'cam_a'"):
+        read_annotations(tmp_path / "j.json", ["cam_b"])
+    doc["players"]["1"]["cam_a"]["points"] = points[:1]
+    (tmp_path / "j.json").write_text(json.dumps(doc))
+    with pytest.raises(SpacetimeError, match="2 frames need 2 x 15 points"):
+        read_annotations(tmp_path / "j.json", ["cam_a"])
+
+
+def test_tune_lowers_the_2d_error_and_writes_weights_that_estimate_reads(walks_db, tmp_path):
+    """`tune` on a short generated capture (its truth projected is the annotation): the objective does not rise,
+    the file is a weight set, and `estimate --weights` runs with it."""
+    from bench.generate import CaptureSpec, PlayerSpec, generate_capture
+
+    cap = generate_capture(CaptureSpec([PlayerSpec(1, "data/mocap/cmu_mb/02_01.bvh", heading_deg=10.0)], n_frames=12,
+                                       n_cameras=2, seed=21, footage=None), tmp_path / "cap")
+    out = tmp_path / "weights.json"
+    done = subprocess.run([sys.executable, "-m", "addon.cli", "tune", str(cap), "--out", str(out), "--database",
+                           str(walks_db.path), "--budget", "4"], capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert done.returncode == 0, done.stderr
+    doc = json.loads(out.read_text())
+    assert doc["format"] == "spacetime-weights/1"
+    assert doc["tuned"]["objective_percent_of_height"] <= doc["tuned"]["start_objective"] < 20.0
+    done = subprocess.run([sys.executable, "-m", "addon.cli", "estimate", str(cap), "--out", str(tmp_path / "r.json"),
+                           "--database", str(walks_db.path), "--weights", str(out)],
+                          capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert done.returncode == 0, done.stderr
+    bad = subprocess.run([sys.executable, "-m", "addon.cli", "estimate", str(cap), "--out", str(tmp_path / "r.json"),
+                          "--database", str(walks_db.path), "--weights", str(tmp_path / "none.json")],
+                         capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+
+
+def test_weights_load_and_save_in_blender(blender, tmp_path):
+    from addon.core.tuning import default_weights, save_weights
+
+    props = blender.context.scene.spacetime
+    assert props.w_rot == default_weights().optimise["w_rot"]  # the panel shows the shipped weights
+    w = default_weights()
+    w.optimise["w_f"] = 7.0
+    w.consistency["heading"] = 2.0
+    save_weights(tmp_path / "w.json", w)
+    assert blender.ops.spacetime.load_weights(filepath=str(tmp_path / "w.json")) == {"FINISHED"}
+    assert props.w_f == 7.0 and props.c_heading == 2.0
+    assert blender.ops.spacetime.load_weights(preset="paper") == {"FINISHED"}
+    assert props.w_rot == pytest.approx(0.1)
+    assert blender.ops.spacetime.save_weights(filepath=str(tmp_path / "out.json")) == {"FINISHED"}
+    assert json.loads((tmp_path / "out.json").read_text())["optimise"]["w_rot"] == pytest.approx(0.1)
