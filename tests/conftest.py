@@ -1,4 +1,4 @@
-"""Shared fixtures. Tests use the real bpy module, real files and the shared sample capture."""
+"""Shared fixtures. Tests use the real bpy module, real files and the sample capture shipped in tests/data."""
 import os
 import shutil
 import sys
@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-SHARED = ROOT.parent / "shared"
-SAMPLE = SHARED / "samples" / "s02_walk_3cam"
+DATA = ROOT / "tests" / "data"  # what the tests read ships with the repository (tests/data/README.md)
+SAMPLE = DATA / "s02_walk_3cam"
 
 # bpy must not write into ~/.config/blender; set before any test imports it.
 os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="spacetime-test-blender-"))
@@ -19,7 +19,7 @@ sys.path.insert(0, str(ROOT))
 @pytest.fixture(scope="session")
 def sample_path() -> Path:
     if not (SAMPLE / "capture.json").is_file():
-        pytest.fail(f"the shared sample capture is missing at {SAMPLE}")
+        pytest.fail(f"the sample capture is missing at {SAMPLE} (it ships in the repository: a damaged checkout?)")
     return SAMPLE
 
 
