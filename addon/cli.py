@@ -130,6 +130,7 @@ def write_blend(capture: Path, result: Path, blend: Path) -> Path:
     from .blender.estimate_ops import load_result
     from .core.atomic import atomic_path
 
+    capture = Path(capture).resolve()  # a relative path would be kept relative to the working directory
     bpy.ops.wm.read_factory_settings(use_empty=True)
     layer.register()
     try:
@@ -137,6 +138,7 @@ def write_blend(capture: Path, result: Path, blend: Path) -> Path:
             raise SpacetimeError(f"could not import {capture} into Blender")
         load_result(bpy.context.scene, result.resolve())
         with atomic_path(blend) as tmp:
+            os.unlink(tmp)  # Blender writes a fresh file: no .blend1 backup of the empty placeholder
             bpy.ops.wm.save_as_mainfile(filepath=str(tmp), check_existing=False, copy=True)
     finally:
         layer.unregister()

@@ -26,12 +26,11 @@ from bench.run import HELD_OUT  # noqa: E402
 # name -> BuildConfig overrides (the default is the shipped configuration)
 VARIANTS = {
     "default": {},
+    "prune30": {"prune_mm": 30.0},
     "template": {"binding": "template"},  # the motion retargeted onto the template's proportions (builder v3)
     "views24": {"azimuths": 12},  # 12 azimuths x 2 elevations, as before
     "no_mirror": {"mirror": False},
     "one_build": {"builds": ("average",)},
-    "prune50": {"prune_mm": 50.0},
-    "prune0": {"prune_mm": 0.0},
 }
 
 

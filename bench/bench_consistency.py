@@ -49,7 +49,7 @@ def main():
     import bpy  # noqa: F401
 
     from addon.blender.engine import SceneRenderer
-    from bench.generate import _crop_projection
+    from addon.synthesis import _crop_projection
 
     renderer = SceneRenderer()
     colours = np.c_[parts[:, None].repeat(3, 1) / 255.0, np.ones(len(parts))]

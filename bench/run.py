@@ -82,7 +82,7 @@ def benchmark_database(out_dir: Path, suite: str):
 
 
 def make_capture(out_dir: Path, entry, seed: int) -> Path:
-    from bench.generate import CaptureSpec, PlayerSpec, generate_capture
+    from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
 
     name, clip, cameras, noisy, frames, extra = entry
     players = [PlayerSpec(1, clip_path(clip), heading_deg=20.0 + 37.0 * seed)]

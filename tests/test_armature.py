@@ -83,7 +83,7 @@ def test_core_bvh_reads_back_with_the_core_reader(tmp_path, sample_path):
 
 def test_run_all_stages_in_blender_then_save_reopen_and_export(blender, walks_db, tmp_path):
     """The panel's path: import a capture, run every stage, key armatures, save and reopen, export."""
-    from bench.generate import CaptureSpec, PlayerSpec, generate_capture
+    from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
 
     capture = generate_capture(CaptureSpec([PlayerSpec(1, "data/mocap/cmu_mb/02_01.bvh")], n_frames=10, n_cameras=2,
                                            seed=4, footage=None), tmp_path / "cap")

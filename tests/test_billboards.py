@@ -13,7 +13,7 @@ from addon.core.billboards import PARTS, read_index
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory, walks_db):
-    from bench.generate import CaptureSpec, PlayerSpec, generate_capture
+    from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
 
     tmp = tmp_path_factory.mktemp("billboards")
     capture = generate_capture(CaptureSpec([PlayerSpec(1, "data/mocap/cmu_mb/02_01.bvh")], n_frames=4, n_cameras=2,
@@ -70,7 +70,7 @@ def test_an_existing_export_is_kept_not_half_overwritten(exported, walks_db):
 
 def test_a_novel_view_through_the_billboards_beats_one_flat_billboard(tmp_path, walks_db):
     """A camera between two capture cameras, not in the capture: its true silhouette against the billboards'."""
-    from bench.generate import CaptureSpec, PlayerSpec, generate_capture
+    from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
     from addon.core.billboards import export, render_novel_view
     from addon.core.camera import Camera
     from addon.core.capture import Capture
@@ -102,7 +102,7 @@ def test_a_novel_view_through_the_billboards_beats_one_flat_billboard(tmp_path, 
 
 def test_blender_billboard_preview_renders_a_novel_view(blender, tmp_path):
     """Billboards on the armature, textured from the nearest capture camera, rendered from a held-out camera."""
-    from bench.generate import CaptureSpec, PlayerSpec, generate_capture
+    from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
     from addon.blender import billboard_preview, scene_io
     from addon.blender.estimate_ops import load_result
     from addon.core.camera import Camera

@@ -40,7 +40,7 @@ def test_runs_as_a_plain_script_like_blender_python_does(sample_path, tmp_path):
 
 
 def test_estimate_writes_a_blend_and_export_writes_bvh(walks_db, tmp_path):
-    from bench.generate import CaptureSpec, PlayerSpec, generate_capture
+    from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
 
     capture = generate_capture(CaptureSpec([PlayerSpec(1, "data/mocap/cmu_mb/02_01.bvh")], n_frames=8, n_cameras=2,
                                            seed=9, footage=None), tmp_path / "cap")
@@ -57,7 +57,7 @@ def test_estimate_writes_a_blend_and_export_writes_bvh(walks_db, tmp_path):
 
 
 def test_players_fit_in_parallel_processes_with_the_same_result(walks_db, tmp_path):
-    from bench.generate import CaptureSpec, PlayerSpec, generate_capture
+    from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
     from addon.core.joints import read_joints
     import numpy as np
 

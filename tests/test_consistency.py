@@ -20,7 +20,7 @@ from addon.core.template import template_from_database
 @pytest.fixture(scope="module")
 def run_capture(tmp_path_factory):
     """A held-out run (09_01) with colour footage, so that optical flow has something to track."""
-    from bench.generate import CaptureSpec, PlayerSpec, generate_capture
+    from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
 
     spec = CaptureSpec([PlayerSpec(1, "data/mocap/cmu_mb/09_01.bvh", heading_deg=25.0)], n_frames=28, n_cameras=2,
                        seed=7, footage="video")

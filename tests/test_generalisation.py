@@ -157,7 +157,7 @@ def test_annotated_2d_joints_are_read_and_checked(tmp_path):
 def test_tune_lowers_the_2d_error_and_writes_weights_that_estimate_reads(walks_db, tmp_path):
     """`tune` on a short generated capture (its truth projected is the annotation): the objective does not rise,
     the file is a weight set, and `estimate --weights` runs with it."""
-    from bench.generate import CaptureSpec, PlayerSpec, generate_capture
+    from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
 
     cap = generate_capture(CaptureSpec([PlayerSpec(1, "data/mocap/cmu_mb/02_01.bvh", heading_deg=10.0)], n_frames=12,
                                        n_cameras=2, seed=21, footage=None), tmp_path / "cap")

@@ -29,7 +29,7 @@ def test_db(walks_db):
 
 @pytest.fixture(scope="module")
 def walk_capture(tmp_path_factory):
-    from bench.generate import CaptureSpec, PlayerSpec, generate_capture
+    from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
 
     out = tmp_path_factory.mktemp("initial-cap") / "walk"
     spec = CaptureSpec([PlayerSpec(1, "data/mocap/cmu_mb/02_01.bvh", heading_deg=25.0)], n_frames=50, n_cameras=3,

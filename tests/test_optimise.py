@@ -87,7 +87,7 @@ def test_the_energy_prefers_the_truth_to_a_distorted_pose_on_exact_cameras(walk,
 
 @pytest.fixture(scope="module")
 def walk(tmp_path_factory, walks_db):
-    from bench.generate import CaptureSpec, PlayerSpec, generate_capture
+    from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
 
     spec = CaptureSpec([PlayerSpec(1, "data/mocap/cmu_mb/02_01.bvh", heading_deg=-30.0)], n_frames=36, n_cameras=2,
                        seed=11, footage=None, body_scale=1.06)
