@@ -22,7 +22,7 @@ def small_db(tmp_path_factory):
     from addon.blender.database_build import BuildConfig, build_database
 
     out = tmp_path_factory.mktemp("db") / "small.stpdb"
-    config = BuildConfig(clips=[str(c) for c in CLIPS], azimuths=8, elevations=(20.0,))
+    config = BuildConfig(clips=[str(c) for c in CLIPS], azimuths=8, elevations=(20.0,), prune_mm=0.0)  # every frame
     db = build_database(config, out)
     # keep the contact sheet as an artefact of the test run, to look at
     artefacts = ROOT / ".cache" / "test-artifacts"
@@ -248,7 +248,7 @@ def test_an_interrupted_build_continues_from_its_finished_clips(tmp_path):
     from addon.blender.database_build import BuildConfig, build_database, build_steps
     from addon.core.bvh import resampled_frame_count
 
-    config = BuildConfig(clips=[str(c) for c in CLIPS], azimuths=2, elevations=(15.0,))
+    config = BuildConfig(clips=[str(c) for c in CLIPS], azimuths=2, elevations=(15.0,), prune_mm=0.0)
     first_clip = resampled_frame_count(CLIPS[0], 25.0)
     seen = []
     steps = build_steps(config, tmp_path / "r.stpdb", progress=lambda done, total: seen.append(done))

@@ -70,7 +70,7 @@ class BuildConfig:
     binding: str = "skeleton"
     mirror: bool = True  # the left/right mirror of every motion, with its temporal neighbours
     builds: tuple[str, ...] = ("slim", "average", "heavy")  # one per clip, in turn
-    prune_mm: float = 50.0  # poses within this RMS joint distance of a pose kept elsewhere are left out; 0 keeps all
+    prune_mm: float = 30.0  # poses within this RMS joint distance of a pose kept elsewhere are left out; 0 keeps all
     decimate: float = 0.3  # share of the template's triangles drawn (see engine.decimated); 1 draws them all
     sources: list[dict] = field(default_factory=list)
 

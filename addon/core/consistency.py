@@ -259,10 +259,10 @@ def label_sequence(frames, positions, prior: PosePrior, pair_costs=None, lambda_
 
 
 def flow_pair_costs(frames, positions, cameras, shifts, seen, template, footage, lambda_t: float = LAMBDA_T,
-                    lambda_flow: float = 1.0) -> dict:
+                    lambda_flow: float = 1.0, votes_only: bool = False) -> dict:
     """{(a, b): {relative flip: cost}} for consecutive frame pairs with optical-flow evidence.
 
-    The cost of a relative flip is the 3D motion term plus ``lambda_flow``
+    The cost of a relative flip is the 3D motion term (left out with ``votes_only``) plus ``lambda_flow``
     times the share of limb votes that disagree with it (arms and legs each).
     Pairs with fewer than MIN_VOTES votes for a limb type keep the motion term alone for it.
     """
@@ -299,7 +299,8 @@ def flow_pair_costs(frames, positions, cameras, shifts, seen, template, footage,
             costs = {}
             for rel in FLIPS:
                 moved = swap(positions[b], *rel)
-                cost = lambda_t * (_motion(moved, positions[a], _ARM_JOINTS) + _motion(moved, positions[a], _LEG_JOINTS))
+                cost = 0.0 if votes_only else \
+                    lambda_t * (_motion(moved, positions[a], _ARM_JOINTS) + _motion(moved, positions[a], _LEG_JOINTS))
                 for votes, flipped in ((arm_votes, rel[0]), (leg_votes, rel[1])):
                     total = votes[False] + votes[True]
                     if total >= MIN_VOTES:
@@ -451,10 +452,12 @@ def make_consistent(frames: np.ndarray, positions: np.ndarray, error: np.ndarray
     if evidence not in ("flow", "temporal"):
         raise ValueError(f"evidence must be 'flow' or 'temporal', not {evidence!r}")
     use_flow = evidence == "flow" and footage is not None
-    pair_costs = flow_pair_costs(frames, positions, cameras, shifts, seen, template, footage, lambda_t, lambda_flow) \
-        if use_flow else {}
+    with_candidates = candidates is not None and candidate_error is not None and len(frames) > 0
+    # with candidates the Viterbi has its own motion term: the flow costs are the votes' disagreement alone
+    pair_costs = flow_pair_costs(frames, positions, cameras, shifts, seen, template, footage, lambda_t, lambda_flow,
+                                 votes_only=with_candidates) if use_flow else {}
     chosen = np.zeros(len(frames), np.int64)
-    if candidates is not None and candidate_error is not None and len(frames):
+    if with_candidates:
         chosen, states, how = choose_sequence(frames, candidates, candidate_error, prior, weights or ConsistencyWeights(),
                                               fps, pair_costs)
         base = candidates[np.arange(len(frames)), chosen]
