@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .bvh import rest_positions
 from .skeleton import CMU_SKELETON, FIT_SKELETON, forward_kinematics
 
 DATA = Path(__file__).resolve().parent.parent.parent / "data" / "makehuman"
@@ -312,7 +313,7 @@ def _rotations_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def bind_to_skeleton(template: Template, positions: np.ndarray, global_rotations: np.ndarray,
-                     rest_offsets: np.ndarray, width: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     rest_offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pose the template on a motion's own skeleton: (rotations (F, J, 3, 3), axial scales (F, J), heads (F, J, 3)).
 
     The source skeleton (``positions`` (F, 31, 3) of the CMU joints, their world ``global_rotations`` relative to
@@ -320,9 +321,9 @@ def bind_to_skeleton(template: Template, positions: np.ndarray, global_rotations
     and the head start exactly at the source's joint, turned like it (the rest alignment maps MakeHuman's A-pose
     onto the zero pose) and stretched along its axis to the source's segment length. The torso keeps the
     template's shape, scaled to the source's height from hips to shoulders, and the hip, clavicle and neck bones
-    stretch from it to the source's hips, shoulders and head. ``width`` thickens or thins every bone across its
-    axis (body builds). Each bone b moves a vertex x to ``heads[b] + R_b S_b (x - template.heads[b])``, S_b the
-    stretch by ``scales[b]`` along the bone and ``width`` across it (:func:`skin_bound`).
+    stretch from it to the source's hips, shoulders and head. Each bone b moves a vertex x to
+    ``heads[b] + R_b S_b (x - template.heads[b])``, S_b the stretch by ``scales[b]`` along the bone and a build's
+    width across it (:func:`skin_bound`).
     """
     index = CMU_SKELETON.index
     parents = CMU_SKELETON.parents
@@ -334,14 +335,12 @@ def bind_to_skeleton(template: Template, positions: np.ndarray, global_rotations
     rotations = delta.copy()
     scales = np.ones((F, J))
     heads = np.zeros((F, J, 3))
-    rest_positions = np.zeros((J, 3))
-    for j in range(1, J):
-        rest_positions[j] = rest_positions[parents[j]] + rest_offsets[j]
+    zero_pose = rest_positions(rest_offsets)
 
     def mid(p, a, b):
         return 0.5 * (p[..., index(a), :] + p[..., index(b), :])
 
-    subject_span = np.linalg.norm(mid(rest_positions, "LeftArm", "RightArm") - mid(rest_positions, "LeftUpLeg", "RightUpLeg"))
+    subject_span = np.linalg.norm(mid(zero_pose, "LeftArm", "RightArm") - mid(zero_pose, "LeftUpLeg", "RightUpLeg"))
     template_span = np.linalg.norm(mid(h, "LeftArm", "RightArm") - mid(h, "LeftUpLeg", "RightUpLeg"))
     torso = subject_span / max(template_span, 1e-6)
     # The pelvis goes where the template's hip midpoint lands on the source's.
