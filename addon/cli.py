@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -67,13 +68,39 @@ def cmd_score(args) -> int:
 def cmd_calibration(args) -> int:
     from .core.calibration_io import read_calibration, write_calibration
 
+    from .core.atomic import check_output
+
+    if not (math.isfinite(args.units_to_metres) and 1e-6 <= args.units_to_metres <= 1e6):
+        raise SpacetimeError(f"--units-to-metres must be a positive scale such as 0.001 (millimetres), "
+                             f"not {args.units_to_metres:g}")
+    check_output(args.output, "OUT")
     cameras = read_calibration(args.input, args.units_to_metres)
     write_calibration(args.output, cameras)
     print(f"wrote {len(cameras)} cameras to {args.output}")
     return 0
 
 
+def parse_players(text: str | None, numeric: bool = True) -> list | None:
+    """--players 1,2,5 as a list (None: every listed player)."""
+    if text is None:
+        return None
+    items = [p.strip() for p in text.split(",")]
+    if not items or any(not p for p in items):
+        raise SpacetimeError(f"--players takes comma-separated player ids such as 1,2, not {text!r}")
+    if numeric:
+        if not all(p.isdigit() and 1 <= int(p) < 65535 for p in items):
+            raise SpacetimeError(f"--players takes player ids from 1 to 65534 such as 1,2, not {text!r}")
+        return [int(p) for p in items]
+    return items
+
+
+def check_jobs(jobs: int) -> None:
+    if not 1 <= jobs <= 256:
+        raise SpacetimeError(f"--jobs must be from 1 to 256 processes, not {jobs}")
+
+
 def cmd_estimate(args) -> int:
+    from .core.atomic import check_output
     from .core.database import DEFAULT_DATABASE
     from .core.initial import InitialSettings
     from .core.pipeline import run
@@ -81,8 +108,14 @@ def cmd_estimate(args) -> int:
     database = Path(args.database) if args.database else DEFAULT_DATABASE
     if not (database / "header.json").is_file():
         raise SpacetimeError(f"no pose database at {database}: build it with `make database` or pass --database")
-    players = [int(p) for p in args.players.split(",")] if args.players else None
+    players = parse_players(args.players)
+    check_jobs(args.jobs)
     stages = [s.strip() for s in args.stages.split(",") if s.strip()]
+    if not stages:
+        raise SpacetimeError(f"--stages names no stage: choose from initial, consistency, optimise")
+    check_output(args.out, "--out", protect=args.capture if Path(args.capture).is_dir() else None)
+    if args.blend:
+        check_output(args.blend, "--blend", protect=args.capture if Path(args.capture).is_dir() else None)
     from .core.optimise import OptimiseSettings, paper_settings
 
     from .core.tuning import load_weights
@@ -108,7 +141,8 @@ def cmd_estimate(args) -> int:
         joints = run(Path(args.capture), Path(args.out), database, players, stages, settings,
                      progress=TextProgress("fitting players"), evidence=args.evidence,
                      optimise_settings=optimise_settings, jobs=args.jobs,
-                     consistency_weights=weights.consistency_weights())
+                     consistency_weights=weights.consistency_weights(),
+                     warn=lambda line: print(f"warning: {line}", file=sys.stderr))
     fitted = {pid: len(t.frames) for pid, t in joints.players.items()}
     print(f"wrote {args.out}: " + ", ".join(f"player {p}: {n} frames" for p, n in fitted.items())
           + f" in {joints.extra['timings']['total_s']:.1f} s")
@@ -149,15 +183,29 @@ def cmd_export(args) -> int:
     from .core.bvh_export import write_bvh
     from .core.joints import read_joints
 
+    from .core.atomic import check_output
+    from .core.joints import result_fps
+
+    out = check_output(args.out, "--out", folder=True)
+    if not (math.isfinite(args.fps) and 1 <= args.fps <= 1000):
+        raise SpacetimeError(f"--fps must be from 1 to 1000, not {args.fps:g}")
     result = read_joints(args.result)
-    out = Path(args.out)
+    if not any(len(t.frames) for t in result.players.values()):
+        raise SpacetimeError(f"{args.result} has no fitted frame of any player: nothing to export")
+    fps = result_fps(result, args.fps, where=str(args.result))
+    from .core.bvh_export import check_span
+
+    for pid, track in result.players.items():
+        check_span(track.frames, f"{args.result}: player {pid}")
     out.mkdir(parents=True, exist_ok=True)
-    fps = float(result.extra.get("fps", args.fps))
     if args.format.startswith("bvh"):
         naming = "mixamo" if args.format == "bvh-mixamo" else "cmu"
         for pid, track in result.players.items():
             if len(track.frames):
-                write_bvh(out / f"player_{pid}.bvh", track.frames, track.positions, fps, naming)
+                try:
+                    write_bvh(out / f"player_{pid}.bvh", track.frames, track.positions, fps, naming)
+                except SpacetimeError as exc:
+                    raise SpacetimeError(f"{args.result}: player {pid}: {exc}") from None
     else:
         import os
         import tempfile
@@ -186,7 +234,10 @@ def cmd_billboards(args) -> int:
     if not (database / "header.json").is_file():
         raise SpacetimeError(f"no pose database at {database} (its template skins the players): pass --database")
     template = template_from_database(PoseDatabase.load(database))
-    players = args.players.split(",") if args.players else None
+    from .core.atomic import check_output
+
+    players = parse_players(args.players, numeric=False)
+    check_output(args.out, "--out", folder=True, protect=args.capture if Path(args.capture).is_dir() else None)
     out = export(Capture.open(args.capture), read_joints(args.result), template, args.out, players,
                  progress=TextProgress("billboards"))
     print(f"wrote {out} (index.json and per player, frame and camera an RGBA crop and a part-label image)")
@@ -209,6 +260,9 @@ def cmd_tune(args) -> int:
     database = Path(args.database) if args.database else DEFAULT_DATABASE
     if not (database / "header.json").is_file():
         raise SpacetimeError(f"no pose database at {database}: build it with `make database` or pass --database")
+    from .core.atomic import check_output
+
+    check_output(args.out, "--out")
     if args.budget < 1 or args.budget > 10000:
         raise SpacetimeError(f"--budget must be from 1 to 10000 evaluations, not {args.budget}")
     annotations = {}
@@ -237,9 +291,16 @@ def cmd_demo(args) -> int:
     return run_demo(Path(args.out))
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """Usage mistakes in one line, like every other error of the tool (the full usage is one --help away)."""
+
+    def error(self, message):
+        self.exit(EXIT_BAD_INPUT, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="spacetime-pose", description="Space-Time Pose headless tools")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = OneLineParser(prog="spacetime-pose", description="Space-Time Pose headless tools")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     p = sub.add_parser("check", help="check a capture folder")
     p.add_argument("capture")
     p.add_argument("--deep", action="store_true", help="decode every mask (sizes, players)")
@@ -328,6 +389,10 @@ def main(argv=None) -> int:
     except OSError as exc:  # permission denied, disk full, a folder where a file should be: one line, not a traceback
         where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
         print(f"error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except MemoryError:
+        print(f"error: out of memory running {args.command}: the input is larger than this machine can hold",
+              file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("\ninterrupted", file=sys.stderr)

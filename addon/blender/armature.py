@@ -232,6 +232,10 @@ def players_from_result(scene, joints, stage: str | None = None) -> list:
     Poses come from the top-level players (the latest stage). The bone lengths
     are each player's mean; a rerun keys a new action on the existing armature.
     """
+    from ..core.bvh_export import check_span
+
+    for pid, track in joints.players.items():  # every track checked before any object is made
+        check_span(track.frames, f"player {pid}")
     objs = []
     for pid, track in joints.players.items():
         if len(track.frames) == 0:

@@ -159,6 +159,7 @@ class SPACETIME_OT_estimate(bpy.types.Operator):
         ids = [p.player_id for p in props.players] or [p.id for p in self._capture.players]
         self._pending = list(ids)
         self._results = {}
+        self._warnings = []
         self._out = Path(bpy.path.abspath(props.result_path)) if props.result_path else self._capture.root / "result.json"
         self._settings_used = self._settings(props)
         self._started = time.perf_counter()
@@ -177,16 +178,24 @@ class SPACETIME_OT_estimate(bpy.types.Operator):
         pid = self._pending.pop(0)
         initial, optimise, consistency = self._settings_used
         self._results.update(estimate(self._capture, self._db, [pid], self._stages, initial,
-                                      optimise_settings=optimise, consistency_weights=consistency))
+                                      optimise_settings=optimise, consistency_weights=consistency,
+                                      warnings=self._warnings))
 
     def _finish(self, context):
         from ..core.joints import write_joints
         from ..core.pipeline import to_joints_file
 
+        for line in self._warnings:
+            self.report({"WARNING"}, line)
         if not self._results:
+            if self._warnings:  # every player was tried and none is seen by two cameras
+                raise SpacetimeError("No player is seen by two cameras in any frame: nothing to fit (check the "
+                                     "capture's masks and the player list in the Players section)")
             return 0
         joints = to_joints_file(self._results, self._settings_used[0], self._db_path, time.perf_counter() - self._started,
                                 self._capture.fps)
+        if self._warnings:
+            joints.extra["warnings"] = list(self._warnings)
         write_joints(self._out, joints)
         return len(load_result(context.scene, self._out))
 

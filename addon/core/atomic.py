@@ -54,3 +54,43 @@ def read_json(path: str | os.PathLike, error: type[Exception], problem: str = "i
         return json.loads(path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise error(f"{path} {problem}: {exc}") from None
+    except RecursionError:
+        raise error(f"{path} {problem}: nested too deeply") from None
+
+
+MAX_NAME_BYTES = 200  # the file system allows 255; the temporary beside it adds a prefix and a random suffix
+
+
+def check_output(path: str | os.PathLike, what: str, folder: bool = False, protect: str | os.PathLike | None = None) -> Path:
+    """Check before any work that ``path`` can be written, and say in one line why not.
+
+    ``folder``: the output is a folder (made if missing), else a file. ``protect``: a capture folder whose own
+    metadata, masks and footage must never be overwritten by an output.
+    """
+    from .errors import SpacetimeError
+
+    if not str(path).strip():
+        raise SpacetimeError(f"{what} is empty: give a {'folder' if folder else 'file'} to write")
+    path = Path(path)
+    if len(path.name.encode("utf-8", "surrogateescape")) > MAX_NAME_BYTES:
+        raise SpacetimeError(f"{what}: the name {path.name[:40]}... is longer than {MAX_NAME_BYTES} bytes")
+    if "\x00" in str(path):
+        raise SpacetimeError(f"{what}: {path!r} contains a NUL character")
+    if path.is_dir() and not folder:
+        raise SpacetimeError(f"{what} {path} is a folder: give a file name, for example {path / 'result.json'}")
+    if path.exists() and folder and not path.is_dir():
+        raise SpacetimeError(f"{what} {path} is a file, not a folder")
+    ancestor = path if folder and path.is_dir() else path.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise SpacetimeError(f"{what} {path}: {ancestor} is a file, so no folder can be made there")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise SpacetimeError(f"{what} {path}: no permission to write in {ancestor}")
+    if protect is not None:
+        root = Path(protect).resolve()
+        target = path.resolve()
+        owned = [root / "capture.json", root / "masks", root / "footage"]
+        if any(target == p or p in target.parents for p in owned):
+            raise SpacetimeError(f"{what} {path} would overwrite the capture's own files in {root}: write elsewhere")
+    return path

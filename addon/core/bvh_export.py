@@ -50,9 +50,21 @@ MIXAMO = {n: f"mixamorig:{n}" for n, *_ in _NODES}
 NAMINGS = {"cmu": {n: n for n, *_ in _NODES}, "mixamo": MIXAMO}
 
 
+MAX_SPAN = 400_000  # frames one animation may span: a 90-minute match at 60 fps is 324,000
+
+
+def check_span(frames: np.ndarray, where: str = "the track") -> None:
+    """A track whose frames span more than MAX_SPAN (a stray frame number) would fill gigabytes: refuse it."""
+    frames = np.asarray(frames)
+    if len(frames) and int(frames[-1]) - int(frames[0]) + 1 > MAX_SPAN:
+        raise SpacetimeError(f"{where} spans frames {int(frames[0])}..{int(frames[-1])}, more than {MAX_SPAN} frames "
+                             f"for one animation (a stray frame number?)")
+
+
 def filled_frames(frames: np.ndarray, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Every frame from the first fitted to the last, unfitted ones holding the nearest fitted pose."""
     frames = np.asarray(frames)
+    check_span(frames)
     every = np.arange(frames[0], frames[-1] + 1)
     right = np.clip(np.searchsorted(frames, every), 0, len(frames) - 1)
     left = np.clip(right - 1, 0, len(frames) - 1)
@@ -70,6 +82,9 @@ def write_bvh(path: str | os.PathLike, frames: np.ndarray, positions: np.ndarray
     frames, positions = filled_frames(frames, np.asarray(positions, dtype=np.float64))
     angles = FIT_SKELETON.inverse(positions)
     lengths = angles.lengths.mean(axis=0)
+    short = [FIT_JOINTS[k] for k in range(1, len(FIT_JOINTS)) if not lengths[k] > 1e-3]
+    if short:  # no direction to turn a bone of zero length: the rotations would be NaN
+        raise SpacetimeError(f"the joints collapse onto each other (no length to the {', '.join(short[:3])}): not a pose")
     n = FIT_SKELETON.n_joints
     rest = FIT_SKELETON.forward(AnglePose(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, n, 2)), lengths[None]))[0]
     posed, segment_frames = forward_kinematics(FIT_SKELETON, angles.with_lengths(lengths), return_frames=True)

@@ -181,8 +181,10 @@ def read_opencv(path: str | os.PathLike, units_to_metres: float = 1.0) -> list[C
         raise CaptureError(f"calibration file {path} does not exist")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as exc:
-        raise CaptureError(f"{path} is not an OpenCV FileStorage file: {exc}") from None
+    except (cv2.error, SystemError) as exc:  # a non-OpenCV XML surfaces as SystemError from the binding
+        detail = str(exc.__cause__ or exc).strip().splitlines()[-1] if str(exc.__cause__ or exc).strip() else ""
+        raise CaptureError(f"{path} is not an OpenCV FileStorage file (an <opencv_storage> XML or a %YAML:1.0 "
+                           f"file){': ' + detail[:120] if detail else ''}") from None
     try:
         if not fs.isOpened():
             raise CaptureError(f"{path} is not an OpenCV FileStorage file")

@@ -18,6 +18,12 @@ import numpy as np
 from .errors import CaptureError
 
 OPENCV_TO_BLENDER_CAMERA = np.diag([1.0, -1.0, -1.0])  # Blender cameras look down -Z with +Y up
+# What a real camera can have. Values beyond these are typos (millimetres as metres), unit mix-ups or attacks, and
+# would overflow the projection instead of failing with a message.
+MAX_IMAGE_SIDE = 32768  # pixels
+FOCAL_RANGE_PX = (1.0, 1e6)
+MAX_CAMERA_DISTANCE_M = 10_000.0  # from the world origin: a stadium fits in a few hundred metres
+MAX_DISTORTION = 1e3
 
 
 @dataclass
@@ -52,6 +58,9 @@ class Camera:
         if not isinstance(name, str) or not name or any(c in name for c in "/\\") or name in (".", ".."):
             raise CaptureError(f"{where}: camera name {name!r} is not a usable folder name")
         where = f"camera {name!r}"
+        for key in ("K", "R", "t", "dist"):
+            if key in data and not _all_numbers(data[key]):
+                raise CaptureError(f"{where}: {key} must hold numbers (not strings, null or true/false)")
         try:
             K = np.asarray(data["K"], dtype=np.float64)
             R = np.asarray(data["R"], dtype=np.float64)
@@ -60,8 +69,10 @@ class Camera:
             width, height = data["width"], data["height"]
         except (TypeError, ValueError) as exc:
             raise CaptureError(f"{where}: K, R, t and dist must be numbers ({exc})") from None
-        if not (isinstance(width, int) and isinstance(height, int)) or width <= 0 or height <= 0:
-            raise CaptureError(f"{where}: width and height must be positive integers, got {width!r} x {height!r}")
+        if not (isinstance(width, int) and isinstance(height, int)) or isinstance(width, bool) or isinstance(height, bool) \
+                or not (0 < width <= MAX_IMAGE_SIDE and 0 < height <= MAX_IMAGE_SIDE):
+            raise CaptureError(f"{where}: width and height must be whole pixels from 1 to {MAX_IMAGE_SIDE}, "
+                               f"got {width!r} x {height!r}")
         if K.shape != (3, 3) or R.shape != (3, 3) or t.shape != (3,):
             raise CaptureError(f"{where}: K and R must be 3x3 and t must have 3 numbers "
                                f"(got K {K.shape}, R {R.shape}, t {t.shape})")
@@ -74,6 +85,18 @@ class Camera:
         check_rotation(R, where)
         if K[0, 0] <= 0 or K[1, 1] <= 0 or np.any(K[1:, 0]) or K[2, 1] != 0 or K[2, 2] != 1:
             raise CaptureError(f"{where}: K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with positive focal lengths")
+        lo, hi = FOCAL_RANGE_PX
+        if not (lo <= K[0, 0] <= hi and lo <= K[1, 1] <= hi) or abs(K[0, 1]) > hi \
+                or not (-width <= K[0, 2] <= 2 * width and -height <= K[1, 2] <= 2 * height):
+            raise CaptureError(f"{where}: K is not a camera's: focal lengths must be {lo:g} to {hi:g} px and the "
+                               f"principal point near the {width}x{height} image (got fx {K[0, 0]:g}, fy {K[1, 1]:g}, "
+                               f"cx {K[0, 2]:g}, cy {K[1, 2]:g})")
+        if np.abs(dist).max(initial=0.0) > MAX_DISTORTION:
+            raise CaptureError(f"{where}: distortion coefficients beyond +-{MAX_DISTORTION:g} are not a lens's: {dist.tolist()}")
+        distance = float(np.linalg.norm(R.T @ t))
+        if distance > MAX_CAMERA_DISTANCE_M:
+            raise CaptureError(f"{where}: the camera is {distance:.3g} m from the world origin (more than "
+                               f"{MAX_CAMERA_DISTANCE_M:g} m): is t in millimetres? t must be in metres")
         return cls(name, width, height, K, dist[:5], R, t)
 
     def to_dict(self) -> dict:
@@ -185,6 +208,15 @@ class Camera:
         """Boolean (...) of points in front of the camera and inside the image."""
         uv, z = self.project_with_depth(points)
         return (z > 0) & (uv[..., 0] >= -0.5) & (uv[..., 0] <= self.width - 0.5) & (uv[..., 1] >= -0.5) & (uv[..., 1] <= self.height - 0.5)
+
+
+def _all_numbers(value, depth: int = 0) -> bool:
+    """Nested lists of ints and floats only: numpy would otherwise read "3.5" or true as a number."""
+    if isinstance(value, bool):
+        return False
+    if isinstance(value, (int, float)):
+        return True
+    return isinstance(value, list) and depth < 3 and all(_all_numbers(v, depth + 1) for v in value)
 
 
 def check_rotation(R: np.ndarray, where: str, tolerance: float = 1e-4) -> None:

@@ -19,9 +19,19 @@ from . import atomic
 from .camera import Camera
 from .errors import CaptureError
 
+# FFmpeg would print its own complaints about a damaged video on stderr, beside the one-line error we raise;
+# OpenCV reads this when it first loads its FFmpeg backend, which happens after this import.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+
 CAPTURE_FORMAT = "spacetime-capture/1"
 UNKNOWN_LABEL = 65535  # masks are returned as uint16 with "unknown foreground" normalised to this
 FRAME_DIGITS = 6
+# Bounds on what a capture can hold. A 90-minute match at 60 fps is 324,000 frames; a frame number of 1e9 or a
+# million-pixel-wide camera is a typo or an attack, and would otherwise hang the checks or exhaust memory.
+MAX_FRAMES = 2_000_000
+MAX_FRAME_NUMBER = 10 ** 9
+FPS_RANGE = (1.0, 1000.0)
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def frame_name(frame: int) -> str:
@@ -41,6 +51,7 @@ class Player:
 def _load_png(path: Path, flags) -> np.ndarray | None:
     import cv2  # imported here: the rest of the core does not need OpenCV
 
+    cv2.setLogLevel(2)  # errors only: a damaged PNG is reported once, by us, not also as an OpenCV warning
     data = np.fromfile(str(path), dtype=np.uint8)  # also handles non-ASCII paths
     if data.size == 0:
         return None
@@ -52,10 +63,20 @@ def read_label_png(path: Path, expected_shape: tuple[int, int] | None = None, wh
     import cv2
 
     if not path.is_file():
-        raise CaptureError(f"{where}missing mask {path}")
+        raise CaptureError(f"{where}{'mask ' + str(path) + ' is not a file' if path.exists() else 'missing mask ' + str(path)}")
+    with open(path, "rb") as f:
+        head = f.read(26)
+    if head[:8] != PNG_SIGNATURE or head[12:16] != b"IHDR":
+        raise CaptureError(f"{where}mask {path} is not a PNG file (label masks must be lossless PNG)")
+    bit_depth, colour_type = head[24], head[25]
+    if bit_depth not in (8, 16):
+        # OpenCV would scale a 1-, 2- or 4-bit image to 8 bits: label 1 would become 255 (unknown) or 17
+        raise CaptureError(f"{where}mask {path} is a {bit_depth}-bit PNG: label masks must be 8- or 16-bit")
+    if colour_type == 3:
+        raise CaptureError(f"{where}mask {path} is a palette PNG: label masks must be greyscale, one label per pixel")
     labels = _load_png(path, cv2.IMREAD_UNCHANGED)
     if labels is None:
-        raise CaptureError(f"{where}cannot read mask {path} (not a PNG image?)")
+        raise CaptureError(f"{where}cannot read mask {path} (a damaged PNG?)")
     if labels.ndim != 2:
         raise CaptureError(f"{where}mask {path} must be single-channel, it has {labels.shape[2]} channels")
     if labels.dtype == np.uint8:
@@ -160,13 +181,19 @@ class Capture:
             if key not in data:
                 raise CaptureError(f"{where}: missing {key!r}")
         fps = data["fps"]
-        if not isinstance(fps, (int, float)) or isinstance(fps, bool) or not math.isfinite(fps) or fps <= 0:
-            raise CaptureError(f"{where}: fps must be a positive number, got {fps!r}")
+        if not isinstance(fps, (int, float)) or isinstance(fps, bool) or not math.isfinite(fps) \
+                or not FPS_RANGE[0] <= fps <= FPS_RANGE[1]:
+            raise CaptureError(f"{where}: fps must be a number from {FPS_RANGE[0]:g} to {FPS_RANGE[1]:g}, got {fps!r}")
         start, end = data["frame_start"], data["frame_end"]
         if not all(isinstance(v, int) and not isinstance(v, bool) for v in (start, end)):
             raise CaptureError(f"{where}: frame_start and frame_end must be integers")
+        if not all(0 <= v <= MAX_FRAME_NUMBER for v in (start, end)):
+            raise CaptureError(f"{where}: frame numbers must be from 0 to {MAX_FRAME_NUMBER}, got {start}..{end}")
         if end < start:
             raise CaptureError(f"{where}: the frame range {start}..{end} is empty")
+        if end - start + 1 > MAX_FRAMES:
+            raise CaptureError(f"{where}: {end - start + 1} frames is more than the {MAX_FRAMES} one capture can hold "
+                               "(split the recording into captures)")
         if data.get("units", "meters") not in ("meters", "metres"):
             raise CaptureError(f"{where}: units must be 'meters', got {data.get('units')!r}")
         if data.get("up_axis", "Z") != "Z":
@@ -180,6 +207,8 @@ class Capture:
         if dupes:
             raise CaptureError(f"{where}: camera names must be unique, repeated: {', '.join(dupes)}")
         players = []
+        if not isinstance(data.get("players", []), list):
+            raise CaptureError(f"{where}: 'players' must be a list of {{\"id\": ..., \"name\": ...}} objects")
         for i, p in enumerate(data.get("players", [])):
             if not isinstance(p, dict) or not isinstance(p.get("id"), int) or isinstance(p.get("id"), bool):
                 raise CaptureError(f"{where}: player {i} needs an integer 'id'")
@@ -200,11 +229,14 @@ class Capture:
             folder = self.root / "masks" / cam.name
             if not folder.is_dir():
                 raise CaptureError(f"camera {cam.name!r}: mask folder {folder} is missing")
-            present = {name for name in os.listdir(folder) if name.endswith(".png")}
-            missing = [f for f in self.frames if frame_name(f) not in present]
-            if missing:
-                raise CaptureError(f"camera {cam.name!r}: {len(missing)} mask frame(s) missing in {folder}, "
-                                   f"first {frame_name(missing[0])}" + (f", last {frame_name(missing[-1])}" if len(missing) > 1 else ""))
+            present = {int(name[:-4]) for name in os.listdir(folder)
+                       if name.endswith(".png") and name[:-4].isdigit() and frame_name(int(name[:-4])) == name}
+            n_missing = len(self.frames) - sum(1 for f in present if self.frame_start <= f <= self.frame_end)
+            if n_missing:
+                first = next(f for f in self.frames if f not in present)
+                last = next(f for f in reversed(self.frames) if f not in present)
+                raise CaptureError(f"camera {cam.name!r}: {n_missing} mask frame(s) missing in {folder}, "
+                                   f"first {frame_name(first)}" + (f", last {frame_name(last)}" if n_missing > 1 else ""))
             video = self.root / "footage" / f"{cam.name}.mp4"
             if video.exists() and not video.is_file():
                 raise CaptureError(f"camera {cam.name!r}: footage {video} is not a file")
@@ -228,6 +260,11 @@ class Capture:
                 done += 1
                 if progress:
                     progress(done, total)
+        for cam in self.cameras:  # footage that cannot be decoded is reported here, not halfway through a fit
+            if self.footage_kind(cam.name) is not None and self.read_footage(cam.name, self.frame_start) is None \
+                    and self.footage_kind(cam.name) == "video":
+                raise CaptureError(f"camera {cam.name!r}: footage {self.root / 'footage' / (cam.name + '.mp4')} "
+                                   f"has no decodable frame {self.frame_start}")
         absent = [pid for pid, n in seen.items() if n == 0]
         if absent:
             raise CaptureError(f"player id(s) {', '.join(map(str, absent))} never appear in any mask of {self.root}")

@@ -117,15 +117,28 @@ class PoseDatabase:
         if not header_path.is_file():
             raise DatabaseError(f"{path} is not a pose database (no header.json); build one with `make database`")
         header = atomic.read_json(header_path, DatabaseError, problem="is corrupt")
+        if not isinstance(header, dict):
+            raise DatabaseError(f"{header_path} is corrupt: it must hold a JSON object")
         if header.get("format") != DB_FORMAT:
             raise DatabaseError(f"{path} is not a pose database (format {header.get('format')!r})")
-        if header.get("version") != DB_VERSION:
-            raise DatabaseError(f"{path} is pose database version {header.get('version')}, this add-on reads version "
-                                f"{DB_VERSION}: rebuild it with `make database`")
+        version = header.get("version")
+        if type(version) is not int or version != DB_VERSION:  # "1" is not 1: say which it is
+            raise DatabaseError(f"{path} is pose database version {version!r}, this add-on reads version "
+                                f"{DB_VERSION}: rebuild it (Database panel, or `make database`)")
         if header.get("grid") != [GRID_H, GRID_W]:
             raise DatabaseError(f"{path} uses a {header.get('grid')} grid, expected {[GRID_H, GRID_W]}")
+        fps = header.get("fps", 25.0)
+        if not isinstance(fps, (int, float)) or isinstance(fps, bool) or not np.isfinite(fps) or not 1 <= fps <= 1000:
+            raise DatabaseError(f"{header_path} is corrupt: fps {fps!r} is not a frame rate")
+        listed = header.get("arrays")
+        if not isinstance(listed, dict) or not all(
+                isinstance(m, dict) and isinstance(m.get("crc32"), int) and isinstance(m.get("shape"), list)
+                and isinstance(m.get("dtype"), str) for m in listed.values()):
+            raise DatabaseError(f"{header_path} is corrupt: 'arrays' must map each array to its dtype, shape and crc32")
         arrays = {}
-        for name, meta in header.get("arrays", {}).items():
+        for name, meta in listed.items():
+            if not isinstance(name, str) or not name.replace("_", "").isalnum():
+                raise DatabaseError(f"{header_path} is corrupt: array name {name!r}")
             file = path / f"{name}.npy"
             if not file.is_file():
                 raise DatabaseError(f"{path} is incomplete: {file.name} is missing")
@@ -133,7 +146,7 @@ class PoseDatabase:
                 raise DatabaseError(f"{path} is corrupt: {file.name} does not match its checksum; rebuild it")
             try:
                 arr = np.load(file, mmap_mode="r" if mmap else None, allow_pickle=False)
-            except (ValueError, OSError) as exc:
+            except (ValueError, OSError, EOFError) as exc:
                 raise DatabaseError(f"{path} is corrupt: cannot read {file.name} ({exc})") from None
             if list(arr.shape) != meta["shape"] or str(arr.dtype) != meta["dtype"]:
                 raise DatabaseError(f"{path} is corrupt: {file.name} is {arr.dtype}{list(arr.shape)}, "
@@ -154,8 +167,22 @@ class PoseDatabase:
             problems.append(f"bits {a['bits'].shape} for {P} poses x {V} views")
         if a["joints2d"].shape != (P * V, len(FIT_JOINTS), 2):
             problems.append(f"joints2d {a['joints2d'].shape}")
+        n_clips = len(a["clip_n_poses"])
         if int(np.sum(a["clip_n_poses"])) != P:
             problems.append("clip sizes do not add up to the poses")
+        elif P and (int(a["clip_of_pose"].min()) < 0 or int(a["clip_of_pose"].max()) >= n_clips):
+            problems.append("clip_of_pose names clips that do not exist")
+        elif P and np.any((a["frame_of_pose"] < 0) | (a["frame_of_pose"] >= a["clip_n_poses"][a["clip_of_pose"]])):
+            problems.append("frame_of_pose lies outside its clip")
+        elif not np.array_equal(np.asarray(a["clip_first_pose"]), np.concatenate([[0], np.cumsum(a["clip_n_poses"])[:-1]])
+                                if n_clips else np.zeros(0)):
+            problems.append("clip_first_pose does not match the clip sizes")
+        for name in ("view_azimuth", "view_elevation", "pose_lengths", "pose_swing", "pose_root_rotation",
+                     "pose_root_position", "fit_positions"):
+            if not np.all(np.isfinite(a[name])):
+                problems.append(f"{name} holds numbers that are not finite")
+        if P * V and not np.isfinite(np.asarray(a["joints2d"][:: max(1, (P * V) // 4096)])).all():
+            problems.append("joints2d holds numbers that are not finite")
         if problems:
             raise DatabaseError(f"{self.path} is inconsistent: {'; '.join(problems)}")
 

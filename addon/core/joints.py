@@ -16,6 +16,27 @@ from .errors import CaptureError
 from .skeleton import FIT_JOINTS
 
 JOINTS_FORMAT = "spacetime-joints/1"
+MAX_FRAME_NUMBER = 10 ** 9  # as a capture's (capture.MAX_FRAME_NUMBER)
+MAX_COORDINATE_M = 1e5  # a joint 100 km from the origin is damage, not a pose
+# Player ids name files (player_<id>.bvh, billboard folders): letters, digits, '_', '-' and '.', never a path.
+PLAYER_ID_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-.")
+
+
+def check_player_id(pid: str, where: str) -> str:
+    if not pid or len(pid) > 64 or not set(pid) <= PLAYER_ID_CHARS or pid.strip(".") == "":
+        raise CaptureError(f"{where}: player id {pid[:70]!r} is not usable as a file name "
+                           "(letters, digits, '_', '-', '.'; at most 64)")
+    return pid
+
+
+def result_fps(joints: "JointsFile", default: float, where: str) -> float:
+    """The frame rate a result says it has (``fps``), checked, or ``default`` when it says none."""
+    fps = joints.extra.get("fps")
+    if fps is None:
+        return float(default)
+    if not isinstance(fps, (int, float)) or isinstance(fps, bool) or not np.isfinite(fps) or not 1 <= fps <= 1000:
+        raise CaptureError(f"{where}: fps must be a number from 1 to 1000, not {fps!r}")
+    return float(fps)
 
 
 @dataclass
@@ -75,13 +96,19 @@ def parse_joints(data: dict, where: str = "joints file") -> JointsFile:
         raise CaptureError(f"{where}: 'players' must be an object keyed by player id")
     players = {}
     for pid, entry in players_in.items():
+        check_player_id(pid, where)
         pwhere = f"{where}: player {pid}"
         if not isinstance(entry, dict) or "frames" not in entry or "positions" not in entry:
             raise CaptureError(f"{pwhere}: needs 'frames' and 'positions'")
+        raw = entry["frames"]
+        if not isinstance(raw, list) or not all(isinstance(f, int) and not isinstance(f, bool) for f in raw):
+            raise CaptureError(f"{pwhere}: frames must be a list of whole frame numbers")
+        if raw and max(abs(f) for f in raw) > MAX_FRAME_NUMBER:
+            raise CaptureError(f"{pwhere}: frame numbers must be within +-{MAX_FRAME_NUMBER}")
         try:
-            frames = np.asarray(entry["frames"], dtype=np.int64).reshape(-1)
+            frames = np.asarray(raw, dtype=np.int64).reshape(-1)
             positions = np.asarray(entry["positions"], dtype=np.float64)
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:
             raise CaptureError(f"{pwhere}: frames must be integers and positions numbers ({exc})") from None
         if positions.size == 0 and frames.size == 0:
             positions = positions.reshape(0, len(FIT_JOINTS), 3)
@@ -89,6 +116,8 @@ def parse_joints(data: dict, where: str = "joints file") -> JointsFile:
             raise CaptureError(f"{pwhere}: positions must be {len(frames)} x {len(names)} x 3, got {positions.shape}")
         if not np.all(np.isfinite(positions)):
             raise CaptureError(f"{pwhere}: positions must be finite (leave unfitted frames out instead)")
+        if positions.size and np.abs(positions).max() > MAX_COORDINATE_M:
+            raise CaptureError(f"{pwhere}: positions are metres; a joint {np.abs(positions).max():.3g} m away is not one")
         if np.any(np.diff(frames) <= 0):
             raise CaptureError(f"{pwhere}: frames must be strictly increasing")
         extra = {k: v for k, v in entry.items() if k not in ("frames", "positions")}

@@ -37,14 +37,20 @@ def check_stages(stages: list[str]) -> list[str]:
 def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = None, stages=("initial",),
              initial: InitialSettings | None = None, progress: Callable[[int, int], None] | None = None,
              evidence: str = "temporal", optimise_settings=None, lambdas=None, consistency_weights=None,
-             matcher: Matcher | None = None) -> dict:
-    """{player id: {stage: result}} for the chosen players (default: every listed player)."""
+             matcher: Matcher | None = None, warnings: list | None = None) -> dict:
+    """{player id: {stage: result}} for the chosen players (default: every listed player).
+
+    A player no two cameras see in any frame is left out of the result and named in ``warnings``.
+    """
     check_stages(list(stages))
     ids = players or [p.id for p in capture.players]
     for pid in ids:
         capture.player(pid)  # a clear error for an unknown player
     if not ids:
         raise SpacetimeError(f"{capture.root} lists no players; pass --players")
+    if len(capture.cameras) < 2:
+        raise SpacetimeError(f"{capture.root} has {len(capture.cameras)} camera: a 3D pose needs at least two")
+    warnings = warnings if warnings is not None else []
     matcher = matcher or Matcher(db)
     started = time.perf_counter()
     observations = observe(capture, ids)
@@ -61,6 +67,12 @@ def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = Non
     for k, pid in enumerate(ids):
         init = estimate_initial(capture, db, pid, initial, observations, matcher, prior)
         init.timings["observe_s"] = observe_each
+        if len(init.frames) == 0:
+            warnings.append(f"player {pid} is not seen by two cameras in any frame of {capture.root}: not fitted")
+            if progress:
+                progress(k + 1, len(ids))
+            continue
+        check_in_front(capture, init)
         out[str(pid)] = {"initial": init}
         if "consistency" in stages:
             out[str(pid)]["consistency"] = run_consistency(capture, init, template, prior, evidence, lambdas,
@@ -72,6 +84,21 @@ def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = Non
         if progress:
             progress(k + 1, len(ids))
     return out
+
+
+def check_in_front(capture: Capture, init: InitialResult) -> None:
+    """A calibration that puts the fitted player behind a camera that sees it is wrong (a flipped R, a sign of t)."""
+    import numpy as np
+
+    pelvis = init.positions[:, 0]
+    for c, name in enumerate(init.cameras):
+        seen = init.entries[:, c] >= 0
+        if not seen.any():
+            continue
+        _uv, depth = capture.camera(name).project_with_depth(pelvis[seen])
+        if np.median(depth) <= 0:
+            raise SpacetimeError(f"camera {name!r} of {capture.root}: player {init.player} lies behind it, so its "
+                                 f"R and t cannot be right (R maps world to camera, x right, y down, z forward)")
 
 
 def chosen_shifts(init: InitialResult, consistent=None):
@@ -134,11 +161,17 @@ def run_consistency(capture: Capture, init: InitialResult, template, prior, evid
 
 
 def to_joints_file(results: dict, settings: InitialSettings, database: Path, seconds: float, fps: float | None = None) -> JointsFile:
+    import numpy as np
+
     players, stages = {}, {}
     latest_name = "initial"
     for pid, by_stage in results.items():
         latest_name = [s for s in STAGES if s in by_stage][-1]
         latest = by_stage[latest_name]
+        for name, res in by_stage.items():
+            if not np.all(np.isfinite(res.positions)) or np.abs(res.positions).max(initial=0.0) > 1e5:
+                raise SpacetimeError(f"player {pid}: the {name} stage diverged (joints not finite or km away): "
+                                     f"check the capture's calibration; nothing was written")
         extra = {STORED_AS[name]: res.extra() for name, res in by_stage.items()}
         players[pid] = PlayerTrack(latest.frames, latest.positions, extra=extra)
         for name, res in by_stage.items():
@@ -152,15 +185,18 @@ def to_joints_file(results: dict, settings: InitialSettings, database: Path, sec
 def _one_player(args):
     capture_path, database, pid, stages, settings, evidence, optimise_settings, consistency_weights = args
     capture = Capture.open(capture_path)
-    return estimate(capture, PoseDatabase.load(database, verify=False), [pid], stages, settings, None, evidence,
-                    optimise_settings, consistency_weights=consistency_weights)
+    warnings = []
+    fitted = estimate(capture, PoseDatabase.load(database, verify=False), [pid], stages, settings, None, evidence,
+                      optimise_settings, consistency_weights=consistency_weights, warnings=warnings)
+    return fitted, warnings
 
 
 def run(capture_path: Path, out: Path, database: Path, players=None, stages=("initial",),
         settings: InitialSettings | None = None, progress=None, evidence: str = "temporal",
-        optimise_settings=None, jobs: int = 1, consistency_weights=None) -> JointsFile:
+        optimise_settings=None, jobs: int = 1, consistency_weights=None, warn: Callable[[str], None] | None = None) -> JointsFile:
     """Fit the players and write result.json (atomically). ``jobs`` > 1 fits players in that many processes
-    (players are independent; the paper ran one thread per player)."""
+    (players are independent; the paper ran one thread per player). Players that cannot be fitted are named through
+    ``warn`` and in the result's ``warnings``; when no player can be, nothing is written and SpacetimeError says why."""
     started = time.perf_counter()
     settings = settings or InitialSettings()
     check_stages(list(stages))
@@ -174,18 +210,28 @@ def run(capture_path: Path, out: Path, database: Path, players=None, stages=("in
 
         for pid in ids:
             capture.player(pid)  # clear errors before any process starts
-        results = {}
+        results, warnings = {}, []
         tasks = [(capture_path, database, pid, tuple(stages), settings, evidence, optimise_settings, consistency_weights)
                  for pid in ids]
         with ProcessPoolExecutor(max_workers=min(jobs, len(ids))) as pool:
-            for k, part in enumerate(pool.map(_one_player, tasks)):
+            for k, (part, part_warnings) in enumerate(pool.map(_one_player, tasks)):
                 results.update(part)
+                warnings += part_warnings
                 if progress:
                     progress(k + 1, len(ids))
     else:
+        warnings = []
         results = estimate(capture, db, players, stages, settings, progress, evidence, optimise_settings,
-                           consistency_weights=consistency_weights)
+                           consistency_weights=consistency_weights, warnings=warnings)
+    if not results:
+        raise SpacetimeError(f"{capture.root}: no player is seen by two cameras in any frame, so nothing can be fitted "
+                             f"and {out} was not written (`check --deep` lists where each player appears)")
+    for line in warnings:
+        if warn:
+            warn(line)
     joints = to_joints_file(results, settings, database, time.perf_counter() - started, capture.fps)
+    if warnings:
+        joints.extra["warnings"] = warnings
     write_joints(out, joints)
     return joints
 
@@ -206,16 +252,20 @@ def flip_in_result(path: Path, player: str, frame: int, arms: bool = False, legs
     joints = read_joints(path)
     track = joints.players.get(str(player))
     if track is None:
-        raise SpacetimeError(f"{path} has no player {player}")
+        raise SpacetimeError(f"{path} has no player {player} (it has {', '.join(joints.players) or 'none'})")
     try:
         track.positions = flip_from(track.frames, track.positions, frame, arms, legs)
     except ValueError as exc:
-        raise SpacetimeError(f"player {player}: {exc}") from None
+        raise SpacetimeError(f"{path}: player {player}: {exc}") from None
     stage = joints.extra.get("stage")
-    stored = joints.extra.get("stages", {}).get(stage, {}).get(str(player))
-    if stored is not None:
+    stages = joints.extra.get("stages")
+    stored = stages.get(stage) if isinstance(stages, dict) and isinstance(stage, str) else None
+    stored = stored.get(str(player)) if isinstance(stored, dict) else None
+    if isinstance(stored, dict):
         stored["positions"] = track.positions.round(6).tolist()
-    fixes = track.extra.setdefault("fixes", [])
+    fixes = track.extra.get("fixes")
+    if not isinstance(fixes, list):
+        fixes = track.extra["fixes"] = []
     fixes.append({"frame": int(frame), "arms": bool(arms), "legs": bool(legs)})
     n = 1
     while (backup := path.with_name(f"{path.stem}.before-flip-{n}{path.suffix}")).exists():
@@ -231,13 +281,23 @@ def initial_from_result(joints: JointsFile, player: str, camera_names: list[str]
 
     from .skeleton import FIT_SKELETON
 
-    stored = joints.extra.get("stages", {}).get("initial", {}).get(str(player))
+    stages = joints.extra.get("stages")
+    stored = stages.get("initial") if isinstance(stages, dict) else None
+    stored = stored.get(str(player)) if isinstance(stored, dict) else None
     info = joints.players[str(player)].extra.get("initial") if str(player) in joints.players else None
-    if stored is None or info is None:
+    if not isinstance(stored, dict) or not isinstance(info, dict) or not isinstance(info.get("cameras"), dict):
         raise SpacetimeError(f"the result has no stored initial stage for player {player}: run all stages")
-    frames = np.asarray(stored["frames"], dtype=np.int64)
-    positions = np.asarray(stored["positions"], dtype=np.float64)
+    try:
+        frames = np.asarray(stored["frames"], dtype=np.int64)
+        positions = np.asarray(stored["positions"], dtype=np.float64)
+    except (KeyError, TypeError, ValueError, OverflowError) as exc:
+        raise SpacetimeError(f"the result's stored initial stage of player {player} is damaged ({exc}): run all stages") from None
+    if not np.array_equal(frames, joints.players[str(player)].frames):
+        raise SpacetimeError(f"player {player}: the result's frames differ from its stored initial stage's "
+                             f"(edited by hand?): run all stages")
     cams = info["cameras"]
+    if not all(isinstance(cams[n], dict) for n in cams):
+        raise SpacetimeError(f"the result's stored initial stage of player {player} is damaged: run all stages")
     missing = [n for n in camera_names if n not in cams]
     if missing:
         raise SpacetimeError(f"the result was fitted without camera(s) {', '.join(missing)} of this capture")
@@ -247,11 +307,13 @@ def initial_from_result(joints: JointsFile, player: str, camera_names: list[str]
         shifts = np.stack([np.asarray(cams[n]["shifts"], dtype=np.float64) for n in camera_names], axis=1)
         joints2d = np.stack([np.asarray(cams[n]["joints2d"], dtype=np.float64) for n in camera_names], axis=1)
         error = np.asarray(info["E_t"], dtype=np.float64)
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError, OverflowError) as exc:
         raise SpacetimeError(f"the result's stored initial stage of player {player} is damaged ({exc}): run all stages") from None
     shapes = {"positions": (positions.shape, (F, 15, 3)), "entries": (entries.shape, (F, C)), "shifts": (shifts.shape, (F, C, 2)),
               "joints2d": (joints2d.shape, (F, C, 15, 2)), "E_t": (error.shape, (F,))}
     bad = [k for k, (have, want) in shapes.items() if have != want]
+    if not bad and (entries.max(initial=-1) >= 2 ** 40 or np.abs(shifts).max(initial=0.0) > 1e4):
+        bad = ["entries or shifts out of range"]
     if bad or not all(np.all(np.isfinite(a)) for a in (positions, shifts, error)):
         raise SpacetimeError(f"the result's stored initial stage of player {player} is inconsistent "
                              f"({', '.join(bad) or 'numbers that are not finite'}): run all stages")
@@ -275,6 +337,22 @@ def initial_from_result(joints: JointsFile, player: str, camera_names: list[str]
     return result
 
 
+def _stored_per_frame(joints: JointsFile, pid: str, key: str, fallback):
+    """A per-frame array of the previous result's final stage, or ``fallback`` where it has none of that shape."""
+    import numpy as np
+
+    fallback = np.array(fallback, dtype=np.float64)
+    final = joints.players[pid].extra.get("final")
+    if isinstance(final, dict):
+        try:
+            stored = np.asarray(final.get(key), dtype=np.float64)
+        except (TypeError, ValueError):
+            return fallback
+        if stored.shape == fallback.shape and np.all(np.isfinite(stored) | np.isnan(fallback)):
+            return stored
+    return fallback
+
+
 def resume(capture_path: Path, previous: Path, out: Path, database: Path, players=None, stages=("optimise",),
            frames_of: dict | None = None, optimise_settings=None, evidence: str = "temporal",
            consistency_weights=None) -> JointsFile:
@@ -294,9 +372,16 @@ def resume(capture_path: Path, previous: Path, out: Path, database: Path, player
     db = PoseDatabase.load(database)
     joints = read_joints(previous)
     ids = [str(p) for p in (players or list(joints.players))]
+    if not ids:
+        raise SpacetimeError(f"{previous} holds no player to resume")
     results = {}
     for pid in ids:
+        if pid not in joints.players:
+            raise SpacetimeError(f"{previous} has no player {pid} (it has {', '.join(joints.players) or 'none'})")
         init = initial_from_result(joints, pid, capture.camera_names)
+        if init.entries.max(initial=-1) >= db.n_entries:
+            raise SpacetimeError(f"{previous}: player {pid}'s stored database entries are not of {database}: "
+                                 f"resume with the database it was fitted with, or run all stages")
         by_stage = {"initial": init}
         start = joints.players[pid].positions
         if "consistency" in stages:
@@ -318,7 +403,13 @@ def resume(capture_path: Path, previous: Path, out: Path, database: Path, player
                                 stored_lengths if (frames_of and pid in frames_of) else None)
             merged = start.copy()
             merged[keep] = part.positions
-            part.frames, part.positions = init.frames, merged
+            # per-frame quantities of the rerun frames go into full-length arrays: the frames not rerun keep what
+            # the previous result stored (its final shifts and E_s), or the initial stage's shifts
+            shifts = _stored_per_frame(joints, pid, "shifts", init.shifts)
+            shifts[keep] = part.shifts
+            e_s = _stored_per_frame(joints, pid, "E_s", np.full(len(init.frames), np.nan))
+            e_s[keep] = part.silhouette_error
+            part.frames, part.positions, part.shifts, part.silhouette_error = init.frames, merged, shifts, e_s
             by_stage["optimise"] = part
         results[pid] = by_stage
     fresh = to_joints_file(results, InitialSettings(), database, time.perf_counter() - started, capture.fps)
