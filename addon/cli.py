@@ -155,9 +155,10 @@ def cmd_estimate(args) -> int:
 def write_blend(capture: Path, result: Path, blend: Path) -> Path:
     """A .blend with the capture's cameras (footage, masks) and the result's keyed armatures, saved atomically."""
     import os
-    import tempfile
 
-    os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="spacetime-blender-"))
+    from .blender_env import interrupts_deferred, use_private_blender_config
+
+    use_private_blender_config()
     import bpy
 
     from . import blender as layer
@@ -173,7 +174,8 @@ def write_blend(capture: Path, result: Path, blend: Path) -> Path:
         load_result(bpy.context.scene, result.resolve())
         with atomic_path(blend) as tmp:
             os.unlink(tmp)  # Blender writes a fresh file: no .blend1 backup of the empty placeholder
-            bpy.ops.wm.save_as_mainfile(filepath=str(tmp), check_existing=False, copy=True)
+            with interrupts_deferred():
+                bpy.ops.wm.save_as_mainfile(filepath=str(tmp), check_existing=False, copy=True)
     finally:
         layer.unregister()
     return blend
@@ -207,10 +209,9 @@ def cmd_export(args) -> int:
                 except SpacetimeError as exc:
                     raise SpacetimeError(f"{args.result}: player {pid}: {exc}") from None
     else:
-        import os
-        import tempfile
+        from .blender_env import use_private_blender_config
 
-        os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="spacetime-blender-"))
+        use_private_blender_config()
         import bpy
 
         from .blender import armature

@@ -17,7 +17,6 @@ cameras, footage, masks and one keyed armature per player, and
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 from .core.calibration_io import write_calibration
@@ -69,7 +68,9 @@ def run_demo(out: Path, capture_path: Path | None = None) -> int:
     write_calibration(out / "calibration.toml", capture.cameras)
     write_calibration(out / "calibration.yml", capture.cameras)
 
-    os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="spacetime-blender-"))
+    from .blender_env import use_private_blender_config
+
+    use_private_blender_config()
     import bpy
 
     from . import blender as blender_layer

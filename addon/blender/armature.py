@@ -280,8 +280,10 @@ def export_armature(obj, path, fmt: str, frame_start: int | None = None, frame_e
         o.select_set(False)
     obj.select_set(True)
     bpy.context.view_layer.objects.active = obj
+    from ..blender_env import interrupts_deferred
+
     try:
-        with atomic_path(Path(path)) as tmp:
+        with atomic_path(Path(path)) as tmp, interrupts_deferred():
             if fmt == "bvh":
                 from ..core.bvh_export import write_bvh
 

@@ -468,6 +468,8 @@ def build_steps(config: BuildConfig, out: Path, work: Path | None = None, force:
     work = Path(work or out.with_name(out.name + ".work"))
     work.mkdir(parents=True, exist_ok=True)
     lock = _lock(work, out)
+    for stale in work.glob("*.partial.npz"):  # a chunk a killed build was writing: never complete, never read
+        stale.unlink(missing_ok=True)
     engines = None
     started = time.monotonic()
     try:
@@ -576,13 +578,18 @@ def _render_parallel(config, clips, plan, todo, chunk_paths, frames_of, step, jo
                 tail = path.read_text(errors="replace").strip().splitlines()[-1:] or ["no output"]
                 raise DatabaseError(f"a build worker failed (exit {proc.returncode}): {tail[0]}")
     finally:
-        for proc, log, _mine, _path in procs:
+        # Stop the workers at once (Ctrl-C, an error): their chunks are written atomically, so a worker killed
+        # mid-chunk loses only that chunk. One still starting Blender ignores SIGTERM for seconds: then SIGKILL.
+        for proc, *_ in procs:
             if proc.poll() is None:
                 proc.terminate()
-                try:
-                    proc.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+        deadline = time.monotonic() + 0.5
+        for proc, log, _mine, _path in procs:
+            try:
+                proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
             log.close()
 
 

@@ -11,19 +11,60 @@ import tempfile
 from pathlib import Path
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True  # someone else's live process
+    return True
+
+
+def remove_stale_temporaries(path: Path, suffix: str) -> None:
+    """Temporaries of ``path`` left by a writer that was killed (SIGKILL, power loss) between write and rename.
+
+    A temporary is named ``.<stem>.<pid>.<random><suffix>``; one whose process is gone is stale. Those of a live
+    process (a concurrent writer) are left alone.
+    """
+    prefix = f".{path.stem}."
+    try:
+        names = os.listdir(path.parent)
+    except OSError:
+        return
+    for name in names:
+        if not (name.startswith(prefix) and name.endswith(suffix)):
+            continue
+        pid = name[len(prefix):].split(".", 1)[0]
+        if pid.isdigit() and not _alive(int(pid)):
+            with contextlib.suppress(OSError):
+                os.unlink(path.parent / name)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str | None = None):
     """Yield a temporary path beside ``path``; it replaces ``path`` only if the block succeeds.
 
-    The temporary keeps the target's extension (writers such as cv2 and
-    Blender's exporters choose the format from it).
+    The temporary keeps the target's extension (writers such as cv2 and Blender's exporters choose the format
+    from it), carries the writer's pid so that a later write can tell a killed writer's leftovers (removed) from a
+    concurrent one's, and ends with the permissions of a normal new file (mkstemp makes 0600).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=suffix if suffix is not None else path.suffix, dir=path.parent)
+    suffix = suffix if suffix is not None else path.suffix
+    remove_stale_temporaries(path, suffix)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.{os.getpid()}.", suffix=suffix, dir=path.parent)
     os.close(fd)
     try:
         yield Path(tmp)
+        if os.path.exists(tmp):
+            os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -213,12 +213,21 @@ def run(capture_path: Path, out: Path, database: Path, players=None, stages=("in
         results, warnings = {}, []
         tasks = [(capture_path, database, pid, tuple(stages), settings, evidence, optimise_settings, consistency_weights)
                  for pid in ids]
-        with ProcessPoolExecutor(max_workers=min(jobs, len(ids))) as pool:
+        pool = ProcessPoolExecutor(max_workers=min(jobs, len(ids)))
+        try:
             for k, (part, part_warnings) in enumerate(pool.map(_one_player, tasks)):
                 results.update(part)
                 warnings += part_warnings
                 if progress:
                     progress(k + 1, len(ids))
+        except BaseException:
+            # Ctrl-C (or a failed player) stops the workers now: leaving the pool's block normally would wait
+            # for every running fit to finish first
+            for process in list(getattr(pool, "_processes", {}).values()):
+                process.terminate()
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown()
     else:
         warnings = []
         results = estimate(capture, db, players, stages, settings, progress, evidence, optimise_settings,
