@@ -10,7 +10,8 @@
     .venv/bin/python -m addon.cli demo [--out demo]
     blender -b --python addon/cli.py -- check CAPTURE
 
-Exit codes: 0 success, 2 bad input (the message says what), 130 interrupted.
+Exit codes: 0 success, 1 a score below the thresholds, 2 bad input (the message says what), 130 interrupted.
+`--help` lists examples.
 """
 from __future__ import annotations
 
@@ -299,38 +300,66 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(EXIT_BAD_INPUT, f"error: {self.prog}: {message} (see {self.prog} --help)\n")
 
 
+EXAMPLES = """examples:
+  spacetime-pose check demo/capture --deep
+  spacetime-pose estimate demo/capture --out result.json --blend result.blend
+  spacetime-pose estimate CAPTURE --out result.json --players 3,7 --jobs 2
+  spacetime-pose flip result.json --player 3 --frame 40 --legs
+  spacetime-pose estimate CAPTURE --resume result.json --stages optimise --out refit.json
+  spacetime-pose export result.json --format fbx --out exports/
+  spacetime-pose calibration cameras.toml CAPTURE/capture.json
+  blender -b --python addon/cli.py -- check CAPTURE
+
+exit codes:
+  0    success
+  1    score: the result fails the format's thresholds (the FAILED lines say which)
+  2    bad input or a failed write: one line on stderr names the file and the problem
+  130  interrupted (Ctrl-C); the previous output is left as it was
+"""
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = OneLineParser(prog="spacetime-pose", description="Space-Time Pose headless tools")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
-    p = sub.add_parser("check", help="check a capture folder")
-    p.add_argument("capture")
-    p.add_argument("--deep", action="store_true", help="decode every mask (sizes, players)")
+    from .core.database import DEFAULT_DATABASE
+
+    database_help = f"pose database folder (default: {DEFAULT_DATABASE}; `make database` or the Database panel builds it)"
+    parser = OneLineParser(prog="spacetime-pose", description="Space-Time Pose headless tools: fit football players' "
+                           "3D motion to silhouettes from two or three calibrated cameras.", epilog=EXAMPLES,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser, metavar="COMMAND")
+    p = sub.add_parser("check", help="check a capture folder (capture.json, cameras, mask files)")
+    p.add_argument("capture", help="capture folder (or its capture.json)")
+    p.add_argument("--deep", action="store_true", help="also decode every mask and footage: sizes, bit depth, players")
     p.set_defaults(func=cmd_check)
-    p = sub.add_parser("score", help="score a result.json against a gt.json")
-    p.add_argument("gt")
-    p.add_argument("result")
-    p.add_argument("--json", action="store_true")
+    p = sub.add_parser("score", help="score a result.json against a gt.json (MPJPE, PCK, flip rates)")
+    p.add_argument("gt", help="gt.json: the true joints (spacetime-joints/1)")
+    p.add_argument("result", help="result.json: the fitted joints")
+    p.add_argument("--json", action="store_true", help="print the scores as one JSON object")
     p.set_defaults(func=cmd_score)
     p = sub.add_parser("calibration", help="convert a calibration between TOML, OpenCV YAML/XML and capture.json")
-    p.add_argument("input")
-    p.add_argument("output")
-    p.add_argument("--units-to-metres", type=float, default=1.0)
+    p.add_argument("input", help="calibration to read: .toml (Pose2Sim/anipose), .yml/.yaml/.xml (OpenCV), capture.json")
+    p.add_argument("output", help="file to write: .toml, .yml/.yaml/.xml, or an existing capture.json whose cameras "
+                                  "are replaced (the old file is kept beside it)")
+    p.add_argument("--units-to-metres", type=float, default=1.0,
+                   help="scale of the input's translations to metres (0.001 for millimetres; default 1)")
     p.set_defaults(func=cmd_calibration)
     p = sub.add_parser("estimate", help="fit the players of a capture and write result.json")
-    p.add_argument("capture")
-    p.add_argument("--out", required=True, help="result.json to write (atomically)")
-    p.add_argument("--database", default=None, help="pose database folder (default: .cache/databases/default.stpdb)")
-    p.add_argument("--players", default=None, help="comma-separated player ids (default: all listed)")
+    p.add_argument("capture", help="capture folder (spacetime-capture/1)")
+    p.add_argument("--out", required=True, help="result.json to write (atomically; never inside the capture's masks)")
+    p.add_argument("--database", default=None, help=database_help)
+    p.add_argument("--players", default=None, help="comma-separated player ids (default: every listed player)")
     p.add_argument("--stages", default="initial,consistency,optimise",
-                   help="comma-separated stages: initial, consistency, optimise")
-    p.add_argument("--window", type=int, default=5, help="frames in the space-time window of eq. 1 (1: single-frame match)")
-    p.add_argument("--hypotheses", type=int, default=2, help="hypotheses per camera")
-    p.add_argument("--blend", default=None, help="also write a .blend with the cameras, footage and keyed armatures")
-    p.add_argument("--jobs", type=int, default=1, help="fit players in this many processes")
+                   help="comma-separated stages: initial, consistency, optimise (default: all three)")
+    p.add_argument("--window", type=int, default=5,
+                   help="odd number of frames in eq. 1's space-time window, 1 to 31 (1: single-frame match; default 5)")
+    p.add_argument("--hypotheses", type=int, default=2, help="database hypotheses per camera, 1 to 6 (default 2)")
+    p.add_argument("--blend", default=None, metavar="OUT.blend",
+                   help="also write a .blend with the cameras, footage, masks and keyed armatures")
+    p.add_argument("--jobs", type=int, default=1, help="fit players in this many processes, 1 to 256 (default 1)")
     p.add_argument("--resume", default=None, metavar="RESULT_JSON",
                    help="rerun the later stages of --stages (consistency, optimise) from a stored result, "
                         "without matching again; the optimisation starts from its reported joints")
-    p.add_argument("--iterations", type=int, default=None, help="Levenberg-Marquardt iterations of the optimisation (default 6)")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="Levenberg-Marquardt iterations of the optimisation, 0 to 200 (default 6)")
     p.add_argument("--weights", default="default", metavar="default|paper|WEIGHTS_JSON",
                    help="weights of eq. 2 and eq. 4: the shipped (tuned) set, Table I of the paper, or a file from `tune`")
     p.add_argument("--paper-optimiser", action="store_true",
@@ -339,24 +368,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="what links consecutive frames in the consistency stage: 3D motion, or optical flow votes too")
     p.set_defaults(func=cmd_estimate)
     p = sub.add_parser("export", help="write a result's players as BVH, FBX or glTF")
-    p.add_argument("result")
-    p.add_argument("--format", choices=["bvh", "bvh-mixamo", "fbx", "glb"], default="bvh")
-    p.add_argument("--out", required=True, help="folder for player_<id>.<format>")
-    p.add_argument("--fps", type=float, default=25.0, help="frame rate when the result does not say")
+    p.add_argument("result", help="result.json to export")
+    p.add_argument("--format", choices=["bvh", "bvh-mixamo", "fbx", "glb"], default="bvh",
+                   help="bvh (CMU bone names), bvh-mixamo (Mixamo names), fbx or glb (through Blender); default bvh")
+    p.add_argument("--out", required=True, help="folder for player_<id>.<format> (made if missing)")
+    p.add_argument("--fps", type=float, default=25.0, help="frame rate when the result does not say (default 25)")
     p.set_defaults(func=cmd_export)
     p = sub.add_parser("billboards", help="export articulated billboards (per-part crops and camera-facing quads)")
-    p.add_argument("capture")
-    p.add_argument("result")
-    p.add_argument("--out", required=True)
-    p.add_argument("--database", default=None, help="the pose database whose template is used (default: the default one)")
-    p.add_argument("--players", default=None)
+    p.add_argument("capture", help="capture folder whose footage is cut into billboards")
+    p.add_argument("result", help="result.json with the fitted players")
+    p.add_argument("--out", required=True, help="folder to write index.json and the per-player images into")
+    p.add_argument("--database", default=None, help="the pose database whose template mesh skins the players "
+                                                     f"(default: {DEFAULT_DATABASE})")
+    p.add_argument("--players", default=None, help="comma-separated player ids (default: every fitted player)")
     p.set_defaults(func=cmd_billboards)
     p = sub.add_parser("flip", help="the one-click fix: swap a player's arms and/or legs from a frame to its segment's end")
-    p.add_argument("result")
-    p.add_argument("--player", required=True)
-    p.add_argument("--frame", type=int, required=True)
-    p.add_argument("--arms", action="store_true")
-    p.add_argument("--legs", action="store_true")
+    p.add_argument("result", help="result.json to fix in place (the file before is kept as <name>.before-flip-<n>.json)")
+    p.add_argument("--player", required=True, help="the player's id as in the result")
+    p.add_argument("--frame", type=int, required=True, help="first frame to flip (a fitted frame of the player)")
+    p.add_argument("--arms", action="store_true", help="swap left and right arm")
+    p.add_argument("--legs", action="store_true", help="swap left and right leg")
     p.set_defaults(func=cmd_flip)
     p = sub.add_parser("tune", help="tune the weights of eq. 2 and eq. 4 against annotated 2D joints (paper, section VI)",
                        description="Tune the weights on captures with annotated 2D joints (joints2d.json in the capture, "
@@ -364,14 +395,14 @@ def build_parser() -> argparse.ArgumentParser:
                                    "the mean 2D joint error of the fit, in percent of the player's height.")
     p.add_argument("captures", nargs="+", help="capture folders")
     p.add_argument("--out", required=True, help="weights.json to write (use it with estimate --weights)")
-    p.add_argument("--database", default=None, help="pose database (hold the captures' motion out of it)")
+    p.add_argument("--database", default=None, help=database_help + "; hold the captures' motion out of it")
     p.add_argument("--annotations", nargs="*", metavar="CAPTURE_NAME=FILE", help="joints2d.json files per capture")
     p.add_argument("--folds", type=int, default=0, help="cross-validate over this many folds (0: no cross-validation)")
-    p.add_argument("--budget", type=int, default=40, help="objective evaluations per search (each fits every capture)")
+    p.add_argument("--budget", type=int, default=40, help="objective evaluations per search, 1 to 10000 (default 40)")
     p.add_argument("--start", default="default", metavar="default|paper|WEIGHTS_JSON", help="weights to start from")
     p.set_defaults(func=cmd_tune)
-    p = sub.add_parser("demo", help="run the pipeline on the embedded default capture")
-    p.add_argument("--out", default="demo")
+    p = sub.add_parser("demo", help="run the pipeline end to end on the embedded default capture")
+    p.add_argument("--out", default="demo", help="folder for the capture, result, report and demo.blend (default demo)")
     p.set_defaults(func=cmd_demo)
     return parser
 

@@ -73,3 +73,38 @@ def test_players_fit_in_parallel_processes_with_the_same_result(walks_db, tmp_pa
     assert set(runs[2].players) == {"1", "2"}
     for pid in ("1", "2"):
         assert np.array_equal(runs[1].players[pid].positions, runs[2].players[pid].positions)
+
+
+def test_calibration_into_a_capture_replaces_its_cameras_and_keeps_the_old_file(tmp_path, sample_copy):
+    import json
+
+    cal = tmp_path / "cal.toml"
+    assert cli("calibration", sample_copy / "capture.json", cal).returncode == 0
+    text = cal.read_text()
+    cal.write_text(text.replace("3730.761764, 0.0", "3700.0, 0.0", 1))  # a recalibrated focal length
+    before = (sample_copy / "capture.json").read_text()
+    out = cli("calibration", cal, sample_copy / "capture.json")
+    assert out.returncode == 0, out.stderr
+    data = json.loads((sample_copy / "capture.json").read_text())
+    assert data["cameras"][0]["K"][0][0] == 3700.0 and data["frame_end"] == 60
+    assert (sample_copy / "capture.before-calibration-1.json").read_text() == before
+    cal.write_text(text.replace('name = "cam_left"', 'name = "cam_west"'))  # no masks/cam_west: refused
+    out = cli("calibration", cal, sample_copy / "capture.json")
+    assert out.returncode == 2 and "cam_west" in out.stderr
+    assert json.loads((sample_copy / "capture.json").read_text()) == data
+    out = cli("calibration", cal, tmp_path / "nowhere" / "capture.json")
+    assert out.returncode == 2 and "does not exist" in out.stderr
+
+
+def test_every_argument_has_help_and_the_top_level_help_lists_examples_and_exit_codes():
+    from addon.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
+    missing = [f"{name} {action.dest}" for name, p in sub.choices.items() for action in p._actions
+               if not action.help and action.dest != "help"]
+    assert not missing, missing
+    text = parser.format_help()
+    assert "examples:" in text and "130" in text and "exit codes" in text
+    out = cli("estimate", "--help")
+    assert "default:" in out.stdout and "default.stpdb" in out.stdout  # where the default database really is

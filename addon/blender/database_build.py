@@ -47,12 +47,9 @@ WINDOW_HALO = 2  # frames kept on both sides of every kept pose, so that eq. 1's
 
 
 def default_database_path() -> Path:
-    """Where the default database lives: the repository's .cache, or the extension's user folder inside Blender."""
-    package = __package__.rsplit(".addon", 1)[0] if __package__ else ""
-    if package.startswith("bl_ext."):
-        import bpy
-
-        return Path(bpy.utils.extension_path_user(package, path="databases", create=True)) / "default.stpdb"
+    """Where the default database lives (:data:`addon.core.database.DEFAULT_DATABASE`): the repository's .cache in a
+    checkout, else a user data folder outside Blender's extension folders, so that uninstalling or updating the
+    extension does not delete a database that takes minutes to build."""
     return DEFAULT_DATABASE
 
 

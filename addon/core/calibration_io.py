@@ -248,5 +248,37 @@ def write_calibration(path: str | os.PathLike, cameras: list[Camera]) -> None:
         write_toml(path, cameras)
     elif suffix in (".yml", ".yaml", ".xml"):
         write_opencv(path, cameras)
+    elif path.name == "capture.json" or suffix == ".json":
+        write_capture_cameras(path, cameras)
     else:
-        raise CaptureError(f"{path}: write .toml or .yml/.yaml/.xml")
+        raise CaptureError(f"{path}: write .toml, .yml/.yaml/.xml, or an existing capture.json")
+
+
+def write_capture_cameras(path: Path, cameras: list[Camera]) -> Path | None:
+    """Replace the cameras of an existing capture.json (its frames, fps and players stay); the file before is
+    kept beside it as capture.before-calibration-<n>.json. Returns that backup."""
+    import json
+    import shutil
+
+    from . import atomic
+    from .capture import Capture
+
+    if not path.is_file():
+        raise CaptureError(f"{path} does not exist: a capture.json also holds the frames, fps and players, so "
+                           f"write the cameras into an existing one (or write .toml/.yml)")
+    data = atomic.read_json(path, CaptureError)
+    if not isinstance(data, dict):
+        raise CaptureError(f"{path}: must hold a JSON object")
+    lost = [c.name for c in cameras if not (path.parent / "masks" / c.name).is_dir()]
+    if lost and (path.parent / "masks").is_dir():
+        raise CaptureError(f"{path}: the calibration's camera(s) {', '.join(lost)} have no masks folder in the capture "
+                           f"(it has {', '.join(sorted(p.name for p in (path.parent / 'masks').iterdir()))}): "
+                           f"rename them to match")
+    data["cameras"] = [c.to_dict() for c in cameras]
+    Capture.from_dict(path.parent, json.loads(json.dumps(data)))  # what is written must read back
+    n = 1
+    while (backup := path.with_name(f"capture.before-calibration-{n}.json")).exists():
+        n += 1
+    shutil.copy2(path, backup)
+    atomic.write_json(path, data)
+    return backup

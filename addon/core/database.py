@@ -34,9 +34,35 @@ from .silhouette import GRID_H, GRID_W, PACKED_BYTES
 from .skeleton import FIT_JOINTS, AnglePose
 
 DB_FORMAT = "spacetime-posedb"
-# The default database of a repository checkout (`make database`); inside Blender the add-on keeps its own.
-DEFAULT_DATABASE = Path(__file__).resolve().parent.parent.parent / ".cache" / "databases" / "default.stpdb"
 DB_VERSION = 1
+
+
+def user_data_dir() -> Path:
+    """The add-on's per-user data folder, which no uninstall touches: $SPACETIME_POSE_DATA, else the platform's
+    (Linux $XDG_DATA_HOME or ~/.local/share, macOS ~/Library/Application Support, Windows %LOCALAPPDATA%)."""
+    import sys
+
+    if os.environ.get("SPACETIME_POSE_DATA"):
+        return Path(os.environ["SPACETIME_POSE_DATA"])
+    if sys.platform == "win32":
+        base = Path(os.environ.get("LOCALAPPDATA") or Path.home() / "AppData" / "Local")
+    elif sys.platform == "darwin":
+        base = Path.home() / "Library" / "Application Support"
+    else:
+        base = Path(os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share")
+    return base / "spacetime-pose"
+
+
+def _default_database() -> Path:
+    """A repository checkout keeps its database in .cache (`make database`); an installed add-on in the user data
+    folder, where uninstalling or updating the extension leaves it."""
+    repo = Path(__file__).resolve().parent.parent.parent
+    if (repo / "database_builder").is_dir() and (repo / "Makefile").is_file():
+        return repo / ".cache" / "databases" / "default.stpdb"
+    return user_data_dir() / "databases" / "default.stpdb"
+
+
+DEFAULT_DATABASE = _default_database()
 
 REQUIRED_ARRAYS = {
     "bits": np.uint8, "joints2d": np.float32,
