@@ -133,7 +133,7 @@ def cmd_estimate(args) -> int:
             raise SpacetimeError(f"--iterations must be from 0 to 200, not {args.iterations}")
         optimise_settings.iterations = args.iterations
     if args.resume:
-        from .core.pipeline import resume
+        from .core.result_edits import resume
 
         joints = resume(Path(args.capture), Path(args.resume), Path(args.out), database, players,
                         [s for s in stages if s != "initial"], optimise_settings=optimise_settings, evidence=args.evidence,
@@ -247,7 +247,7 @@ def cmd_billboards(args) -> int:
 
 
 def cmd_flip(args) -> int:
-    from .core.pipeline import flip_in_result
+    from .core.result_edits import flip_in_result
 
     backup = flip_in_result(Path(args.result), args.player, args.frame, args.arms, args.legs)
     print(f"flipped {'arms' if args.arms else ''}{' and ' if args.arms and args.legs else ''}{'legs' if args.legs else ''} "

@@ -147,6 +147,24 @@ def test_flip_operator_in_blender(blender, tmp_path, sample_path):
         blender.ops.spacetime.flip_limbs(filepath=str(result), player="5")
 
 
+def test_flip_operator_without_arguments_fixes_the_scenes_result_for_the_active_armature(blender, tmp_path, sample_path):
+    import shutil
+
+    from addon.blender.estimate_ops import load_result
+
+    result = tmp_path / "result.json"
+    shutil.copy2(sample_path / "gt.json", result)
+    with pytest.raises(RuntimeError, match="Estimate panel"):
+        blender.ops.spacetime.flip_limbs()  # nothing loaded yet: the message names the panel
+    obj = load_result(blender.context.scene, result)[0]
+    blender.context.view_layer.objects.active = obj
+    blender.context.scene.frame_set(20)
+    assert blender.ops.spacetime.flip_limbs(limbs="LEGS") == {"FINISHED"}
+    before, after = read_joints(sample_path / "gt.json").players["1"], read_joints(result).players["1"]
+    assert np.allclose(after.positions[19:], FIT_SKELETON.swap_limbs(before.positions[19:], legs=True), atol=1e-6)
+    assert (tmp_path / "result.before-flip-1.json").is_file()
+
+
 def test_overlay_operator_draws_the_skeleton_over_footage(blender, run_capture, tmp_path):
     import shutil
 

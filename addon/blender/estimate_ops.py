@@ -150,7 +150,7 @@ class SPACETIME_OT_estimate(bpy.types.Operator):
 
         props = context.scene.spacetime
         if not props.capture_path:
-            raise SpacetimeError("choose the capture folder in the Capture section (or import a capture) first")
+            raise SpacetimeError("Choose the capture folder in the Capture panel (or Import Capture) first")
         self._capture = Capture.open(bpy.path.abspath(props.capture_path))
         self._db_path = database_path(context)
         self._db = PoseDatabase.load(self._db_path)
@@ -274,20 +274,33 @@ class SPACETIME_OT_export_players(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def execute(self, context):
-        import shutil
+        from ..core import atomic
+        from ..core.errors import CaptureError
+        from ..core.joints import check_player_id
 
+        if not self.directory.strip():  # bpy.path.abspath("") is the working directory: never export there silently
+            self.report({"ERROR"}, "Choose a folder to export into: the file browser's folder is empty")
+            return {"CANCELLED"}
         out = Path(bpy.path.abspath(self.directory))
-        out.mkdir(parents=True, exist_ok=True)
         objs = [o for o in bpy.data.objects if o.type == "ARMATURE" and o.get(armature.PLAYER_PROP)]
         if not objs:
-            self.report({"ERROR"}, "no player armatures: run the stages or load a result first")
+            self.report({"ERROR"}, "No player armatures: run Estimate or Load Result (Estimate panel) first")
             return {"CANCELLED"}
+        try:
+            atomic.check_output(out, "Export folder", folder=True)
+            for obj in objs:
+                check_player_id(str(obj[armature.PLAYER_PROP]), f"armature {obj.name!r}")
+        except (SpacetimeError, CaptureError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        out.mkdir(parents=True, exist_ok=True)
         fmt, naming = (self.file_format.split("-") + ["cmu"])[:2]
         for obj in objs:
             armature.export_armature(obj, out / f"player_{obj[armature.PLAYER_PROP]}.{fmt}", fmt, naming=naming)
         result = context.scene.spacetime.result_path
-        if result and Path(bpy.path.abspath(result)).is_file():
-            shutil.copy2(bpy.path.abspath(result), out / "result.json")
+        source = Path(bpy.path.abspath(result)) if result else None
+        if source is not None and source.is_file() and source.resolve() != (out / "result.json").resolve():
+            atomic.write_bytes(out / "result.json", source.read_bytes())  # the joints beside the animation files
         self.report({"INFO"}, f"Exported {len(objs)} player(s) to {out}")
         return {"FINISHED"}
 
@@ -305,13 +318,13 @@ class SPACETIME_OT_reoptimise_segment(bpy.types.Operator):
         import shutil
 
         from ..core.joints import frame_runs, read_joints
-        from ..core.pipeline import resume
+        from ..core.result_edits import resume
         from .database_ops import database_path
 
         props = context.scene.spacetime
         try:
             if not props.result_path or not props.capture_path:
-                raise SpacetimeError("the scene needs a capture folder and a result (run the stages first)")
+                raise SpacetimeError("The scene needs a capture (Capture panel) and a result: run Estimate or Load Result (Estimate panel) first")
             path = Path(bpy.path.abspath(props.result_path))
             track = read_joints(path).players.get(self.player)
             if track is None:
@@ -353,7 +366,7 @@ class SPACETIME_OT_overlays(bpy.types.Operator):
         frame = context.scene.frame_current
         try:
             if not props.result_path or not props.capture_path:
-                raise SpacetimeError("the scene needs a capture folder and a result (run the stages first)")
+                raise SpacetimeError("The scene needs a capture (Capture panel) and a result: run Estimate or Load Result (Estimate panel) first")
             capture = Capture.open(bpy.path.abspath(props.capture_path))
             result_path = Path(bpy.path.abspath(props.result_path))
             result = read_joints(result_path)
@@ -401,7 +414,7 @@ class SPACETIME_OT_billboard_preview(bpy.types.Operator):
         scene = context.scene
         try:
             if not scene.spacetime.capture_path:
-                raise SpacetimeError("the scene needs its capture folder (import a capture first)")
+                raise SpacetimeError("The scene needs its capture folder: Import Capture (Capture panel) first")
             created = billboard_preview.build_preview(scene, Capture.open(bpy.path.abspath(scene.spacetime.capture_path)))
         except SpacetimeError as exc:
             self.report({"ERROR"}, str(exc))

@@ -102,7 +102,7 @@ class SPACETIME_OT_export_calibration(bpy.types.Operator, ExportHelper):
         try:
             cameras = [scene_io.camera_from_object(o, context.scene) for o in scene_io.scene_cameras(context.scene)]
             if not cameras:
-                raise SpacetimeError("the scene has no cameras")
+                raise SpacetimeError("The scene has no cameras: Import Capture or Import Calibration (Capture panel) first")
             write_calibration(self.filepath, cameras)
         except (SpacetimeError, OSError) as exc:
             return _fail(self, exc)
@@ -185,30 +185,48 @@ class SPACETIME_OT_flip_limbs(bpy.types.Operator):
     bl_label = "Flip Limbs From Here On"
     bl_options = {"REGISTER", "UNDO"}
 
-    filepath: StringProperty(subtype="FILE_PATH", description="result.json to fix (the file before the fix is kept beside it)")
-    player: StringProperty(name="Player", default="1")
+    filepath: StringProperty(subtype="FILE_PATH", description="result.json to fix (the file before the fix is kept "
+                                                               "beside it); empty: the scene's result (Result panel)")
+    player: StringProperty(name="Player", default="", description="Player id; empty: the active armature's player")
     frame: bpy.props.IntProperty(name="Frame", default=-1, description="First frame to flip (-1: the scene's current frame)")
     limbs: EnumProperty(name="Limbs", items=[("ARMS", "Arms", ""), ("LEGS", "Legs", ""), ("BOTH", "Arms and legs", "")],
                         default="LEGS")
 
-    def execute(self, context):
+    def _target(self, context):
+        """(result path, player id) from the operator's settings or, where empty, the scene's result and the active
+        armature, as the other operators do."""
         from pathlib import Path
 
-        from ..core.pipeline import flip_in_result
+        from . import armature
+
+        path = self.filepath or context.scene.spacetime.result_path
+        if not path:
+            raise SpacetimeError("No result to fix: run Estimate or Load Result (Estimate panel) first")
+        player = self.player
+        if not player:
+            active = context.active_object
+            if active is None or armature.PLAYER_PROP not in active:
+                raise SpacetimeError("Select a player's armature in the viewport (or set Player) to flip its limbs")
+            player = str(active[armature.PLAYER_PROP])
+        return Path(bpy.path.abspath(path)), player
+
+    def execute(self, context):
+        from ..core.result_edits import flip_in_result
 
         frame = context.scene.frame_current if self.frame < 0 else self.frame
         try:
-            backup = flip_in_result(Path(bpy.path.abspath(self.filepath)), self.player, frame,
+            path, player = self._target(context)
+            backup = flip_in_result(path, player, frame,
                                     arms=self.limbs in ("ARMS", "BOTH"), legs=self.limbs in ("LEGS", "BOTH"))
         except SpacetimeError as exc:
             return _fail(self, exc)
         from . import armature
         from ..core.joints import read_joints
 
-        if armature.find_armature(self.player) is not None:  # re-key it: a new action, the old one kept
-            fixed = read_joints(bpy.path.abspath(self.filepath))
-            armature.players_from_result(context.scene, type(fixed)({self.player: fixed.players[self.player]}))
-        self.report({"INFO"}, f"Flipped {self.limbs.lower()} of player {self.player} from frame {frame} (before: {backup.name})")
+        if armature.find_armature(player) is not None:  # re-key it: a new action, the old one kept
+            fixed = read_joints(path)
+            armature.players_from_result(context.scene, type(fixed)({player: fixed.players[player]}))
+        self.report({"INFO"}, f"Flipped {self.limbs.lower()} of player {player} from frame {frame} (before: {backup.name})")
         return {"FINISHED"}
 
 

@@ -31,46 +31,22 @@ from pathlib import Path
 
 import numpy as np
 
-from . import atomic
+from . import atomic, body_parts
 from .camera import Camera
 from .capture import Capture, player_silhouette
 from .consistency import posed_vertices, splat_labels
 from .errors import SpacetimeError
-from .skeleton import CMU_SKELETON, FIT_JOINTS
+from .skeleton import FIT_JOINTS
 from .template import Template
 
 BILLBOARD_FORMAT = "spacetime-billboards/1"
-# part: (label, bone start joint, bone end joint, extension of the bone beyond its end, metres)
-PARTS = {
-    "torso": (1, "pelvis", "thorax", 0.0),
-    "head": (2, "thorax", "head", 0.18),
-    "l_upper_arm": (3, "l_shoulder", "l_elbow", 0.0),
-    "l_lower_arm": (4, "l_elbow", "l_wrist", 0.0),
-    "r_upper_arm": (5, "r_shoulder", "r_elbow", 0.0),
-    "r_lower_arm": (6, "r_elbow", "r_wrist", 0.0),
-    "l_upper_leg": (7, "l_hip", "l_knee", 0.0),
-    "l_lower_leg": (8, "l_knee", "l_ankle", 0.0),
-    "r_upper_leg": (9, "r_hip", "r_knee", 0.0),
-    "r_lower_leg": (10, "r_knee", "r_ankle", 0.0),
-    "l_hand": (11, "l_elbow", "l_wrist", 0.12),
-    "r_hand": (12, "r_elbow", "r_wrist", 0.12),
-    "l_foot": (13, "l_knee", "l_ankle", 0.12),
-    "r_foot": (14, "r_knee", "r_ankle", 0.12),
-}
-_BONE_PART = {
-    "Head": "head", "Neck": "head", "Neck1": "head",
-    "LeftArm": "l_upper_arm", "LeftForeArm": "l_lower_arm", "RightArm": "r_upper_arm", "RightForeArm": "r_lower_arm",
-    "LeftHand": "l_hand", "LeftFingerBase": "l_hand", "LeftHandFinger1": "l_hand", "LThumb": "l_hand",
-    "RightHand": "r_hand", "RightFingerBase": "r_hand", "RightHandFinger1": "r_hand", "RThumb": "r_hand",
-    "LeftUpLeg": "l_upper_leg", "LeftLeg": "l_lower_leg", "LeftFoot": "l_foot", "LeftToeBase": "l_foot",
-    "RightUpLeg": "r_upper_leg", "RightLeg": "r_lower_leg", "RightFoot": "r_foot", "RightToeBase": "r_foot",
-}
+# part: (label, bone start joint, bone end joint, extension beyond the bone's end in metres, coarse part)
+PARTS = body_parts.PARTS
 
 
 def detailed_vertex_parts(template: Template) -> np.ndarray:
-    """(V,) part label of each vertex (the PARTS labels, torso for the rest), by its dominant bone."""
-    table = np.array([PARTS[_BONE_PART.get(name, "torso")][0] for name in CMU_SKELETON.joints], dtype=np.uint8)
-    return table[np.argmax(template.weights, axis=1)]
+    """(V,) detailed part label of each vertex (the PARTS labels, torso for the rest), by its dominant bone."""
+    return body_parts.vertex_parts(template.weights, detailed=True)
 
 
 def segment(mask: np.ndarray, rendered: np.ndarray) -> np.ndarray:
@@ -88,7 +64,7 @@ def segment(mask: np.ndarray, rendered: np.ndarray) -> np.ndarray:
 
 
 def bone_end(joints: np.ndarray, part: str) -> tuple[np.ndarray, np.ndarray]:
-    _label, a, b, extension = PARTS[part]
+    _label, a, b, extension, _coarse = PARTS[part]
     start, end = joints[FIT_JOINTS.index(a)], joints[FIT_JOINTS.index(b)]
     if extension > 0:  # hands, feet, the top of the head: beyond the last joint, along the bone
         axis = (end - start) / max(np.linalg.norm(end - start), 1e-9)

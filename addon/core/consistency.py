@@ -35,8 +35,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import body_parts
 from .camera import Camera
 from .joints import frame_runs as segments
+from .body_parts import ARM_MIRROR, COARSE_PARTS, LEG_MIRROR
 from .skeleton import FIT_JOINTS, FIT_SKELETON
 from .template import Template, bind_to_fit, skin_bound
 
@@ -44,18 +46,10 @@ LAMBDA_DB = 0.15
 LAMBDA_T = 0.3
 MIN_VOTES = 30  # fewer agreeing flow votes than this: the 3D temporal criterion decides
 
-# Body parts of the label images.
-PARTS = ("background", "torso", "head", "l_upper_arm", "l_lower_arm", "r_upper_arm", "r_lower_arm",
-         "l_upper_leg", "l_lower_leg", "r_upper_leg", "r_lower_leg")
-ARM_PARTS = {3: 5, 4: 6, 5: 3, 6: 4}  # part -> its mirror
-LEG_PARTS = {7: 9, 8: 10, 9: 7, 10: 8}
-_BONE_PART = {
-    "Head": 2, "Neck": 2, "Neck1": 2,
-    "LeftArm": 3, "LeftForeArm": 4, "LeftHand": 4, "LeftFingerBase": 4, "LeftHandFinger1": 4, "LThumb": 4,
-    "RightArm": 5, "RightForeArm": 6, "RightHand": 6, "RightFingerBase": 6, "RightHandFinger1": 6, "RThumb": 6,
-    "LeftUpLeg": 7, "LeftLeg": 8, "LeftFoot": 8, "LeftToeBase": 8,
-    "RightUpLeg": 9, "RightLeg": 10, "RightFoot": 10, "RightToeBase": 10,
-}
+# Body parts of the label images: the one table in .body_parts (billboards use it too).
+PARTS = COARSE_PARTS
+ARM_PARTS = ARM_MIRROR  # part -> its mirror
+LEG_PARTS = LEG_MIRROR
 FLIPS = ((False, False), (True, False), (False, True), (True, True))  # (arms swapped, legs swapped)
 # The labellings the sequence chooses among: arms, legs and the torso (shoulders and hips) each swapped or not.
 # All three swapped is the whole-body mirror: the same points facing the other way, what a silhouette seen
@@ -65,11 +59,8 @@ _TORSO_PAIRS = [(FIT_JOINTS.index(a), FIT_JOINTS.index(b)) for a, b in (("l_shou
 
 
 def vertex_parts(template: Template) -> np.ndarray:
-    """(V,) body part of each template vertex, by its dominant bone (torso for the rest)."""
-    from .skeleton import CMU_SKELETON
-
-    table = np.array([_BONE_PART.get(name, 1) for name in CMU_SKELETON.joints], dtype=np.uint8)
-    return table[np.argmax(template.weights, axis=1)]
+    """(V,) coarse body part of each template vertex, by its dominant bone (torso for the rest)."""
+    return body_parts.vertex_parts(template.weights)
 
 
 def posed_vertices(template: Template, positions: np.ndarray) -> np.ndarray:

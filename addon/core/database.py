@@ -141,7 +141,7 @@ class PoseDatabase:
         path = Path(path)
         header_path = path / "header.json"
         if not header_path.is_file():
-            raise DatabaseError(f"{path} is not a pose database (no header.json); build one with `make database`")
+            raise DatabaseError(f"{path} is not a pose database (no header.json); build one (Database panel > Build, or `make database` in a checkout)")
         header = atomic.read_json(header_path, DatabaseError, problem="is corrupt")
         if not isinstance(header, dict):
             raise DatabaseError(f"{header_path} is corrupt: it must hold a JSON object")
