@@ -20,9 +20,23 @@ report["cameras"] = sorted(o.data.spacetime.capture_name for o in bpy.data.objec
 site = os.path.join(os.environ["BLENDER_USER_RESOURCES"], "extensions", ".local", "lib",
                     "python%d.%d" % sys.version_info[:2], "site-packages")
 report["wheels_installed"] = sorted(n for n in os.listdir(site) if n in ("scipy", "cv2")) if os.path.isdir(site) else []
+import importlib
+pkg = "bl_ext.user_default.spacetime_pose"
+database = importlib.import_module(pkg + ".addon.core.database")
+demo = importlib.import_module(pkg + ".addon.demo")  # the demo and its synthesiser ship inside the package
+builder = importlib.import_module(pkg + ".addon.blender.database_build")
+installed = os.path.dirname(importlib.import_module(pkg).__file__)
+report["demo_clips"] = [os.path.isfile(os.path.join(installed, c)) for c in ("data/mocap/cmu_mb/02_01.bvh", "data/mocap/cmu_mb/07_04.bvh")]
+report["default_clips"] = len(builder.DEFAULT_CLIPS)
+db = str(builder.default_database_path())
+report["database_outside_extension"] = not db.startswith(installed)
+os.makedirs(db, exist_ok=True)
+with open(os.path.join(db, "header.json"), "w") as f:
+    f.write("{}")  # stands for a database that took minutes to build
 repos = [r.module for r in bpy.context.preferences.extensions.repos]
 report["uninstall"] = list(bpy.ops.extensions.package_uninstall(repo_index=repos.index("user_default"), pkg_id="spacetime_pose"))
 report["still_registered"] = hasattr(bpy.types.Scene, "spacetime")
+report["database_kept"] = os.path.isfile(os.path.join(db, "header.json"))
 print("REPORT " + json.dumps(report))
 '''
 
@@ -44,7 +58,8 @@ def test_extension_builds_installs_runs_and_uninstalls(tmp_path, sample_path):
 
     script = tmp_path / "install.py"
     script.write_text(INSTALL_SCRIPT)
-    env = {"BLENDER_USER_RESOURCES": str(tmp_path / "user"), "PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}
+    env = {"BLENDER_USER_RESOURCES": str(tmp_path / "user"), "PATH": "/usr/bin:/bin", "HOME": str(tmp_path),
+           "XDG_DATA_HOME": str(tmp_path / "data")}
     run = subprocess.run([sys.executable, str(script), str(zip_path), str(sample_path)], capture_output=True, text=True,
                          timeout=300, env=env, cwd=tmp_path)
     line = next((l for l in run.stdout.splitlines() if l.startswith("REPORT ")), None)
@@ -54,3 +69,5 @@ def test_extension_builds_installs_runs_and_uninstalls(tmp_path, sample_path):
     assert report["import"] == ["FINISHED"] and report["cameras"] == ["cam_centre", "cam_left", "cam_right"]
     assert report["wheels_installed"] == ["cv2", "scipy"]
     assert report["uninstall"] == ["FINISHED"] and not report["still_registered"]
+    assert report["demo_clips"] == [True, True] and report["default_clips"] >= 90
+    assert report["database_outside_extension"] and report["database_kept"], "uninstalling must keep the database"
