@@ -40,3 +40,30 @@ def interrupts_deferred():
         yield
     finally:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+@contextlib.contextmanager
+def blender_chatter_muted():
+    """Keep Blender's own report lines ("Info: Saved copy as ...", "Info: Imported ...") out of a command's output.
+
+    Blender prints them through C stdio on file descriptor 1, which Python's redirection does not reach; the
+    command prints what it wrote itself. Errors still surface: operators raise RuntimeError.
+    """
+    import sys
+
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # no real stdout (an embedded interpreter): nothing to mute
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(devnull)

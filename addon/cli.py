@@ -157,7 +157,7 @@ def write_blend(capture: Path, result: Path, blend: Path) -> Path:
     """A .blend with the capture's cameras (footage, masks) and the result's keyed armatures, saved atomically."""
     import os
 
-    from .blender_env import interrupts_deferred, use_private_blender_config
+    from .blender_env import blender_chatter_muted, interrupts_deferred, use_private_blender_config
 
     use_private_blender_config()
     import bpy
@@ -170,13 +170,14 @@ def write_blend(capture: Path, result: Path, blend: Path) -> Path:
     bpy.ops.wm.read_factory_settings(use_empty=True)
     layer.register()
     try:
-        if bpy.ops.spacetime.import_capture(directory=str(capture)) != {"FINISHED"}:
-            raise SpacetimeError(f"could not import {capture} into Blender")
-        load_result(bpy.context.scene, result.resolve())
-        with atomic_path(blend) as tmp:
-            os.unlink(tmp)  # Blender writes a fresh file: no .blend1 backup of the empty placeholder
-            with interrupts_deferred():
-                bpy.ops.wm.save_as_mainfile(filepath=str(tmp), check_existing=False, copy=True)
+        with blender_chatter_muted():
+            if bpy.ops.spacetime.import_capture(directory=str(capture)) != {"FINISHED"}:
+                raise SpacetimeError(f"could not import {capture} into Blender")
+            load_result(bpy.context.scene, result.resolve())
+            with atomic_path(blend) as tmp:
+                os.unlink(tmp)  # Blender writes a fresh file: no .blend1 backup of the empty placeholder
+                with interrupts_deferred():
+                    bpy.ops.wm.save_as_mainfile(filepath=str(tmp), check_existing=False, copy=True)
     finally:
         layer.unregister()
     return blend
@@ -219,8 +220,11 @@ def cmd_export(args) -> int:
 
         bpy.ops.wm.read_factory_settings(use_empty=True)
         bpy.context.scene.render.fps = int(round(fps))
-        for obj in armature.players_from_result(bpy.context.scene, result):
-            armature.export_armature(obj, out / f"player_{obj[armature.PLAYER_PROP]}.{args.format}", args.format)
+        from .blender_env import blender_chatter_muted
+
+        with blender_chatter_muted():
+            for obj in armature.players_from_result(bpy.context.scene, result):
+                armature.export_armature(obj, out / f"player_{obj[armature.PLAYER_PROP]}.{args.format}", args.format)
     print(f"wrote {args.format} of {len(result.players)} player(s) to {out}")
     return 0
 

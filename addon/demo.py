@@ -21,7 +21,6 @@ from pathlib import Path
 
 from .core.calibration_io import write_calibration
 from .core.capture import Capture
-from .core.errors import SpacetimeError
 
 REPO = Path(__file__).resolve().parent.parent
 SHARED_SAMPLE = REPO.parent / "shared" / "samples" / "s02_walk_3cam"  # the independent sample, beside a CI checkout
@@ -73,7 +72,6 @@ def run_demo(out: Path, capture_path: Path | None = None) -> int:
     use_private_blender_config()
     import bpy
 
-    from . import blender as blender_layer
 
     from .blender.database_build import DEFAULT_CLIPS, BuildConfig, build_database
     from .core.progress import TextProgress
@@ -93,20 +91,12 @@ def run_demo(out: Path, capture_path: Path | None = None) -> int:
 
     atomic.write_text(out / "report.md", "\n".join(["# Space-Time Pose demo", ""] + lines))
     print(f"wrote {out / 'result.json'} and {out / 'report.md'}")
-    blender_layer.register()
-    try:
-        result = bpy.ops.spacetime.import_capture(directory=str(capture_path))
-        if result != {"FINISHED"}:
-            raise SpacetimeError("importing the demo capture into Blender failed")
-        from .blender.estimate_ops import load_result
+    from .cli import write_blend
+    from .core.joints import read_joints
 
-        players = load_result(bpy.context.scene, (out / "result.json").resolve())
-        blend = (out / "demo.blend").resolve()
-        bpy.ops.wm.save_as_mainfile(filepath=str(blend), check_existing=False)
-        print(f"wrote {blend} ({len([o for o in bpy.data.objects if o.type == 'CAMERA'])} cameras with footage and masks, "
-              f"{len(players)} keyed player armature(s))")
-    finally:
-        blender_layer.unregister()
+    blend = write_blend(capture_path, out / "result.json", (out / "demo.blend").resolve())
+    print(f"wrote {blend} ({len(capture.cameras)} cameras with footage and masks, "
+          f"{len(read_joints(out / 'result.json').players)} keyed player armature(s))")
     print(f"wrote {out / 'calibration.toml'} and {out / 'calibration.yml'}")
     _overlays(capture, out)
     return 0

@@ -118,6 +118,9 @@ def test_run_all_stages_in_blender_then_save_reopen_and_export(blender, walks_db
     assert obj.animation_data.action.name == "Player 1 v3"
     assert (tmp_path / "result.before-reoptimise-1.json").is_file()
     track = read_joints(tmp_path / "result.json").players["1"]
+    # a segment's rerun keeps per-frame arrays of the whole track (the frames not rerun keep their old values)
+    final = track.extra["final"]
+    assert len(final["E_s"]) == len(track.frames) and np.shape(final["shifts"])[0] == len(track.frames)
     keyed_now = armature.armature_joints(obj, track.frames)
     assert np.abs(keyed_now - track.positions).max() < 2e-3  # the optimised lengths are shared: the armature fits
     # the per-frame error curves are keyed on the armature
