@@ -4,7 +4,7 @@ PYTHON := $(VENV)/bin/python
 # bpy writes its user configuration here instead of ~/.config/blender.
 export BLENDER_USER_RESOURCES ?= $(CURDIR)/.cache/blender-user
 
-.PHONY: setup test demo extension database bench-database bench bench-quick clean
+.PHONY: setup test test-bpy5 demo extension database bench-database bench bench-quick clean
 
 $(VENV)/.ready: requirements.txt packaging/setup.sh
 	bash packaging/setup.sh
@@ -13,6 +13,15 @@ setup: $(VENV)/.ready
 
 test: $(VENV)/.ready
 	$(PYTHON) -m pytest
+
+# The same tests on bpy 5.0 (Blender 5.0), in a second venv; CI runs both.
+.venv-bpy5/.ready: requirements-bpy5.txt $(VENV)/.ready
+	[ -x .venv-bpy5/bin/python ] || python3.11 -m venv .venv-bpy5
+	.venv-bpy5/bin/python -m pip install -q -r requirements-bpy5.txt
+	touch .venv-bpy5/.ready
+
+test-bpy5: .venv-bpy5/.ready
+	.venv-bpy5/bin/python -m pytest --ignore=tests/test_chunked.py  # chunked runs never touch bpy: once is enough
 
 demo: $(VENV)/.ready
 	$(PYTHON) -m addon.cli demo --out demo
@@ -37,4 +46,4 @@ extension: $(VENV)/.ready
 	$(PYTHON) packaging/build_extension.py --output-dir dist
 
 clean:
-	rm -rf build dist demo .pytest_cache bench/out
+	rm -rf build dist demo .pytest_cache bench/out .venv-bpy5

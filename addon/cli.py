@@ -132,6 +132,8 @@ def cmd_estimate(args) -> int:
         if not 0 <= args.iterations <= 200:
             raise SpacetimeError(f"--iterations must be from 0 to 200, not {args.iterations}")
         optimise_settings.iterations = args.iterations
+    if args.scheduler:
+        return _estimate_on_dask(args, database, players, stages, settings, optimise_settings, weights)
     if args.resume:
         from .core.result_edits import resume
 
@@ -150,6 +152,36 @@ def cmd_estimate(args) -> int:
     if args.blend:
         blend = write_blend(Path(args.capture), Path(args.out), Path(args.blend))
         print(f"wrote {blend}")
+    return 0
+
+
+def _estimate_on_dask(args, database, players, stages, settings, optimise_settings, weights) -> int:
+    """estimate --scheduler: the match in tasks (one player x one window) on a Dask cluster, resumable."""
+    from .core.chunked import local_client, run_chunked
+
+    if args.resume or args.blend or stages != ["initial", "consistency", "optimise"]:
+        raise SpacetimeError("--scheduler runs all three stages and writes result.json; without --resume, --blend "
+                             "or --stages (open the result in Blender afterwards)")
+    if not 0 <= args.overlap <= 500:
+        raise SpacetimeError(f"--overlap must be from 0 to 500 frames, not {args.overlap}")
+    client = local_client(args.scheduler)
+    try:
+        if client.dashboard_link:
+            print(f"Dask dashboard: {client.dashboard_link}", file=sys.stderr)
+        summary = run_chunked(Path(args.capture), Path(args.out), database, client, players, settings,
+                              optimise_settings, weights.consistency_weights(), args.evidence, args.chunk_frames,
+                              args.overlap, progress=TextProgress("tasks"), log=lambda l: print(l, file=sys.stderr))
+    finally:
+        cluster = getattr(client, "cluster", None)
+        client.close()
+        if cluster is not None:
+            cluster.close()
+    for line in summary["failed"]:
+        print(f"warning: {line}", file=sys.stderr)
+    fitted = {pid: len(t.frames) for pid, t in summary["joints"].players.items()}
+    print(f"wrote {args.out}: " + ", ".join(f"player {p}: {n} frames" for p, n in fitted.items())
+          + f" in {summary['seconds']:.1f} s ({summary['computed']} tasks computed, {summary['skipped']} already done, "
+            f"{len(summary['failed'])} failed; peak worker memory {summary['peak_rss_mb']:.0f} MB)")
     return 0
 
 
@@ -370,6 +402,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the optimisation as printed: Table I's weights, J+ filling, frame-to-frame temporal terms")
     p.add_argument("--evidence", choices=["temporal", "flow"], default="temporal",
                    help="what links consecutive frames in the consistency stage: 3D motion, or optical flow votes too")
+    p.add_argument("--scheduler", default=None, metavar="local:N|tcp://HOST:PORT",
+                   help="run in tasks (one player x one window) on Dask: a LocalCluster of N workers or a running "
+                        "scheduler; parts go to OUT.parts/ and a rerun skips those done (needs dask[distributed])")
+    p.add_argument("--chunk-frames", type=int, default=250, help="with --scheduler: frames per window (default 250)")
+    p.add_argument("--overlap", type=int, default=20,
+                   help="with --scheduler: frames each optimisation window reaches into its neighbours (default 20)")
     p.set_defaults(func=cmd_estimate)
     p = sub.add_parser("export", help="write a result's players as BVH, FBX or glTF")
     p.add_argument("result", help="result.json to export")

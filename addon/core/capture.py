@@ -155,8 +155,9 @@ class Capture:
 
     # -- reading --------------------------------------------------------------- #
     @classmethod
-    def open(cls, path: str | os.PathLike) -> "Capture":
-        """Read ``capture.json`` and check what can be checked without decoding images."""
+    def open(cls, path: str | os.PathLike, check: bool = True) -> "Capture":
+        """Read ``capture.json`` and check what can be checked without decoding images (``check=False``: the
+        metadata only; a missing mask is then found when its frame is read, as a chunked run wants)."""
         root = Path(path)
         if not root.exists():
             raise CaptureError(f"capture folder {root} does not exist")
@@ -166,7 +167,8 @@ class Capture:
         if not meta_path.is_file():
             raise CaptureError(f"{root} is not a capture folder: capture.json is missing")
         capture = cls.from_dict(root, atomic.read_json(meta_path, CaptureError))
-        capture.check_files()
+        if check:
+            capture.check_files()
         return capture
 
     @classmethod

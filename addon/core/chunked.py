@@ -1,0 +1,465 @@
+"""A whole match in chunks: one task is one player over one time window, resumable, on a Dask cluster.
+
+Three kinds of task, each writing its part atomically under ``RESULT.parts/`` keyed by a hash of its inputs and
+settings, so that a rerun skips what is done and a task retried on another worker (its worker died) writes the
+same file again, never a second copy:
+
+1. **initial** (player x window): eq. 1 and the triangulation on the window's frames. The window is read with a
+   halo of eq. 1's half window on both sides, so that every reported frame sees exactly the masks it sees in one
+   process: the merged initial stage equals the single-process one.
+2. **sequence** (player): the sequence-level decisions, once per player over the whole track, from the initial
+   parts: the global left/right labelling (the consistency stage's Viterbi over every candidate, as in one process)
+   and the player's bone lengths (:func:`.optimise.robust_lengths` over the consistent poses). Cheap: no masks.
+3. **optimise** (player x window), in two passes: first each window alone refines the bone lengths (as one
+   process refines them over the whole sequence); then eq. 4 on the window plus an overlap on both sides with the
+   lengths fixed to the first pass's frame-weighted mean, so that every window fits the same skeleton. A frame's
+   pose comes from the window it lies deepest in.
+
+The merge writes ``result.json`` as the single-process run does, and names the frames a failed task left out
+(``missing``) with the reason. Nothing here imports Dask: :func:`run_chunked` takes any executor-like ``submit``,
+and :mod:`addon.cli` makes a ``dask.distributed`` client only when ``--scheduler`` is given.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import resource
+import time
+import zlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import atomic
+from .capture import Capture
+from .errors import SpacetimeError
+
+PART_FORMAT = "spacetime-part/1"
+
+
+@dataclass(frozen=True)
+class Window:
+    player: int
+    start: int  # first frame it reports
+    end: int  # last frame it reports
+
+
+def plan_windows(capture: Capture, players: list[int], chunk_frames: int) -> list[Window]:
+    """Every player's frames cut into windows of ``chunk_frames`` (the last one takes the remainder)."""
+    if chunk_frames < 10:
+        raise SpacetimeError(f"--chunk-frames must be at least 10 frames, not {chunk_frames}")
+    out = []
+    for pid in players:
+        for start in range(capture.frame_start, capture.frame_end + 1, chunk_frames):
+            out.append(Window(pid, start, min(start + chunk_frames - 1, capture.frame_end)))
+    return out
+
+
+def capture_fingerprint(capture: Capture, frames: range) -> str:
+    """What a task's result depends on in the capture: its metadata and the masks of its frames (size, mtime)."""
+    h = hashlib.sha256((capture.root / "capture.json").read_bytes())
+    for cam in capture.cameras:
+        for frame in frames:
+            path = capture.mask_path(cam.name, frame)
+            try:
+                st = path.stat()
+                h.update(f"{cam.name}/{frame}:{st.st_size}:{st.st_mtime_ns};".encode())
+            except OSError:
+                h.update(f"{cam.name}/{frame}:missing;".encode())
+    return h.hexdigest()
+
+
+def database_fingerprint(database: Path) -> str:
+    header = json.loads((Path(database) / "header.json").read_text())
+    return hashlib.sha256(json.dumps(header.get("arrays", {}), sort_keys=True).encode()).hexdigest()
+
+
+def _key(*parts) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:24]
+
+
+# -- parts on disk ---------------------------------------------------------------------------------------------- #
+def save_part(path: Path, arrays: dict, meta: dict) -> None:
+    """One npz (no pickles), written atomically; ``meta`` travels as JSON inside it with a checksum."""
+    text = json.dumps({"format": PART_FORMAT, **meta})
+    payload = {k: np.asarray(v) for k, v in arrays.items()}
+    payload["__meta__"] = np.frombuffer(text.encode(), dtype=np.uint8)
+    payload["__crc__"] = np.array([zlib.crc32(text.encode())], dtype=np.int64)
+    buffer = io.BytesIO()
+    np.savez(buffer, **payload)
+    atomic.write_bytes(path, buffer.getvalue())
+
+
+def load_part(path: Path) -> tuple[dict, dict] | None:
+    """(arrays, meta), or None for a part that is missing or damaged (it is then computed again)."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (OSError, ValueError, EOFError, zlib.error, KeyError):
+        return None
+    try:
+        text = arrays.pop("__meta__").tobytes().decode()
+        if int(arrays.pop("__crc__")[0]) != zlib.crc32(text.encode()):
+            return None
+        meta = json.loads(text)
+    except (KeyError, ValueError, UnicodeDecodeError):
+        return None
+    return (arrays, meta) if meta.get("format") == PART_FORMAT else None
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kilobytes on Linux
+
+
+# -- the tasks ---------------------------------------------------------------------------------------------------- #
+_INITIAL_FIELDS = ("frames", "positions", "error", "entries", "shifts", "joints2d", "candidates", "candidate_error",
+                   "candidate_shifts", "candidate_entries", "flips")
+
+
+def initial_task(capture_path: str, database: str, window: Window, settings: dict, part: str) -> dict:
+    """Task 1: the initial stage of one player on one window (its halo read, not reported)."""
+    from .initial import InitialSettings, estimate_initial, frame_stride
+
+    path = Path(part)
+    if load_part(path) is not None:
+        return {"part": part, "skipped": True}
+    started = time.perf_counter()
+    try:
+        capture = Capture.open(capture_path, check=False)  # a missing mask fails this window, not the match
+        db = _database(database)
+        initial = InitialSettings(**settings)
+        halo = (initial.window // 2) * frame_stride(capture.fps, float(db.header.get("fps", capture.fps)))
+        lo, hi = max(capture.frame_start, window.start - halo), min(capture.frame_end, window.end + halo)
+        view = Capture(capture.root, capture.fps, lo, hi, capture.cameras, capture.players, capture.extra)
+        init = estimate_initial(view, db, window.player, initial, matcher=_matcher(db), prior=_prior(db))
+    except SpacetimeError as exc:
+        return {"part": part, "error": f"player {window.player} frames {window.start}-{window.end}: {exc}"}
+    keep = (init.frames >= window.start) & (init.frames <= window.end)
+    arrays = {}
+    for name in _INITIAL_FIELDS:
+        value = getattr(init, name)
+        if value is not None:
+            arrays[name] = np.asarray(value)[keep]
+    save_part(path, arrays, {"kind": "initial", "window": asdict(window), "cameras": init.cameras,
+                             "seconds": round(time.perf_counter() - started, 3)})
+    return {"part": part, "seconds": time.perf_counter() - started, "frames": int(keep.sum()), "rss_mb": _peak_rss_mb()}
+
+
+def merged_initial(parts: list[str], player: int):
+    """The InitialResult of a whole track from its window parts (in frame order)."""
+    from .initial import InitialResult
+    from .skeleton import FIT_SKELETON
+
+    loaded = [load_part(Path(p)) for p in parts]
+    loaded = [x for x in loaded if x is not None and len(x[0].get("frames", []))]
+    if not loaded:
+        return None
+    loaded.sort(key=lambda x: int(x[0]["frames"][0]))
+    cat = {name: np.concatenate([a[name] for a, _m in loaded]) for name in loaded[0][0]}
+    init = InitialResult(str(player), cat["frames"], cat["positions"], FIT_SKELETON.inverse(cat["positions"]),
+                         cat["error"], list(loaded[0][1]["cameras"]), cat["entries"], cat["shifts"], cat["joints2d"])
+    for name in ("candidates", "candidate_error", "candidate_shifts", "candidate_entries", "flips"):
+        if name in cat:
+            setattr(init, name, cat[name])
+    init.timings = {"initial_s": sum(m.get("seconds", 0.0) for _a, m in loaded)}
+    return init
+
+
+def sequence_task(capture_path: str, database: str, player: int, initial_parts: list[str], evidence: str,
+                  consistency_weights: dict | None, part: str) -> dict:
+    """Task 2: the player's global labelling (consistency over the whole track) and bone lengths."""
+    from .consistency import ConsistencyWeights
+    from .optimise import robust_lengths
+    from .pipeline import chosen_errors, chosen_shifts, run_consistency
+    from .template import template_from_database
+
+    path = Path(part)
+    if load_part(path) is not None:
+        return {"part": part, "skipped": True}
+    started = time.perf_counter()
+    init = merged_initial(initial_parts, player)
+    if init is None:
+        return {"part": part, "error": f"player {player} is not seen by two cameras in any frame: not fitted"}
+    capture = Capture.open(capture_path, check=False)
+    db = _database(database)
+    weights = ConsistencyWeights(**consistency_weights) if consistency_weights else None
+    cons = run_consistency(capture, init, template_from_database(db), _prior(db), evidence, weights=weights)
+    errors = chosen_errors(init, cons)
+    lengths = robust_lengths(cons.positions, errors)
+    save_part(path, {"frames": cons.frames, "positions": cons.positions, "flips": cons.flips,
+                     "chosen": cons.chosen if cons.chosen is not None else np.zeros(len(cons.frames), np.int64),
+                     "shifts": chosen_shifts(init, cons), "errors": errors, "lengths": lengths},
+              {"kind": "sequence", "player": player, "criterion": cons.criterion, "energies": cons.energies,
+               "seconds": round(time.perf_counter() - started, 3)})
+    return {"part": part, "seconds": time.perf_counter() - started, "rss_mb": _peak_rss_mb()}
+
+
+def optimise_task(capture_path: str, database: str, window: Window, overlap: int, initial_parts: list[str],
+                  sequence_part: str, optimise_settings: dict, part: str, lengths_parts: list[str] | None = None) -> dict:
+    """Task 3: eq. 4 over one window of the player's consistent track, plus ``overlap`` frames each side.
+
+    Two passes, as one process refines the bone lengths over the whole sequence: the first (``lengths_parts``
+    None) lets each window refine them; the second fixes them to the frame-weighted mean of the first pass's
+    windows, so that every window fits the same skeleton and the seams meet."""
+    from .optimise import OptimiseSettings
+    from .pipeline import run_optimise
+
+    path = Path(part)
+    if load_part(path) is not None:
+        return {"part": part, "skipped": True}
+    started = time.perf_counter()
+    seq = load_part(Path(sequence_part))
+    init = merged_initial(initial_parts, window.player)
+    if seq is None or init is None:
+        return {"part": part, "error": f"player {window.player} frames {window.start}-{window.end}: no sequence part"}
+    arrays, _meta = seq
+    frames = arrays["frames"]
+    sel = (frames >= window.start - overlap) & (frames <= window.end + overlap)
+    if not sel.any():
+        save_part(path, {"frames": np.zeros(0, np.int64)}, {"kind": "optimise", "window": asdict(window)})
+        return {"part": part, "frames": 0}
+    from .initial import InitialResult
+
+    sub = InitialResult(init.player, init.frames[sel], init.positions[sel], init.angles[sel], init.error[sel],
+                        init.cameras, init.entries[sel], init.shifts[sel], init.joints2d[sel])
+    capture = Capture.open(capture_path, check=False)
+    db = _database(database)
+    settings = OptimiseSettings(**optimise_settings)
+    lengths = None
+    if lengths_parts is not None:
+        first = [load_part(Path(p)) for p in lengths_parts]
+        first = [a for a, _m in (x for x in first if x is not None) if "lengths" in a and len(a["frames"])]
+        if not first:
+            return {"part": part, "error": f"player {window.player} frames {window.start}-{window.end}: no window "
+                                           f"of the first pass was fitted"}
+        weights = np.array([len(a["frames"]) for a in first], dtype=np.float64)
+        lengths = (np.stack([a["lengths"] for a in first]) * weights[:, None]).sum(axis=0) / weights.sum()
+    try:
+        result = run_optimise(capture, db, window.player, sub, arrays["positions"][sel], settings, lengths=lengths,
+                              shifts=arrays["shifts"][sel], errors=arrays["errors"][sel])
+    except SpacetimeError as exc:
+        return {"part": part, "error": f"player {window.player} frames {window.start}-{window.end}: {exc}"}
+    save_part(path, {"frames": result.frames, "positions": result.positions, "E_s": result.silhouette_error,
+                     "shifts": result.shifts, "lengths": result.lengths},
+              {"kind": "optimise", "window": asdict(window), "overlap": overlap, "energy_after": result.energy_after,
+               "seconds": round(time.perf_counter() - started, 3)})
+    return {"part": part, "seconds": time.perf_counter() - started, "frames": int(sel.sum()), "rss_mb": _peak_rss_mb()}
+
+
+# per worker process: the database, its matcher and prior are loaded once, not once per task
+_CACHE: dict = {}
+
+
+def _database(path: str):
+    from .database import PoseDatabase
+
+    key = ("db", str(path))
+    if key not in _CACHE:
+        _CACHE.clear()
+        _CACHE[key] = PoseDatabase.load(path, verify=False)
+    return _CACHE[key]
+
+
+def _matcher(db):
+    from .matching import Matcher
+
+    return _CACHE.setdefault(("matcher", str(db.path)), Matcher(db))
+
+
+def _prior(db):
+    from .consistency import PosePrior
+
+    return _CACHE.setdefault(("prior", str(db.path)), PosePrior.from_database(db))
+
+
+# -- the driver ---------------------------------------------------------------------------------------------------- #
+def run_chunked(capture_path: Path, out: Path, database: Path, client, players=None, settings=None,
+                optimise_settings=None, consistency_weights=None, evidence: str = "temporal",
+                chunk_frames: int = 250, overlap: int = 20, progress=None, log=print) -> dict:
+    """Fit the capture's players in tasks on a Dask client (or anything with ``submit`` and ``gather``).
+
+    Returns a summary (tasks done and skipped, seconds, peak memory per worker, missing frames). Writes
+    ``out`` like :func:`.pipeline.run` and keeps the parts under ``<out>.parts/`` for a rerun.
+    """
+    from .initial import InitialSettings
+    from .optimise import OptimiseSettings
+
+    started = time.perf_counter()
+    capture = Capture.open(capture_path, check=False)  # each task finds its own missing masks
+    if len(capture.cameras) < 2:
+        raise SpacetimeError(f"{capture.root} has {len(capture.cameras)} camera: a 3D pose needs at least two")
+    ids = players or [p.id for p in capture.players]
+    for pid in ids:
+        capture.player(pid)
+    if not ids:
+        raise SpacetimeError(f"{capture.root} lists no players; pass --players")
+    settings = settings or InitialSettings()
+    optimise_settings = optimise_settings or OptimiseSettings()
+    windows = plan_windows(capture, ids, chunk_frames)
+    parts = Path(str(out) + ".parts")
+    parts.mkdir(parents=True, exist_ok=True)
+    db_print = database_fingerprint(database)
+    cw = asdict(consistency_weights) if consistency_weights is not None else None
+    sdict, odict = asdict(settings), asdict(optimise_settings)
+    halo = settings.window  # generous: the fingerprint covers the masks the halo reads
+    init_parts, init_windows, futures = {}, {}, []
+    for w in windows:
+        frames = range(max(capture.frame_start, w.start - halo), min(capture.frame_end, w.end + halo) + 1)
+        key = _key("initial", asdict(w), sdict, db_print, capture_fingerprint(capture, frames))
+        path = str(parts / f"initial-p{w.player}-f{w.start}-{key}.npz")
+        init_parts.setdefault(w.player, []).append(path)
+        init_windows.setdefault(w.player, []).append((w, path))
+        futures.append(client.submit(initial_task, str(capture_path), str(database), w, sdict, path, pure=False,
+                                     key=f"initial-{key}"))
+    seq_futures, seq_parts = {}, {}
+    for pid in ids:
+        key = _key("sequence", pid, [Path(p).name for p in init_parts[pid]], evidence, cw)
+        path = str(parts / f"sequence-p{pid}-{key}.npz")
+        seq_parts[pid] = path
+        deps = [f for f, w in zip(futures, windows) if w.player == pid]
+        seq_futures[pid] = client.submit(_after(sequence_task), deps, str(capture_path), str(database), pid,
+                                         init_parts[pid], evidence, cw, path, pure=False, key=f"sequence-{key}")
+    first_futures, first_parts = {}, {}
+    for w in windows:  # pass 1: each window refines the bone lengths
+        key = _key("lengths", asdict(w), Path(seq_parts[w.player]).name, odict)
+        path = str(parts / f"lengths-p{w.player}-f{w.start}-{key}.npz")
+        first_parts.setdefault(w.player, []).append(path)
+        first_futures.setdefault(w.player, []).append(
+            client.submit(_after(optimise_task), [seq_futures[w.player]], str(capture_path), str(database), w, 0,
+                          init_parts[w.player], seq_parts[w.player], odict, path, pure=False, key=f"lengths-{key}"))
+    opt_futures, opt_parts = [], {}
+    for w in windows:  # pass 2: the sequence's lengths fixed, windows overlapping
+        key = _key("optimise", asdict(w), overlap, Path(seq_parts[w.player]).name, odict,
+                   [Path(p).name for p in first_parts[w.player]])
+        path = str(parts / f"optimise-p{w.player}-f{w.start}-{key}.npz")
+        opt_parts.setdefault(w.player, []).append((w, path))
+        opt_futures.append(client.submit(_after(optimise_task), first_futures[w.player], str(capture_path),
+                                         str(database), w, overlap, init_parts[w.player], seq_parts[w.player], odict,
+                                         path, first_parts[w.player], pure=False, key=f"optimise-{key}"))
+    everything = futures + list(seq_futures.values()) + [f for fs in first_futures.values() for f in fs] + opt_futures
+    summaries = _wait(client, everything, progress)
+    errors = [s["error"] for s in summaries if s and s.get("error")]
+    joints, missing = merge(capture, ids, init_parts, seq_parts, opt_parts, overlap, settings, database, errors)
+    for pid in ids:  # windows whose initial stage failed (a missing or damaged mask) are not in any track
+        for w, path in init_windows[pid]:
+            if load_part(Path(path)) is None:
+                reason = next((e for e in errors if e.startswith(f"player {pid} frames {w.start}-")), "task failed")
+                missing.append({"player": str(pid), "frames": [w.start, w.end], "reason": reason})
+    if not joints.players:
+        raise SpacetimeError(f"{capture.root}: no player could be fitted: " + "; ".join(errors[:3]))
+    seconds = time.perf_counter() - started
+    joints.extra["timings"] = {"total_s": round(seconds, 3)}
+    joints.extra["chunks"] = {"windows": len(windows), "chunk_frames": chunk_frames, "overlap": overlap,
+                              "parts": str(parts)}
+    if missing:
+        joints.extra["missing"] = missing
+    from .joints import write_joints
+
+    write_joints(out, joints)
+    done = [s for s in summaries if s and not s.get("skipped") and not s.get("error")]
+    return {"tasks": len(everything), "computed": len(done), "skipped": sum(bool(s and s.get("skipped")) for s in summaries),
+            "failed": errors, "seconds": seconds, "task_seconds": sum(s.get("seconds", 0.0) for s in done),
+            "peak_rss_mb": max([s.get("rss_mb", 0.0) for s in done] + [0.0]), "joints": joints, "missing": missing}
+
+
+def _after(function):
+    """``function`` as a task that first waits for (and ignores) the results of its dependencies."""
+    return _Then(function)
+
+
+class _Then:
+    def __init__(self, function):
+        self.function = function
+
+    def __call__(self, _dependencies, *args):
+        return self.function(*args)
+
+
+def _wait(client, futures, progress) -> list:
+    try:
+        from distributed import as_completed
+    except ImportError:  # a plain executor in tests
+        return [f.result() for f in futures]
+    results = {}
+    for k, future in enumerate(as_completed(futures), 1):
+        results[future.key] = future.result()
+        if progress:
+            progress(k, len(futures))
+    return [results[f.key] for f in futures]
+
+
+def merge(capture: Capture, ids, init_parts, seq_parts, opt_parts, overlap, settings, database, errors):
+    """result.json's content from the parts: each frame's final pose from the window it lies deepest in."""
+    from .joints import JointsFile, PlayerTrack
+
+    players, stages, missing = {}, {"initial": {}, "consistent": {}, "final": {}}, []
+    for pid in ids:
+        init = merged_initial(init_parts[pid], pid)
+        seq = load_part(Path(seq_parts[pid]))
+        if init is None or seq is None:
+            missing.append({"player": str(pid), "frames": [capture.frame_start, capture.frame_end],
+                            "reason": next((e for e in errors if f"player {pid}" in e), "not fitted")})
+            continue
+        arrays, meta = seq
+        frames = arrays["frames"]
+        final = np.full(arrays["positions"].shape, np.nan)
+        depth = np.full(len(frames), -1)
+        e_s = np.full(len(frames), np.nan)
+        lengths = arrays["lengths"]
+        for w, path in opt_parts[pid]:
+            part = load_part(Path(path))
+            if part is None or not len(part[0].get("frames", [])):
+                lost = frames[(frames >= w.start) & (frames <= w.end)]
+                if len(lost):
+                    missing.append({"player": str(pid), "frames": [int(lost[0]), int(lost[-1])],
+                                    "reason": next((e for e in errors if f"frames {w.start}-" in e), "task failed")})
+                continue
+            a, _m = part
+            lengths = a["lengths"]  # the second pass's: the same fixed lengths in every window
+            idx = np.searchsorted(frames, a["frames"])
+            d = np.minimum(a["frames"] - (w.start - overlap), (w.end + overlap) - a["frames"])
+            better = d > depth[idx]
+            final[idx[better]] = a["positions"][better]
+            e_s[idx[better]] = a["E_s"][better]
+            depth[idx[better]] = d[better]
+        fitted = np.isfinite(final).all(axis=(1, 2))
+        lost = ~fitted
+        extra = {"initial": init.extra(), "consistent": {"flips_vs_initial": arrays["flips"].astype(int).tolist(),
+                                                         "criterion": meta.get("criterion"), "global": meta.get("energies")},
+                 "final": {"bone_lengths": np.round(lengths, 4).tolist(),
+                           "E_s": np.round(np.where(fitted, e_s, -1.0), 6).tolist()}}
+        players[str(pid)] = PlayerTrack(frames[fitted], final[fitted], extra=extra)
+        stages["initial"][str(pid)] = {"frames": init.frames.tolist(), "positions": init.positions.round(6).tolist()}
+        stages["consistent"][str(pid)] = {"frames": frames.tolist(), "positions": arrays["positions"].round(6).tolist()}
+        stages["final"][str(pid)] = {"frames": frames[fitted].tolist(), "positions": final[fitted].round(6).tolist()}
+        if lost.any():
+            missing.append({"player": str(pid), "frames": [int(f) for f in frames[lost]][:1000],
+                            "reason": "its optimisation window failed"})
+    joints = JointsFile(players, extra={"fps": capture.fps, "stage": "final", "stages": stages,
+                                        "settings": {"initial": asdict(settings)}, "database": str(database)})
+    return joints, missing
+
+
+def local_client(spec: str):
+    """A dask.distributed Client for ``local:N`` (a LocalCluster of N single-threaded worker processes) or a
+    scheduler address (``tcp://HOST:PORT``). Dask is an optional extra: a clear message when it is missing."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        raise SpacetimeError("--scheduler needs Dask: pip install 'dask[distributed]' (the add-on itself never does)") from None
+    if spec.startswith("local:"):
+        n = spec.split(":", 1)[1]
+        if not n.isdigit() or not 1 <= int(n) <= 512:
+            raise SpacetimeError(f"--scheduler local:N takes 1 to 512 workers, not {spec!r}")
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # one core per worker: BLAS threads would fight
+        cluster = LocalCluster(n_workers=int(n), threads_per_worker=1, processes=True, dashboard_address=":0")
+        return Client(cluster)
+    if spec.startswith(("tcp://", "tls://")):
+        try:
+            return Client(spec, timeout="20s")
+        except OSError as exc:
+            raise SpacetimeError(f"cannot reach the Dask scheduler at {spec}: {exc}") from None
+    raise SpacetimeError(f"--scheduler takes local:N or tcp://HOST:PORT, not {spec!r}")
