@@ -43,7 +43,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     from distributed import Client, LocalCluster
 
-    from addon.core.chunked import run_chunked
+    from addon.core.chunked import quiet_workers, run_chunked
     from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
 
     if not (args.database / "header.json").is_file():
@@ -53,6 +53,7 @@ def main(argv=None) -> int:
     if not (capture / "capture.json").is_file():
         players = [PlayerSpec(k + 1, CLIPS[k % 4], start_xy=STARTS[k % 4], heading_deg=90.0 * k) for k in range(args.players)]
         generate_capture(CaptureSpec(players, n_frames=args.frames, n_cameras=2, seed=11, footage=None), capture)
+    quiet_workers()
     rows = {}
     for workers in (1, 2):
         parts = args.out / f"run-{workers}"
@@ -98,6 +99,8 @@ def main(argv=None) -> int:
         lines.append(f"| {w} | {r['seconds']} | {r['player_frames_per_s']} | {r['tasks']} | {r['task_seconds']} | "
                      f"{r['overhead_ms_per_task']} | {r['peak_rss_mb']} |")
     lines += ["", f"Speed-up on 2 workers: {speedup:.2f}x.", "",
+              f"One process on one core (`OPENBLAS_NUM_THREADS=1 taskset -c 0 ... addon.cli estimate CAPTURE`) is the "
+              f"baseline to hold the 1-worker rate against.", "",
               f"Projected wall time of a 90-minute, 22-player match ({MATCH_PLAYER_FRAMES:,} player-frames): "
               f"{projection[64]} h on 64 cores, {projection[512]} h on 512 cores."]
     (args.out / "report.md").write_text("\n".join(lines) + "\n")

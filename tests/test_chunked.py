@@ -50,6 +50,9 @@ def single(match, walks_db, settings, tmp_path_factory):
 def cluster():
     from distributed import Client, LocalCluster
 
+    from addon.core.chunked import quiet_workers
+
+    quiet_workers()
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as lc, Client(lc) as client:
         yield client
 

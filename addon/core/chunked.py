@@ -443,6 +443,17 @@ def merge(capture: Capture, ids, init_parts, seq_parts, opt_parts, overlap, sett
     return joints, missing
 
 
+def quiet_workers() -> None:
+    """Worker settings for these tasks: no statistical profiler (it samples every thread every 10 ms, which slows
+    Python-heavy numpy code such as eq. 4's Jacobians by a measurable share) and one BLAS thread per worker.
+    A LocalCluster's workers inherit this configuration; remote workers take it from the environment
+    (DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False, OPENBLAS_NUM_THREADS=1)."""
+    import dask
+
+    dask.config.set({"distributed.worker.profile.enabled": False})
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
 def local_client(spec: str):
     """A dask.distributed Client for ``local:N`` (a LocalCluster of N single-threaded worker processes) or a
     scheduler address (``tcp://HOST:PORT``). Dask is an optional extra: a clear message when it is missing."""
@@ -450,11 +461,11 @@ def local_client(spec: str):
         from distributed import Client, LocalCluster
     except ImportError:
         raise SpacetimeError("--scheduler needs Dask: pip install 'dask[distributed]' (the add-on itself never does)") from None
+    quiet_workers()
     if spec.startswith("local:"):
         n = spec.split(":", 1)[1]
         if not n.isdigit() or not 1 <= int(n) <= 512:
             raise SpacetimeError(f"--scheduler local:N takes 1 to 512 workers, not {spec!r}")
-        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # one core per worker: BLAS threads would fight
         cluster = LocalCluster(n_workers=int(n), threads_per_worker=1, processes=True, dashboard_address=":0")
         return Client(cluster)
     if spec.startswith(("tcp://", "tls://")):
