@@ -67,3 +67,44 @@ def blender_chatter_muted():
         os.dup2(saved, fd)
         os.close(saved)
         os.close(devnull)
+
+
+def import_bpy():
+    """``import bpy`` for a headless command: its own configuration folder, and Ctrl-C held back while Blender
+    starts (an interrupt inside its start-up is swallowed there, and the command would go on and exit 0)."""
+    use_private_blender_config()
+    current = signal.getsignal(signal.SIGINT)
+    with interrupts_deferred():
+        import bpy
+    # Blender's start-up sets its own SIGINT disposition in C, behind Python's back (Python still reports its
+    # own handler), and Ctrl-C then kills the process outright, with no cleanup: put Python's back
+    signal.signal(signal.SIGINT, current if callable(current) else signal.default_int_handler)
+    return bpy
+
+
+@contextlib.contextmanager
+def interrupts_between_steps():
+    """Ctrl-C noted, not raised, while Blender runs, and raised at the next ``checkpoint()`` (or at the end).
+
+    An interrupt raised inside an operator is caught by Blender, which cancels the operator and carries on (the
+    command would then fail with another message, or not at all); noted here, it stops the command between two
+    of Blender's steps, each well under a second.
+    """
+    hit = []
+
+    def note(_sig, _frame):
+        hit.append(True)
+
+    previous = signal.signal(signal.SIGINT, note)
+
+    def checkpoint():
+        signal.signal(signal.SIGINT, note)  # again: Blender may have set its own in C meanwhile
+        if hit:
+            raise KeyboardInterrupt
+
+    try:
+        yield checkpoint
+    finally:
+        signal.signal(signal.SIGINT, previous if callable(previous) else signal.default_int_handler)
+    if hit:
+        raise KeyboardInterrupt

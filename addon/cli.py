@@ -189,29 +189,35 @@ def write_blend(capture: Path, result: Path, blend: Path) -> Path:
     """A .blend with the capture's cameras (footage, masks) and the result's keyed armatures, saved atomically."""
     import os
 
-    from .blender_env import blender_chatter_muted, interrupts_deferred, use_private_blender_config
-
-    use_private_blender_config()
-    import bpy
-
-    from . import blender as layer
-    from .blender.estimate_ops import load_result
+    from .blender_env import blender_chatter_muted, import_bpy, interrupts_between_steps, interrupts_deferred
     from .core.atomic import atomic_path
 
     capture = Path(capture).resolve()  # a relative path would be kept relative to the working directory
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    layer.register()
-    try:
-        with blender_chatter_muted():
-            if bpy.ops.spacetime.import_capture(directory=str(capture)) != {"FINISHED"}:
-                raise SpacetimeError(f"could not import {capture} into Blender")
-            load_result(bpy.context.scene, result.resolve())
-            with atomic_path(blend) as tmp:
-                os.unlink(tmp)  # Blender writes a fresh file: no .blend1 backup of the empty placeholder
-                with interrupts_deferred():
-                    bpy.ops.wm.save_as_mainfile(filepath=str(tmp), check_existing=False, copy=True)
-    finally:
-        layer.unregister()
+    with interrupts_between_steps() as checkpoint:
+        bpy = import_bpy()
+        checkpoint()
+        from . import blender as layer
+        from .blender.estimate_ops import load_result
+
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        checkpoint()
+        layer.register()
+        try:
+            with blender_chatter_muted():
+                checkpoint()
+                if bpy.ops.spacetime.import_capture(directory=str(capture)) != {"FINISHED"}:
+                    checkpoint()  # an interrupt cancels the operator: report the interrupt, not the import
+                    raise SpacetimeError(f"could not import {capture} into Blender")
+                checkpoint()
+                load_result(bpy.context.scene, result.resolve())
+                checkpoint()
+                with atomic_path(blend) as tmp:
+                    os.unlink(tmp)  # Blender writes a fresh file: no .blend1 backup of the empty placeholder
+                    with interrupts_deferred():
+                        bpy.ops.wm.save_as_mainfile(filepath=str(tmp), check_existing=False, copy=True)
+                    checkpoint()  # interrupted while saving: the temporary goes, the previous .blend stays
+        finally:
+            layer.unregister()
     return blend
 
 
@@ -243,10 +249,9 @@ def cmd_export(args) -> int:
                 except SpacetimeError as exc:
                     raise SpacetimeError(f"{args.result}: player {pid}: {exc}") from None
     else:
-        from .blender_env import use_private_blender_config
+        from .blender_env import import_bpy
 
-        use_private_blender_config()
-        import bpy
+        bpy = import_bpy()
 
         from .blender import armature
 

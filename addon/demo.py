@@ -67,10 +67,9 @@ def run_demo(out: Path, capture_path: Path | None = None) -> int:
     write_calibration(out / "calibration.toml", capture.cameras)
     write_calibration(out / "calibration.yml", capture.cameras)
 
-    from .blender_env import use_private_blender_config
+    from .blender_env import import_bpy
 
-    use_private_blender_config()
-    import bpy
+    bpy = import_bpy()
 
 
     from .blender.database_build import DEFAULT_CLIPS, BuildConfig, build_database

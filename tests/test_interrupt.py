@@ -142,10 +142,13 @@ def test_sigint_while_the_blend_is_written(tmp_path, sample_path, walks_db):
     blend, before = _previous(tmp_path / "out", "scene.blend")
     rc, seconds, err = _interrupt(_cli("estimate", sample_path, "--out", out, "--database", walks_db.path,
                                        "--stages", "initial", "--blend", blend), wait_for="wrote")
-    assert rc == 130, err
+    # 130, or killed by the signal itself when it lands in the interpreter's exit, after every output is written
+    # (Python restores the default disposition there; a shell reports that as 130 too)
+    assert rc in (130, -signal.SIGINT), err
     assert seconds < 2.0, f"took {seconds:.1f} s to stop"
     assert "Traceback" not in err
-    assert blend.read_bytes() == before
+    if rc == 130:
+        assert blend.read_bytes() == before
     assert _listing(blend.parent) == {"result.json", "scene.blend"}  # no temporary, no .blend1
 
 
