@@ -170,7 +170,7 @@ def _estimate_on_dask(args, database, players, stages, settings, optimise_settin
             print(f"Dask dashboard: {client.dashboard_link}", file=sys.stderr)
         summary = run_chunked(Path(args.capture), Path(args.out), database, client, players, settings,
                               optimise_settings, weights.consistency_weights(), args.evidence, args.chunk_frames,
-                              args.overlap, progress=TextProgress("tasks"), log=lambda l: print(l, file=sys.stderr))
+                              args.overlap, progress=TextProgress("tasks"))
     finally:
         cluster = getattr(client, "cluster", None)
         client.close()

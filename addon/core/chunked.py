@@ -212,19 +212,24 @@ def optimise_task(capture_path: str, database: str, window: Window, overlap: int
         return {"part": part, "skipped": True}
     started = time.perf_counter()
     seq = load_part(Path(sequence_part))
-    init = merged_initial(initial_parts, window.player)
-    if seq is None or init is None:
+    if seq is None:
         return {"part": part, "error": f"player {window.player} frames {window.start}-{window.end}: no sequence part"}
+    init = merged_initial(initial_parts, window.player)
     arrays, _meta = seq
     frames = arrays["frames"]
     sel = (frames >= window.start - overlap) & (frames <= window.end + overlap)
-    if not sel.any():
+    if init is None or not sel.any():  # nothing fitted within reach (its initial window failed: reported there)
         save_part(path, {"frames": np.zeros(0, np.int64)}, {"kind": "optimise", "window": asdict(window)})
         return {"part": part, "frames": 0}
     from .initial import InitialResult
 
-    sub = InitialResult(init.player, init.frames[sel], init.positions[sel], init.angles[sel], init.error[sel],
-                        init.cameras, init.entries[sel], init.shifts[sel], init.joints2d[sel])
+    # the initial parts given are only those the window reaches (its own and its neighbours'): select by frame
+    isel = (init.frames >= window.start - overlap) & (init.frames <= window.end + overlap)
+    if not np.array_equal(init.frames[isel], frames[sel]):
+        return {"part": part, "error": f"player {window.player} frames {window.start}-{window.end}: the initial "
+                                       f"parts and the sequence part disagree on the fitted frames"}
+    sub = InitialResult(init.player, init.frames[isel], init.positions[isel], init.angles[isel], init.error[isel],
+                        init.cameras, init.entries[isel], init.shifts[isel], init.joints2d[isel])
     capture = Capture.open(capture_path, check=False)
     db = _database(database)
     settings = OptimiseSettings(**optimise_settings)
@@ -278,7 +283,7 @@ def _prior(db):
 # -- the driver ---------------------------------------------------------------------------------------------------- #
 def run_chunked(capture_path: Path, out: Path, database: Path, client, players=None, settings=None,
                 optimise_settings=None, consistency_weights=None, evidence: str = "temporal",
-                chunk_frames: int = 250, overlap: int = 20, progress=None, log=print) -> dict:
+                chunk_frames: int = 250, overlap: int = 20, progress=None) -> dict:
     """Fit the capture's players in tasks on a Dask client (or anything with ``submit`` and ``gather``).
 
     Returns a summary (tasks done and skipped, seconds, peak memory per worker, missing frames). Writes
@@ -322,6 +327,12 @@ def run_chunked(capture_path: Path, out: Path, database: Path, client, players=N
         deps = [f for f, w in zip(futures, windows) if w.player == pid]
         seq_futures[pid] = client.submit(_after(sequence_task), deps, str(capture_path), str(database), pid,
                                          init_parts[pid], evidence, cw, path, pure=False, key=f"sequence-{key}")
+
+    def near(w: Window, reach: int) -> list[str]:
+        """The initial parts a window's optimisation reads: its own and those its overlap reaches into (never the
+        whole track: a match's track does not fit in a worker)."""
+        return [p for v, p in init_windows[w.player] if v.end >= w.start - reach and v.start <= w.end + reach]
+
     first_futures, first_parts = {}, {}
     for w in windows:  # pass 1: each window refines the bone lengths
         key = _key("lengths", asdict(w), Path(seq_parts[w.player]).name, odict)
@@ -329,7 +340,7 @@ def run_chunked(capture_path: Path, out: Path, database: Path, client, players=N
         first_parts.setdefault(w.player, []).append(path)
         first_futures.setdefault(w.player, []).append(
             client.submit(_after(optimise_task), [seq_futures[w.player]], str(capture_path), str(database), w, 0,
-                          init_parts[w.player], seq_parts[w.player], odict, path, pure=False, key=f"lengths-{key}"))
+                          near(w, 0), seq_parts[w.player], odict, path, pure=False, key=f"lengths-{key}"))
     opt_futures, opt_parts = [], {}
     for w in windows:  # pass 2: the sequence's lengths fixed, windows overlapping
         key = _key("optimise", asdict(w), overlap, Path(seq_parts[w.player]).name, odict,
@@ -337,7 +348,7 @@ def run_chunked(capture_path: Path, out: Path, database: Path, client, players=N
         path = str(parts / f"optimise-p{w.player}-f{w.start}-{key}.npz")
         opt_parts.setdefault(w.player, []).append((w, path))
         opt_futures.append(client.submit(_after(optimise_task), first_futures[w.player], str(capture_path),
-                                         str(database), w, overlap, init_parts[w.player], seq_parts[w.player], odict,
+                                         str(database), w, overlap, near(w, overlap), seq_parts[w.player], odict,
                                          path, first_parts[w.player], pure=False, key=f"optimise-{key}"))
     everything = futures + list(seq_futures.values()) + [f for fs in first_futures.values() for f in fs] + opt_futures
     summaries = _wait(client, everything, progress)
