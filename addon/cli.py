@@ -1,5 +1,6 @@
 """Headless command line of Space-Time Pose.
 
+    .venv/bin/python -m addon.cli prepare --video cam_a=a.mp4 --video cam_b=b.mp4 --calibration cams.toml --out CAPTURE
     .venv/bin/python -m addon.cli check CAPTURE [--deep]
     .venv/bin/python -m addon.cli score GT.json RESULT.json [--json]
     .venv/bin/python -m addon.cli calibration IN OUT      (.toml / .yml / .xml / capture.json)
@@ -7,6 +8,7 @@
     .venv/bin/python -m addon.cli estimate CAPTURE --out RESULT.json --blend OUT.blend
     .venv/bin/python -m addon.cli export RESULT.json --format bvh|bvh-mixamo|fbx|glb --out DIR
     .venv/bin/python -m addon.cli flip RESULT.json --player 1 --frame 40 --legs
+    .venv/bin/python -m addon.cli overlay CAPTURE RESULT.json --out overlays [--frames 1,10-20]
     .venv/bin/python -m addon.cli demo [--out demo]
     blender -b --python addon/cli.py -- check CAPTURE
 
@@ -78,6 +80,98 @@ def cmd_calibration(args) -> int:
     cameras = read_calibration(args.input, args.units_to_metres)
     write_calibration(args.output, cameras)
     print(f"wrote {len(cameras)} cameras to {args.output}")
+    return 0
+
+
+def parse_videos(items: list[str]) -> dict[str, str]:
+    """--video CAM=PATH (or PATH, named after its file) as {camera: path}."""
+    videos = {}
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep:
+            path, name = item, Path(item).stem
+        if not name or not path:
+            raise SpacetimeError(f"--video takes CAMERA=PATH such as cam_left=left.mp4, not {item!r}")
+        if name in videos:
+            raise SpacetimeError(f"--video: camera {name!r} is given twice")
+        videos[name] = path
+    return videos
+
+
+def parse_frame_list(text: str | None, capture) -> list[int] | None:
+    """--frames 1,5,10-20 (None: every frame)."""
+    if text is None:
+        return None
+    frames = []
+    for part in text.split(","):
+        a, sep, b = part.strip().partition("-")
+        if not a.isdigit() or (sep and not b.isdigit()):
+            raise SpacetimeError(f"--frames takes frame numbers and ranges such as 1,5,10-20, not {text!r}")
+        lo, hi = int(a), int(b) if sep else int(a)
+        if hi < lo or hi - lo > 10_000_000:
+            raise SpacetimeError(f"--frames: {part!r} is not a range from low to high")
+        frames.extend(range(lo, hi + 1))
+    return sorted(set(frames))
+
+
+def cmd_prepare(args) -> int:
+    from .core.calibration_io import read_calibration
+    from .core.prepare import PrepareSettings, prepare
+
+    if not (math.isfinite(args.units_to_metres) and 1e-6 <= args.units_to_metres <= 1e6):
+        raise SpacetimeError(f"--units-to-metres must be a positive scale such as 0.001 (millimetres), "
+                             f"not {args.units_to_metres:g}")
+    if not 0 <= args.frame_start <= 1_000_000_000:
+        raise SpacetimeError(f"--frame-start must be from 0 to 1e9, not {args.frame_start}")
+    videos = parse_videos(args.video)
+    cameras = read_calibration(args.calibration, args.units_to_metres)
+    offsets = {}
+    for item in args.offset or []:
+        name, _sep, value = item.partition("=")
+        if not value.isdigit() or name not in videos:
+            raise SpacetimeError(f"--offset takes CAMERA=FRAMES for a camera given with --video, not {item!r}")
+        offsets[name] = int(value)
+    settings = PrepareSettings(segmenter=args.segmenter, frame_start=args.frame_start, frame_count=args.frames,
+                               fit_footage=args.fit_footage, fps=args.fps, copy_footage=not args.no_footage,
+                               frame_offsets=offsets)
+    report = prepare(videos, cameras, args.out, settings, progress=TextProgress(f"preparing {Path(args.out).name}"))
+    print(f"wrote {args.out}: {report['players']} player(s), {report['frames']} frames "
+          f"({args.frame_start}-{args.frame_start + report['frames'] - 1}) at {report['fps']:g} fps, "
+          f"{len(report['cameras'])} cameras; {report['merged_detections']} merged silhouettes labelled unknown (255)")
+    for pid, info in sorted(report["tracks"].items()):
+        print(f"  player {pid}: from frame {info['first_frame']}, seen alone in {info['frames_seen']} frames, "
+              f"by {', '.join(info['cameras'])}")
+    return 0
+
+
+def cmd_relabel(args) -> int:
+    from .core.capture import Capture
+    from .core.relabel import relabel
+
+    capture = Capture.open(args.capture)
+    cameras = [c.strip() for c in args.camera.split(",")] if args.camera else None
+    done = relabel(capture, args.source, args.target, parse_frame_list(args.frames, capture), cameras,
+                   progress=TextProgress("relabelling"))
+    print(f"player {args.source} -> {args.target} in {done['changed']} mask(s); the masks before are in {done['backup']}"
+          + (f"; player {args.source} is gone from the capture" if done["removed"] else ""))
+    print(f"refit the changed players: estimate {capture.root} --players "
+          f"{','.join(str(p) for p in done['players'] if p != args.source or not done['removed'])} --out ...")
+    return 0
+
+
+def cmd_overlay(args) -> int:
+    from .core.atomic import check_output
+    from .core.capture import Capture
+    from .core.joints import read_joints
+    from .core.overlay import write_overlays
+
+    capture = Capture.open(args.capture)
+    result = read_joints(args.result)
+    check_output(args.out, "--out", folder=True, protect=capture.root)
+    frames = parse_frame_list(args.frames, capture)
+    written = write_overlays(capture, result, args.out, frames, crop=args.crop,
+                             progress=TextProgress("drawing overlays"))
+    print(f"wrote {len(written)} overlay image(s) in {args.out} (<camera>/<frame>.png)")
     return 0
 
 
@@ -342,10 +436,12 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 EXAMPLES = """examples:
+  spacetime-pose prepare --video left=left.mp4 --video right=right.mp4 --calibration cams.qca.txt --out CAPTURE
   spacetime-pose check demo/capture --deep
   spacetime-pose estimate demo/capture --out result.json --blend result.blend
   spacetime-pose estimate CAPTURE --out result.json --players 3,7 --jobs 2
   spacetime-pose flip result.json --player 3 --frame 40 --legs
+  spacetime-pose overlay CAPTURE result.json --out overlays/ --frames 1,20-30 --crop
   spacetime-pose estimate CAPTURE --resume result.json --stages optimise --out refit.json
   spacetime-pose export result.json --format fbx --out exports/
   spacetime-pose calibration cameras.toml CAPTURE/capture.json
@@ -383,6 +479,46 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--units-to-metres", type=float, default=1.0,
                    help="scale of the input's translations to metres (0.001 for millimetres; default 1)")
     p.set_defaults(func=cmd_calibration)
+    p = sub.add_parser("prepare", help="make a capture from footage and a calibration: player masks and identities",
+                       description="Segment the players in each camera's footage, follow them across cameras and frames, "
+                                   "and write a capture folder (capture.json, masks/, footage/). Frame i of every video "
+                                   "(from 0) is capture frame FRAME_START + i.")
+    p.add_argument("--video", action="append", required=True, metavar="CAMERA=PATH",
+                   help="one camera's footage (a video, or a folder of numbered images); repeat per camera. The "
+                        "camera name is the calibration's (PATH alone: named after the file)")
+    p.add_argument("--calibration", required=True,
+                   help="the cameras: .toml, .yml/.yaml/.xml (OpenCV), .qca.txt (Qualisys) or a capture.json")
+    p.add_argument("--out", required=True, help="the capture folder to write (must not exist or be empty)")
+    p.add_argument("--segmenter", choices=["pitch", "person"], default="pitch",
+                   help="pitch: broadcast football (grass model, static background; default); person: footage "
+                        "without a pitch, with MediaPipe (pip install mediapipe==0.10.14)")
+    p.add_argument("--frame-start", type=int, default=1, help="capture frame number of each video's first frame (default 1)")
+    p.add_argument("--frames", type=int, default=None,
+                   help="use the first N frames of each video (default: all; the videos must then be equally long)")
+    p.add_argument("--offset", action="append", metavar="CAMERA=FRAMES",
+                   help="skip this many frames at the start of one camera's video, so that the videos start together")
+    p.add_argument("--fit-footage", choices=["pad", "crop"], default=None,
+                   help="bring footage a few pixels off the calibration's size to it (e.g. 1080 vs 1088 rows): pad "
+                        "repeats the last rows/columns, crop drops them; pixel (0, 0) stays")
+    p.add_argument("--fps", type=float, default=None, help="frame rate (default: the videos')")
+    p.add_argument("--units-to-metres", type=float, default=1.0,
+                   help="scale of the calibration's translations to metres (0.001 for millimetres; default 1)")
+    p.add_argument("--no-footage", action="store_true", help="do not copy the footage into the capture")
+    p.set_defaults(func=cmd_prepare)
+    p = sub.add_parser("relabel", help="fix identities in a capture's masks: give a player's pixels another id (or merge two)")
+    p.add_argument("capture", help="capture folder")
+    p.add_argument("--from", dest="source", type=int, required=True, help="the player id to change")
+    p.add_argument("--to", dest="target", type=int, required=True, help="the id it becomes (an existing id: a merge)")
+    p.add_argument("--frames", default=None, help="only these frames, such as 40-120 (default: every frame)")
+    p.add_argument("--camera", default=None, help="only these cameras, comma-separated (default: every camera)")
+    p.set_defaults(func=cmd_relabel)
+    p = sub.add_parser("overlay", help="draw fitted skeletons over every camera's footage (or masks) to judge a fit")
+    p.add_argument("capture", help="capture folder")
+    p.add_argument("result", help="result.json with the fitted players")
+    p.add_argument("--out", required=True, help="folder for <camera>/<frame>.png (made if missing)")
+    p.add_argument("--frames", default=None, help="frames to draw, such as 1,5,10-20 (default: every frame)")
+    p.add_argument("--crop", action="store_true", help="crop each image to the players, enlarged 3x")
+    p.set_defaults(func=cmd_overlay)
     p = sub.add_parser("estimate", help="fit the players of a capture and write result.json")
     p.add_argument("capture", help="capture folder (spacetime-capture/1)")
     p.add_argument("--out", required=True, help="result.json to write (atomically; never inside the capture's masks)")

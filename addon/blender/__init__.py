@@ -3,9 +3,10 @@ import atexit
 
 import bpy
 
-from . import database_ops, estimate_ops, operators, panels, properties
+from . import database_ops, estimate_ops, footage_ops, operators, panels, properties
 
-_CLASSES = properties.CLASSES + operators.CLASSES + database_ops.CLASSES + estimate_ops.CLASSES + panels.CLASSES
+_CLASSES = (properties.CLASSES + operators.CLASSES + database_ops.CLASSES + estimate_ops.CLASSES + footage_ops.CLASSES
+            + panels.CLASSES)
 _registered = False
 
 
@@ -14,6 +15,7 @@ def register():
     for cls in _CLASSES:
         bpy.utils.register_class(cls)
     properties.register_properties()
+    footage_ops.register_handlers()
     _registered = True
 
 
@@ -21,6 +23,7 @@ def unregister():
     global _registered
     if not _registered:
         return
+    footage_ops.unregister_handlers()
     properties.unregister_properties()
     for cls in reversed(_CLASSES):
         bpy.utils.unregister_class(cls)

@@ -62,13 +62,14 @@ class SPACETIME_OT_export_capture(bpy.types.Operator):
 
 
 class SPACETIME_OT_import_calibration(bpy.types.Operator, ImportHelper):
-    """Put a Pose2Sim/anipose TOML or OpenCV YAML/XML calibration onto the scene's cameras (matched by name)"""
+    """Put a Pose2Sim/anipose TOML, OpenCV YAML/XML or Qualisys .qca.txt calibration onto the scene's cameras
+    (matched by name), with each camera's resolution"""
 
     bl_idname = "spacetime.import_calibration"
     bl_label = "Import Calibration"
     bl_options = {"REGISTER", "UNDO"}
 
-    filter_glob: StringProperty(default="*.toml;*.yml;*.yaml;*.xml;*.json", options={"HIDDEN"})
+    filter_glob: StringProperty(default="*.toml;*.yml;*.yaml;*.xml;*.json;*.qca.txt", options={"HIDDEN"})
     units_to_metres: FloatProperty(name="Units to metres", default=1.0, min=1e-9,
                                    description="Scale of the file's translations (0.001 for millimetres, as anipose often writes)")
 
@@ -78,6 +79,11 @@ class SPACETIME_OT_import_calibration(bpy.types.Operator, ImportHelper):
         except SpacetimeError as exc:
             return _fail(self, exc)
         updated, created = scene_io.apply_calibration(context.scene, cameras)
+        scene = context.scene
+        if scene.camera is None and (updated or created):
+            scene.camera = scene.objects.get((updated + created)[0])
+        if scene.camera is not None and scene.camera.type == "CAMERA":
+            scene_io.use_camera_resolution(scene, scene.camera)  # the scene's frame is the camera's (portrait too)
         self.report({"INFO"}, f"Calibrated {len(updated)} cameras, created {len(created)}")
         return {"FINISHED"}
 

@@ -27,6 +27,7 @@ class SPACETIME_PT_capture(_SidebarPanel, bpy.types.Panel):
         layout = self.layout
         props = context.scene.spacetime
         layout.prop(props, "capture_path")
+        layout.operator("spacetime.capture_from_footage", icon="FILE_MOVIE")
         row = layout.row(align=True)
         row.operator("spacetime.import_capture", icon="IMPORT")
         row.operator("spacetime.export_capture", icon="EXPORT")
@@ -142,6 +143,9 @@ class SPACETIME_PT_review(_SidebarPanel, bpy.types.Panel):
             op.filepath, op.player, op.limbs = props.result_path, str(player), limbs
         layout.operator("spacetime.reoptimise_segment", icon="FILE_REFRESH").player = str(player)
         layout.operator("spacetime.overlays", icon="IMAGE_DATA")
+        layout.prop(props, "show_overlay", icon="OVERLAY")
+        op = layout.operator("spacetime.relabel_player", icon="SORTBYEXT")
+        op.source = player
         armatures = [o for o in bpy.data.objects if o.type == "ARMATURE" and o.get("spacetime_player")]
         for obj in armatures:
             action = obj.animation_data.action.name if obj.animation_data and obj.animation_data.action else "no action"

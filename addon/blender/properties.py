@@ -55,6 +55,9 @@ class SpacetimeSceneProps(bpy.types.PropertyGroup):
     iterations: IntProperty(name="Iterations", default=_O.iterations, min=0, max=100,
                             description="Levenberg-Marquardt iterations of the optimisation over the whole sequence")
     result_path: StringProperty(name="Result", subtype="FILE_PATH", description="result.json of the fitted players")
+    show_overlay: bpy.props.BoolProperty(name="Skeleton Overlay", default=True,
+                                         description="Draw the result's skeletons in the viewport at the current frame "
+                                                     "(look through a camera to see them over its footage)")
     players: CollectionProperty(type=SpacetimePlayer)
     active_player: IntProperty(name="Active player", default=0)
 

@@ -225,19 +225,31 @@ def import_capture(scene: bpy.types.Scene, path: str | os.PathLike, show_masks: 
         use_camera_resolution(scene, objects[0])
         if scene.camera is None:
             scene.camera = objects[0]
-        props = scene.spacetime
-        props.capture_path = str(capture.root)
-        known = {p.player_id for p in props.players}
-        for player in capture.players:
-            if player.id not in known:
-                item = props.players.add()
-                item.player_id = player.id
-                item.mask_label = player.id
-                item.name = player.name
-                item.color = _player_colour(player.id)
+        scene.spacetime.capture_path = str(capture.root)
+        sync_players(scene, capture, keep_others=True)
         return objects
     finally:
         capture.close()
+
+
+def sync_players(scene: bpy.types.Scene, capture: Capture, keep_others: bool = False) -> None:
+    """The Players list of the Capture panel after the capture's players (new ones added; ones the capture no
+    longer has removed, unless ``keep_others``)."""
+    props = scene.spacetime
+    ids = {p.id for p in capture.players}
+    if not keep_others:
+        for i in reversed(range(len(props.players))):
+            if props.players[i].player_id not in ids:
+                props.players.remove(i)
+        props.active_player = min(props.active_player, max(len(props.players) - 1, 0))
+    known = {p.player_id for p in props.players}
+    for player in capture.players:
+        if player.id not in known:
+            item = props.players.add()
+            item.player_id = player.id
+            item.mask_label = player.id
+            item.name = player.name
+            item.color = _player_colour(player.id)
 
 
 def _player_colour(pid: int) -> tuple[float, float, float, float]:

@@ -11,6 +11,11 @@
   (3x3) or ``rvec``, with ``T`` / ``tvec``. A file written by OpenCV's
   single-camera calibration sample (those keys at the top level) reads as one
   camera named after the file.
+* Qualisys ``.qca.txt`` (QTM's calibration export, an XML file): ``<cameras>/<camera serial=...>`` with
+  ``fov_video`` (the video sensor window), ``intrinsic`` (focal lengths, centre point and distortion in QTM's
+  1/64-pixel units) and ``transform`` (the camera's position in millimetres and its orientation in the world).
+  QTM's camera looks down its -Z axis with +Y up; the conversion to OpenCV's frame is the same as Pose2Sim's.
+  Only video cameras are read (marker-only cameras have no footage).
 """
 from __future__ import annotations
 
@@ -226,9 +231,74 @@ def write_opencv(path: str | os.PathLike, cameras: list[Camera]) -> None:
         fs.release()
 
 
-def read_calibration(path: str | os.PathLike, units_to_metres: float = 1.0) -> list[Camera]:
-    """Read a calibration by extension: .toml (Pose2Sim/anipose), .yml/.yaml/.xml (OpenCV), .json (capture.json)."""
+QCA_UNITS = 64.0  # QTM stores intrinsics in 1/64 pixel
+VIDEO_MODELS = ("none", "")  # besides models named "... Video" (Miqus Video): QTM's exports of video-only rigs
+
+
+def _qca_float(node, key: str, where: str) -> float:
+    value = node.get(key)
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise CaptureError(f"{where}: {node.tag} needs a number in {key}, not {value!r}") from None
+    if not math.isfinite(number):
+        raise CaptureError(f"{where}: {node.tag} {key} is {value}")
+    return number
+
+
+def read_qualisys(path: str | os.PathLike, units_to_metres: float = 0.001) -> list[Camera]:
+    """Cameras of a Qualisys .qca.txt calibration (positions in mm: ``units_to_metres`` 0.001 by default)."""
+    import xml.etree.ElementTree as ET
+
     path = Path(path)
+    if not path.is_file():
+        raise CaptureError(f"calibration file {path} does not exist")
+    try:
+        root = ET.fromstring(path.read_bytes())
+    except ET.ParseError as exc:
+        raise CaptureError(f"{path} is not a Qualisys calibration (.qca.txt is XML): {exc}") from None
+    nodes = root.findall("cameras/camera") if root.tag == "calibration" else root.findall(".//calibration/cameras/camera")
+    if not nodes:
+        raise CaptureError(f"{path}: no <calibration><cameras><camera> elements: not a Qualisys .qca.txt")
+    flip = np.diag([1.0, -1.0, -1.0])  # QTM camera (x right, y up, looking down -z) to OpenCV (y down, z forward)
+    cameras = []
+    for i, node in enumerate(nodes):
+        name = (node.get("serial") or f"camera_{i + 1}").strip()
+        where = f"{path}: camera {name}"
+        model = (node.get("model") or "").lower()
+        if node.get("active", "1") == "0" or not ("video" in model or model in VIDEO_MODELS):
+            continue
+        fov, intrinsic, transform = node.find("fov_video"), node.find("intrinsic"), node.find("transform")
+        if fov is None or intrinsic is None or transform is None:
+            raise CaptureError(f"{where}: needs fov_video, intrinsic and transform elements")
+        left, top = _qca_float(fov, "left", where), _qca_float(fov, "top", where)
+        width = _qca_float(fov, "right", where) - left + 1
+        height = _qca_float(fov, "bottom", where) - top + 1
+        f = [_qca_float(intrinsic, k, where) / QCA_UNITS for k in ("focalLengthU", "focalLengthV")]
+        c = [_qca_float(intrinsic, "centerPointU", where) / QCA_UNITS - left,
+             _qca_float(intrinsic, "centerPointV", where) / QCA_UNITS - top]
+        dist = [_qca_float(intrinsic, k, where) / QCA_UNITS if intrinsic.get(k) is not None else 0.0
+                for k in ("radialDistortion1", "radialDistortion2", "tangentalDistortion1", "tangentalDistortion2",
+                          "radialDistortion3")]
+        position = np.array([_qca_float(transform, k, where) for k in ("x", "y", "z")]) * units_to_metres
+        M = np.array([[_qca_float(transform, f"r{a}{b}", where) for b in (1, 2, 3)] for a in (1, 2, 3)])
+        if not np.allclose(M @ M.T, np.eye(3), atol=1e-4):
+            raise CaptureError(f"{where}: the transform's r11..r33 are not a rotation")
+        # the rows r1., r2., r3. are the camera's axes in world coordinates: world to QTM camera is M (X - C)
+        R = flip @ M
+        K = [[f[0], 0.0, c[0]], [0.0, f[1], c[1]], [0.0, 0.0, 1.0]]
+        cameras.append(_camera(name, width, height, K, dist, R, -R @ position, where))
+    if not cameras:
+        raise CaptureError(f"{path}: no active video camera (marker cameras have no footage to fit)")
+    return cameras
+
+
+def read_calibration(path: str | os.PathLike, units_to_metres: float = 1.0) -> list[Camera]:
+    """Read a calibration by extension: .toml (Pose2Sim/anipose), .yml/.yaml/.xml (OpenCV), .qca.txt (Qualisys,
+    millimetres: ``units_to_metres`` scales metres, so 1 keeps QTM's mm as mm * 0.001), .json (capture.json)."""
+    path = Path(path)
+    if path.name.lower().endswith(".qca.txt") or path.name.lower().endswith(".qca"):
+        return read_qualisys(path, 0.001 * units_to_metres)
     suffix = path.suffix.lower()
     if suffix == ".toml":
         return read_toml(path, units_to_metres)
@@ -238,7 +308,7 @@ def read_calibration(path: str | os.PathLike, units_to_metres: float = 1.0) -> l
         from .capture import Capture
 
         return Capture.open(path.parent if path.name == "capture.json" else path).cameras
-    raise CaptureError(f"{path}: unknown calibration format (use .toml, .yml, .yaml, .xml or capture.json)")
+    raise CaptureError(f"{path}: unknown calibration format (use .toml, .yml, .yaml, .xml, .qca.txt or capture.json)")
 
 
 def write_calibration(path: str | os.PathLike, cameras: list[Camera]) -> None:

@@ -1,0 +1,310 @@
+"""From footage to a capture inside Blender, fixing identities, and the live skeleton overlay.
+
+* New Capture from Footage: ``core.prepare`` run as a modal operator (a few frames per timer tick, progress in the
+  status bar, Esc cancels and leaves nothing behind), then the capture is imported.
+* Relabel Player: ``core.relabel`` (reassign or merge ids in the masks, with a backup), then optionally a new
+  estimate of the players that changed, merged into the scene's result.
+* Skeleton overlay: a viewport draw handler that draws the loaded result's skeletons at the current frame in
+  world space, so that looking through a camera shows them over its footage background while scrubbing.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
+
+from ..core.errors import SpacetimeError
+from . import scene_io
+
+VIDEO_GLOBS = (".mp4", ".mov", ".avi", ".mkv", ".m4v", ".webm", ".mts", ".mpg", ".mpeg")
+
+
+def videos_in(folder: Path, cameras) -> dict[str, Path]:
+    """Each calibrated camera's video in ``folder``, named after the camera (cam_left.mp4, or a cam_left/ folder of
+    frames)."""
+    videos, missing = {}, []
+    for cam in cameras:
+        found = [folder / f"{cam.name}{ext}" for ext in VIDEO_GLOBS if (folder / f"{cam.name}{ext}").is_file()]
+        if not found and (folder / cam.name).is_dir():
+            found = [folder / cam.name]
+        if found:
+            videos[cam.name] = found[0]
+        else:
+            missing.append(cam.name)
+    if missing and len(videos) < 2:
+        raise SpacetimeError(f"{folder}: no video named after the calibration's camera(s) {', '.join(missing)} "
+                             f"(expected e.g. {missing[0]}.mp4)")
+    return videos
+
+
+class SPACETIME_OT_capture_from_footage(bpy.types.Operator):
+    """Segment and track the players in each camera's footage and write a capture folder, then import it
+    (Esc cancels; nothing is written until the capture is complete)"""
+
+    bl_idname = "spacetime.capture_from_footage"
+    bl_label = "New Capture from Footage"
+    bl_options = {"REGISTER"}
+
+    footage_directory: StringProperty(name="Footage folder", subtype="DIR_PATH",
+                                      description="Folder with one video per camera, named after the calibration's cameras")
+    calibration: StringProperty(name="Calibration", subtype="FILE_PATH",
+                                description="Calibration file: .toml, .yml/.yaml/.xml, .qca.txt or capture.json")
+    directory: StringProperty(name="Capture folder", subtype="DIR_PATH", description="New capture folder to write")
+    segmenter: EnumProperty(name="Segmenter", items=[("pitch", "Pitch", "Broadcast football: grass model, static background"),
+                                                     ("person", "Person", "Footage without a pitch (needs mediapipe)")])
+    fit_footage: EnumProperty(name="Footage size", items=[("EXACT", "Must match", "Footage must have the calibration's size"),
+                                                          ("pad", "Pad", "Repeat the last rows/columns up to the calibration's size"),
+                                                          ("crop", "Crop", "Drop rows/columns beyond the calibration's size")])
+    frame_start: IntProperty(name="First frame", default=1, min=0, description="Capture frame number of each video's first frame")
+    units_to_metres: bpy.props.FloatProperty(name="Units to metres", default=1.0, min=1e-6,
+                                             description="Scale of the calibration's translations (0.001: millimetres)")
+
+    def _start(self):
+        from ..core.calibration_io import read_calibration
+        from ..core.prepare import PrepareSettings, prepare_steps
+
+        if not self.calibration or not self.footage_directory or not self.directory:
+            raise SpacetimeError("New Capture from Footage needs a footage folder, a calibration file and a capture folder")
+        cameras = read_calibration(bpy.path.abspath(self.calibration), self.units_to_metres)
+        videos = videos_in(Path(bpy.path.abspath(self.footage_directory)), cameras)
+        self._out = Path(bpy.path.abspath(self.directory).rstrip("/\\"))
+        settings = PrepareSettings(segmenter=self.segmenter, frame_start=self.frame_start,
+                                   fit_footage=None if self.fit_footage == "EXACT" else self.fit_footage)
+        self._report = {}
+        self._steps = prepare_steps(videos, cameras, self._out, settings, self._report)
+        self._done, self._total = next(self._steps)
+        self._started = time.perf_counter()
+
+    def _advance(self, budget_s: float) -> bool:
+        """Run steps for about ``budget_s``; True when the capture is written."""
+        until = time.perf_counter() + budget_s
+        for self._done, self._total in self._steps:  # the generator ends once the capture is in place
+            if time.perf_counter() > until:
+                return False
+        return True
+
+    def _finish(self, context):
+        scene_io.import_capture(context.scene, self._out, show_masks=True)
+        self.report({"INFO"}, f"Wrote and imported {self._out}: {self._report.get('players', 0)} player(s), "
+                              f"{self._report.get('frames', 0)} frames")
+
+    def execute(self, context):
+        try:
+            self._start()
+            self._advance(float("inf"))
+            self._finish(context)
+        except SpacetimeError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+    def invoke(self, context, event):
+        if context.window is None or bpy.app.background:
+            return self.execute(context)
+        try:
+            self._start()
+        except SpacetimeError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.05, window=context.window)
+        wm.progress_begin(0, max(self._total, 1))
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def _close(self, context):
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        context.workspace.status_text_set(None)
+
+    def modal(self, context, event):
+        if event.type == "ESC":
+            self._steps.close()  # the generator removes its staging folder
+            self._close(context)
+            self.report({"WARNING"}, "Cancelled: no capture was written")
+            return {"CANCELLED"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        try:
+            finished = self._advance(0.1)
+            if finished:
+                self._close(context)
+                self._finish(context)
+                return {"FINISHED"}
+        except SpacetimeError as exc:
+            self._close(context)
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        context.window_manager.progress_update(self._done)
+        elapsed = time.perf_counter() - self._started
+        eta = elapsed / max(self._done, 1) * (self._total - self._done)
+        context.workspace.status_text_set(f"Space-Time Pose: preparing {self._out.name}, {self._done}/{self._total}, "
+                                          f"ETA {eta:.0f} s (Esc cancels)")
+        return {"RUNNING_MODAL"}
+
+
+class SPACETIME_OT_relabel_player(bpy.types.Operator):
+    """Give one player's mask pixels another id (reassign a track, or merge two): the changed masks are backed up
+    in the capture's .history folder"""
+
+    bl_idname = "spacetime.relabel_player"
+    bl_label = "Relabel Player"
+    bl_options = {"REGISTER"}
+
+    source: IntProperty(name="From id", default=2, min=1, max=65534, description="The id to change")
+    target: IntProperty(name="To id", default=1, min=1, max=65534, description="The id it becomes (an existing id merges)")
+    from_current_frame: BoolProperty(name="From this frame on", default=False,
+                                     description="Only the current frame and the ones after it (an identity swap)")
+    camera: StringProperty(name="Camera", default="", description="Only this capture camera (empty: every camera)")
+    rerun: BoolProperty(name="Re-estimate", default=True,
+                        description="Fit the changed players again and put them into the scene's result")
+
+    def invoke(self, context, event):
+        return context.window_manager.invoke_props_dialog(self)
+
+    def execute(self, context):
+        from ..core.capture import Capture
+        from ..core.relabel import relabel
+
+        props = context.scene.spacetime
+        try:
+            if not props.capture_path:
+                raise SpacetimeError("Choose the capture folder in the Capture panel (or Import Capture) first")
+            capture = Capture.open(bpy.path.abspath(props.capture_path))
+            frames = range(max(context.scene.frame_current, capture.frame_start), capture.frame_end + 1) \
+                if self.from_current_frame else None
+            done = relabel(capture, self.source, self.target, frames, [self.camera] if self.camera else None)
+            scene_io.sync_players(context.scene, capture)
+            for obj in scene_io.scene_cameras(context.scene):  # the mask backgrounds show the new labels
+                for bg in obj.data.background_images:
+                    if bg.image is not None:
+                        bg.image.reload()
+            message = f"Relabelled {done['changed']} mask(s): player {self.source} -> {self.target}"
+            if self.rerun and props.result_path:
+                message += "; " + self._rerun(context, capture, done)
+        except SpacetimeError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, message)
+        return {"FINISHED"}
+
+    def _rerun(self, context, capture, done) -> str:
+        from ..core.pipeline import estimate, to_joints_file
+        from ..core.database import PoseDatabase
+        from ..core.initial import InitialSettings
+        from ..core.relabel import replace_players
+        from .database_ops import database_path
+        from .estimate_ops import load_result
+
+        props = context.scene.spacetime
+        present = {p.id for p in capture.players}
+        ids = [pid for pid in done["players"] if pid in present]
+        db_path = database_path(context)
+        started = time.perf_counter()
+        warnings = []
+        results = estimate(capture, PoseDatabase.load(db_path), ids, ("initial", "consistency", "optimise"),
+                           InitialSettings(window=props.window, hypotheses=props.hypotheses), warnings=warnings)
+        fitted = to_joints_file(results, InitialSettings(window=props.window, hypotheses=props.hypotheses), db_path,
+                                time.perf_counter() - started, capture.fps)
+        removed = [pid for pid in done["players"] if pid not in present or str(pid) not in results]
+        path = Path(bpy.path.abspath(props.result_path))
+        replace_players(path, fitted, removed)
+        load_result(context.scene, path)
+        for line in warnings:
+            self.report({"WARNING"}, line)
+        return f"re-estimated player(s) {', '.join(map(str, sorted(results)))} into {path.name}"
+
+
+# --------------------------------------------------------------------------- #
+# The live skeleton overlay
+# --------------------------------------------------------------------------- #
+_overlay = {"handle": None, "path": None, "stamp": None, "joints": None}
+
+
+def _result_joints(scene):
+    """The scene's result, read again only when the file changes."""
+    from ..core.joints import read_joints
+
+    path = bpy.path.abspath(scene.spacetime.result_path) if scene.spacetime.result_path else ""
+    if not path or not Path(path).is_file():
+        return None
+    stamp = Path(path).stat().st_mtime_ns
+    if _overlay["path"] != path or _overlay["stamp"] != stamp:
+        try:
+            _overlay["joints"] = read_joints(path)
+        except SpacetimeError:
+            _overlay["joints"] = None
+        _overlay["path"], _overlay["stamp"] = path, stamp
+    return _overlay["joints"]
+
+
+def draw_skeletons(scene, width: float = 2.0) -> int:
+    """Draw the result's skeletons at the scene's frame with the current GPU matrices; returns the lines drawn."""
+    import gpu
+    from gpu_extras.batch import batch_for_shader
+
+    from ..core.overlay import skeleton_segments
+
+    joints = _result_joints(scene)
+    if joints is None:
+        return 0
+    shader = gpu.shader.from_builtin("POLYLINE_UNIFORM_COLOR")  # wide lines (UNIFORM_COLOR's are deprecated)
+    gpu.state.depth_test_set("NONE")  # over the footage background and the armatures
+    gpu.state.blend_set("ALPHA")
+    _x, _y, vw, vh = gpu.state.viewport_get()
+    shader.uniform_float("viewportSize", (float(vw), float(vh)))
+    shader.uniform_float("lineWidth", width)
+    drawn = 0
+    for colour, points in skeleton_segments(joints, scene.frame_current).items():
+        batch = batch_for_shader(shader, "LINES", {"pos": [tuple(p) for p in points]})
+        shader.uniform_float("color", (*[c / 255 for c in colour], 1.0))
+        batch.draw(shader)
+        drawn += len(points) // 2
+    gpu.state.blend_set("NONE")
+    return drawn
+
+
+def _draw_callback():
+    scene = bpy.context.scene
+    if scene is not None and getattr(scene, "spacetime", None) is not None and scene.spacetime.show_overlay:
+        draw_skeletons(scene)
+
+
+def overlay_on() -> None:
+    if _overlay["handle"] is None:
+        _overlay["handle"] = bpy.types.SpaceView3D.draw_handler_add(_draw_callback, (), "WINDOW", "POST_VIEW")
+
+
+def overlay_off() -> None:
+    if _overlay["handle"] is not None:
+        bpy.types.SpaceView3D.draw_handler_remove(_overlay["handle"], "WINDOW")
+        _overlay["handle"] = None
+
+
+@bpy.app.handlers.persistent
+def follow_camera_resolution(scene, _depsgraph=None):
+    """Blender has one render size per scene: make it the active camera's, so a portrait camera shows its frame."""
+    camera = scene.camera
+    if camera is None or camera.type != "CAMERA" or getattr(camera.data, "spacetime", None) is None:
+        return
+    props = camera.data.spacetime
+    if props.width and props.height and (scene.render.resolution_x, scene.render.resolution_y) != (props.width, props.height):
+        scene_io.use_camera_resolution(scene, camera)
+
+
+CLASSES = (SPACETIME_OT_capture_from_footage, SPACETIME_OT_relabel_player)
+
+
+def register_handlers() -> None:
+    overlay_on()
+    if follow_camera_resolution not in bpy.app.handlers.depsgraph_update_post:
+        bpy.app.handlers.depsgraph_update_post.append(follow_camera_resolution)
+
+
+def unregister_handlers() -> None:
+    overlay_off()
+    if follow_camera_resolution in bpy.app.handlers.depsgraph_update_post:
+        bpy.app.handlers.depsgraph_update_post.remove(follow_camera_resolution)

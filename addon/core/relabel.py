@@ -1,0 +1,97 @@
+"""Fix identities in a capture's masks: give one player's pixels another id (reassign, or merge two tracks).
+
+The masks that change are copied first to ``<capture>/.history/relabel-<n>/<camera>/<frame>.png`` (with the
+capture.json before), so every edit can be undone by copying them back. capture.json's player list follows: an id
+that no mask holds any more leaves it, a new one joins it.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from . import atomic
+from .capture import Capture, Player
+from .errors import SpacetimeError
+
+
+def relabel(capture: Capture, source: int, target: int, frames=None, cameras=None, progress=None) -> dict:
+    """Pixels labelled ``source`` become ``target`` in the chosen frames and cameras (default: all).
+
+    Returns {"changed": number of mask files rewritten, "players": the ids whose silhouettes changed,
+    "backup": the history folder, "removed": True when ``source`` no longer appears anywhere}.
+    """
+    top = 65535
+    for name, value in (("--from", source), ("--to", target)):
+        if not isinstance(value, (int, np.integer)) or not 1 <= value < top:
+            raise SpacetimeError(f"{name} must be a player id from 1 to 65534, not {value!r}")
+    if source == target:
+        raise SpacetimeError(f"--from and --to are both {source}: nothing to change")
+    known = {p.id for p in capture.players}
+    if source not in known:
+        raise SpacetimeError(f"player {source} is not in {capture.root / 'capture.json'} (players: "
+                             f"{', '.join(map(str, sorted(known))) or 'none'})")
+    frames = list(capture.frames) if frames is None else list(frames)
+    outside = [f for f in frames if f not in capture.frames]
+    if outside:
+        raise SpacetimeError(f"frame {outside[0]} is outside the capture's {capture.frame_start}-{capture.frame_end}")
+    names = capture.camera_names if cameras is None else list(cameras)
+    unknown = [c for c in names if c not in capture.camera_names]
+    if unknown:
+        raise SpacetimeError(f"camera {unknown[0]!r} is not in the capture (it has {', '.join(capture.camera_names)})")
+    history = capture.root / ".history"
+    n = 1
+    while (history / f"relabel-{n}").exists():
+        n += 1
+    backup = history / f"relabel-{n}"
+    changed = 0
+    total = len(frames) * len(names)
+    for c, cam in enumerate(names):
+        for i, frame in enumerate(frames):
+            labels = capture.read_mask(cam, frame)
+            hit = labels == source
+            if hit.any():
+                path = capture.mask_path(cam, frame)
+                (backup / cam).mkdir(parents=True, exist_ok=True)
+                shutil.copy2(path, backup / cam / path.name)
+                labels[hit] = target
+                capture.write_mask(cam, frame, labels)
+                changed += 1
+            if progress:
+                progress(c * len(frames) + i + 1, total)
+    if not changed:
+        raise SpacetimeError(f"player {source} has no pixels in the chosen frames and cameras: nothing changed")
+    remains = any((capture.read_mask(cam, f) == source).any() for cam in capture.camera_names for f in capture.frames)
+    players = [p for p in capture.players if p.id != source or remains]
+    if target not in {p.id for p in players}:
+        players.append(Player(target, f"player_{target}"))
+    shutil.copy2(capture.root / "capture.json", backup / "capture.json")
+    capture.players = sorted(players, key=lambda p: p.id)
+    data = capture.to_dict()
+    Capture.from_dict(capture.root, json.loads(json.dumps(data)))  # must read back
+    atomic.write_json(capture.root / "capture.json", data)
+    return {"changed": changed, "players": sorted({source, target}), "backup": backup, "removed": not remains}
+
+
+def replace_players(result_path: Path, fitted, removed: list[int] = ()):
+    """Put the players of ``fitted`` (a JointsFile) into the result at ``result_path``, keeping its other players;
+    players in ``removed`` leave it. The result before is kept as <name>.before-relabel-<n>.json."""
+    from .joints import JointsFile, read_joints, write_joints
+
+    result_path = Path(result_path)
+    if result_path.is_file():
+        old = read_joints(result_path)
+        n = 1
+        while (backup := result_path.with_name(f"{result_path.stem}.before-relabel-{n}.json")).exists():
+            n += 1
+        shutil.copy2(result_path, backup)
+        players = {k: v for k, v in old.players.items() if int(k) not in set(removed)}
+        extra = dict(old.extra)
+        extra.pop("stages", None)  # per-stage copies of the replaced players would be stale
+    else:
+        players, extra = {}, dict(fitted.extra)
+    players.update(fitted.players)
+    write_joints(result_path, JointsFile(dict(sorted(players.items(), key=lambda kv: int(kv[0]))), extra=extra))
+    return result_path

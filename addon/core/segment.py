@@ -1,0 +1,269 @@
+"""Player silhouettes from broadcast footage of a static camera: the ``pitch`` segmenter.
+
+Two models, learned per camera from the footage itself:
+
+- the *grass colour*: a Gaussian over brightness-free chromaticity (r, g) = (R, G) / (R + G + B), fitted around the
+  dominant colour of the frames. Mowing stripes and shade change the brightness of grass, not its chromaticity, so
+  one model covers both;
+- the *static background*: per pixel, the median of sampled frames. Where a player stands on a pixel in most of the
+  samples (a jump, a player who barely moves) the plain median is the player, so a pixel whose median is not grass
+  but that shows grass in some samples takes the median of those grass samples instead.
+
+A pixel is foreground when it differs from the static background (hysteresis: weak differences count where they
+touch strong ones, which keeps a silhouette's edge without the compression noise of the grass) and is not
+grass-coloured (which drops shadows and the grass itself). Line markings, boards, scoreboards and the crowd's
+stands are part of the static background, so they drop out, and a player crossing a line keeps every pixel that
+differs from it. Pixels whose background was never seen (not grass in any sample and not a white line) fall back to
+the grass model alone.
+
+Connected pieces close to each other are grouped (a sock on a white line can split a leg), and :func:`detections`
+keeps the groups whose size fits a player standing where the group touches the pitch, which the calibration gives.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .camera import Camera
+
+PLAYER_HEIGHT_M = 1.8
+ALPHA = 0.4
+LINE_WIDTH_PX = 5  # pitch markings up to this wide are background even where no sample shows grass
+
+
+@dataclass
+class GrassModel:
+    mean: np.ndarray  # (2,) chromaticity (r, g)
+    inv_cov: np.ndarray  # (2, 2)
+    limit: float = 16.0  # squared Mahalanobis distance: 4 standard deviations
+
+    def distance(self, rgb: np.ndarray) -> np.ndarray:
+        """Squared Mahalanobis distance of each pixel's chromaticity from the grass colour."""
+        x = rgb.astype(np.float32)
+        total = x.sum(axis=-1) + 1.0
+        d0 = x[..., 0] / total - np.float32(self.mean[0])
+        d1 = x[..., 1] / total - np.float32(self.mean[1])
+        a, b, c = (np.float32(v) for v in (self.inv_cov[0, 0], self.inv_cov[0, 1], self.inv_cov[1, 1]))
+        return a * d0 * d0 + 2 * b * d0 * d1 + c * d1 * d1
+
+    def is_grass(self, rgb: np.ndarray) -> np.ndarray:
+        # very dark pixels have no reliable chromaticity (black boots, shadowed shorts): never grass
+        return (self.distance(rgb) < self.limit) & (rgb.max(axis=-1) > 24)
+
+
+def fit_grass(samples: np.ndarray) -> GrassModel:
+    """The grass colour of RGB frames (..., 3): the dominant chromaticity, refined on the pixels near it."""
+    from .errors import CaptureError
+
+    pixels = samples.reshape(-1, 3)
+    if len(pixels) > 400_000:  # the model has 5 numbers: a regular subsample is plenty
+        pixels = pixels[:: len(pixels) // 400_000]
+    x = pixels.astype(np.float64)
+    total = x.sum(axis=1) + 1.0
+    chroma = np.stack([x[:, 0] / total, x[:, 1] / total], axis=1)
+    bright = pixels.max(axis=1) > 24
+    chroma = chroma[bright]
+    if len(chroma) < 100:
+        raise CaptureError("the footage is black: no grass colour to learn")
+    # start from the mode of a coarse histogram (robust to a crowd or boards filling part of the frame)
+    hist, ex, ey = np.histogram2d(chroma[:, 0], chroma[:, 1], bins=64, range=[[0, 1], [0, 1]])
+    i, j = np.unravel_index(np.argmax(hist), hist.shape)
+    mean = np.array([(ex[i] + ex[i + 1]) / 2, (ey[j] + ey[j + 1]) / 2])
+    cov = np.diag([0.01 ** 2, 0.01 ** 2])
+    for _ in range(6):
+        d = chroma - mean
+        inv = np.linalg.inv(cov)
+        near = np.einsum("ni,ij,nj->n", d, inv, d) < 9.0
+        if near.sum() < 50:
+            break
+        mean = chroma[near].mean(axis=0)
+        cov = np.cov(chroma[near].T) + np.eye(2) * 1e-6
+    share = float(near.mean())
+    if share < 0.2:
+        raise CaptureError(f"the footage has no dominant grass colour (the most common colour covers {100 * share:.0f} % "
+                           f"of the frame): use --segmenter person for footage without a pitch")
+    # the refinement's 3-sigma core underestimates the spread of the whole grass distribution
+    return GrassModel(mean, np.linalg.inv(cov * 1.5))
+
+
+@dataclass
+class Background:
+    """The static background of one camera and what its pixels are."""
+    image: np.ndarray  # (H, W, 3) uint8
+    grass: GrassModel
+    unseen: np.ndarray  # (H, W) bool: never grass and not a line: a region whose background no sample showed
+    low: int = 12  # weak / strong colour differences (0-255, largest channel) of the hysteresis
+    high: int = 30
+
+
+def learn_background(samples: np.ndarray, grass: GrassModel | None = None) -> Background:
+    """The background from RGB samples (S, H, W, 3) uint8 of one static camera, spread over the shot."""
+    grass = grass or fit_grass(samples[:: max(1, len(samples) // 5)])
+    n = len(samples)
+    median = np.partition(samples, n // 2, axis=0)[n // 2]
+    suspicious = ~grass.is_grass(median)
+    ys, xs = np.nonzero(suspicious)
+    image = median.copy()
+    unseen = np.zeros(suspicious.shape, bool)
+    if len(ys):
+        values = samples[:, ys, xs]  # (S, P, 3)
+        grassy = grass.is_grass(values)  # (S, P)
+        count = grassy.sum(axis=0)
+        seen = count >= max(2, n // 8)
+        if seen.any():
+            v = values[:, seen].astype(np.float32)
+            v[~grassy[:, seen]] = np.nan
+            image[ys[seen], xs[seen]] = np.rint(np.nanmedian(v, axis=0)).astype(np.uint8)
+        # Never grass in any sample: a line marking, a board, the stands, or a player who stays on the pixel.
+        # Markings are white, and the edges of lines (white blurred into green) are thin; what is neither has no
+        # background seen, and the grass model alone decides there.
+        import cv2
+
+        m = median[ys, xs].astype(np.int16)
+        white = (m.min(axis=1) > 110) & (m.max(axis=1) - m.min(axis=1) < 70)  # markings are white (or nearly)
+        static = np.zeros(suspicious.shape, np.uint8)
+        static[ys[~seen & ~white], xs[~seen & ~white]] = 1
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (LINE_WIDTH_PX + 2, LINE_WIDTH_PX + 2))
+        unseen = cv2.morphologyEx(static, cv2.MORPH_OPEN, kernel).astype(bool)
+    return Background(image, grass, unseen)
+
+
+def foreground(background: Background, frame: np.ndarray) -> np.ndarray:
+    """Boolean (H, W) foreground of one RGB frame."""
+    import cv2
+
+    b0, b1, b2 = cv2.split(cv2.absdiff(frame, background.image))
+    diff = cv2.max(cv2.max(b0, b1), b2)  # the largest channel (numpy's max over the last axis is 10x slower)
+    weak = diff > background.low
+    # grass-coloured differences are shade and compression on the grass, not players
+    candidates = np.flatnonzero(weak)
+    if len(candidates):
+        flat = frame.reshape(-1, 3)
+        weak.reshape(-1)[candidates[background.grass.is_grass(flat[candidates])]] = False
+    if background.unseen.any():
+        ys, xs = np.nonzero(background.unseen)
+        weak[ys, xs] = ~background.grass.is_grass(frame[ys, xs])
+        diff = diff.copy()
+        diff[ys, xs] = np.where(weak[ys, xs], 255, 0)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(weak.view(np.uint8), connectivity=8)
+    out = np.zeros_like(weak)
+    if n <= 1:
+        return out
+    strong = np.zeros(n, bool)
+    strong[np.unique(labels[weak & (diff > background.high)])] = True
+    strong[0] = False
+    for k in np.flatnonzero(strong):
+        x, y, w, h, _area = stats[k]
+        x0, y0 = max(x - 4, 0), max(y - 4, 0)
+        x1, y1 = min(x + w + 4, weak.shape[1]), min(y + h + 4, weak.shape[0])
+        region = labels[y0:y1, x0:x1] == k
+        out[y0:y1, x0:x1] |= _matte(frame[y0:y1, x0:x1], background.image[y0:y1, x0:x1], region,
+                                    diff[y0:y1, x0:x1] > background.high, background.unseen[y0:y1, x0:x1])
+    return out
+
+
+def _matte(frame: np.ndarray, background: np.ndarray, region: np.ndarray, strong: np.ndarray,
+           unseen: np.ndarray) -> np.ndarray:
+    """The pixels of ``region`` that are more player than background.
+
+    Compression and the camera's blur mix the colours along a silhouette's edge, so a threshold on the colour
+    difference makes players a pixel too fat (or too thin). Each pixel is instead placed on the line from its
+    background colour to the colour of the solid player pixels around it (the strong pixels one pixel inside the
+    edge, averaged over 7 x 7), and kept when it is more than half-way.
+    """
+    import cv2
+
+    inner = cv2.erode(strong.view(np.uint8), np.ones((3, 3), np.uint8)).astype(np.float32)
+    count = cv2.boxFilter(inner, -1, (7, 7), normalize=False)
+    player = cv2.boxFilter(frame.astype(np.float32) * inner[..., None], -1, (7, 7), normalize=False)
+    player /= np.maximum(count, 1e-6)[..., None]
+    bg = background.astype(np.float32)
+    towards = player - bg
+    alpha = ((frame.astype(np.float32) - bg) * towards).sum(axis=2) / np.maximum((towards * towards).sum(axis=2), 1.0)
+    # no solid player pixel nearby (thin parts: fingers, a far player's arm): the hysteresis decides; where the
+    # background was never seen the grass model has decided
+    return region & (unseen | (count == 0) | (alpha > ALPHA))
+
+
+@dataclass
+class Detection:
+    """One group of foreground pixels in one camera and frame."""
+    x0: int
+    y0: int
+    mask: np.ndarray  # bool crop of the group, its top-left at (x0, y0)
+    centroid: np.ndarray  # (2,) pixels
+    foot: np.ndarray  # (2,) pixels: the middle of the group's lowest pixels
+    expected_height: float  # px of a standing player whose feet are at ``foot`` (0 when the foot is off the pitch)
+    touches_border: bool = False
+    players: list = field(default_factory=list)  # track ids this detection belongs to (filled by the tracker)
+
+    @property
+    def height(self) -> int:
+        return self.mask.shape[0]
+
+    @property
+    def width(self) -> int:
+        return self.mask.shape[1]
+
+    @property
+    def area(self) -> int:
+        return int(self.mask.sum())
+
+    def bbox(self) -> tuple[int, int, int, int]:
+        return self.x0, self.y0, self.x0 + self.width - 1, self.y0 + self.height - 1
+
+
+def ground_point(camera: Camera, uv: np.ndarray) -> np.ndarray | None:
+    """Where the ray through a pixel meets the pitch plane Z = 0 (None above the horizon)."""
+    origin, direction = camera.rays(np.asarray(uv, dtype=np.float64)[None])
+    d = direction[0]
+    if d[2] > -1e-6:
+        return None
+    return origin + d * (-origin[2] / d[2])
+
+
+def expected_height(camera: Camera, ground: np.ndarray | None) -> float:
+    """Image height in px of a standing player with the feet at ``ground`` (0 when not in front of the camera)."""
+    if ground is None:
+        return 0.0
+    uv, z = camera.project_with_depth(np.array([ground, ground + [0.0, 0.0, PLAYER_HEIGHT_M]]))
+    if (z <= 0).any():
+        return 0.0
+    return float(np.linalg.norm(uv[1] - uv[0]))
+
+
+def detections(camera: Camera, fg: np.ndarray, min_size: float = 0.3, max_size: float = 1.7) -> tuple[list[Detection], list[Detection]]:
+    """Player-sized groups of foreground pixels, and the rest (too small, too large or off the pitch).
+
+    Pieces within a few pixels of each other form one group. A group is a player (or players merged) when its
+    height is from ``min_size`` to ``max_size`` times that of a player standing where its lowest pixels touch the
+    pitch; a group cut by the frame border only needs to be no taller than that.
+    """
+    import cv2
+
+    h, w = fg.shape
+    grouped = cv2.dilate(fg.view(np.uint8), np.ones((5, 5), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(grouped, connectivity=8)
+    players, others = [], []
+    for k in range(1, n):
+        x, y, bw, bh, _area = stats[k]
+        crop = (labels[y:y + bh, x:x + bw] == k) & fg[y:y + bh, x:x + bw]
+        if not crop.any():
+            continue
+        rows = np.flatnonzero(crop.any(axis=1))
+        cols = np.flatnonzero(crop.any(axis=0))
+        crop = crop[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
+        x0, y0 = x + cols[0], y + rows[0]
+        ys, xs = np.nonzero(crop)
+        bottom = ys >= ys.max() - max(1, crop.shape[0] // 20)
+        foot = np.array([x0 + xs[bottom].mean(), y0 + ys.max() + 0.5])
+        centroid = np.array([x0 + xs.mean(), y0 + ys.mean()])
+        border = x0 == 0 or y0 == 0 or x0 + crop.shape[1] >= w or y0 + crop.shape[0] >= h
+        e = expected_height(camera, ground_point(camera, foot))
+        det = Detection(int(x0), int(y0), crop, centroid, foot, e, border)
+        tall = crop.shape[0]
+        fits = e > 0 and tall <= max_size * e and crop.shape[1] <= 4.0 * e and (border or tall >= min_size * e) \
+            and len(ys) >= 0.01 * e * e
+        (players if fits else others).append(det)
+    return players, others

@@ -1,0 +1,160 @@
+"""``prepare`` against captures whose masks are known: segmentation IoU, player count, identity swaps, speed, and
+(with ``--database``) the estimate on the prepared masks against the estimate on the shipped ones.
+
+    .venv/bin/python -m bench.bench_prepare ../shared/samples/* [--database DB] [--out /tmp/prepared]
+
+Per camera-frame IoU is that of each true player's pixels (shipped label k) with the pixels of the prepared player
+matched to it (the prepared id that overlaps it most over the whole capture). An identity swap is a frame where a
+true player's best-overlapping prepared id is not the one matched to it. Note that shipped masks of the
+development set carry their generator's mask noise (a fifth of the camera-frames eroded by 1 px, a fifth dilated),
+so even the clean silhouette scores below 1 there.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+import numpy as np  # noqa: E402
+
+
+def score_masks(truth, prepared) -> dict:
+    """IoU, player count and identity swaps of a prepared capture against one with true masks."""
+    true_ids = [p.id for p in truth.players]
+    ours = [p.id for p in prepared.players]
+    overlap = np.zeros((len(true_ids), len(ours) + 1))
+    frames = list(truth.frames)
+    per_frame = []
+    for cam in truth.camera_names:
+        for f in frames:
+            t = truth.read_mask(cam, f)
+            p = prepared.read_mask(cam, f)
+            counts = np.zeros((len(true_ids), len(ours) + 1))
+            for i, tid in enumerate(true_ids):
+                mine = t == tid
+                if mine.any():
+                    vals = p[mine]
+                    for j, oid in enumerate(ours):
+                        counts[i, j] = np.count_nonzero(vals == oid)
+            overlap += counts
+            per_frame.append((cam, f, t, p, counts))
+    match = {}
+    for i, tid in enumerate(true_ids):
+        j = int(np.argmax(overlap[i, :len(ours)])) if ours else -1
+        match[tid] = ours[j] if j >= 0 and overlap[i, j] > 0 else None
+    ious, swaps = [], 0
+    for cam, f, t, p, counts in per_frame:
+        for i, tid in enumerate(true_ids):
+            truth_px = t == tid
+            if not truth_px.any():
+                continue
+            ours_px = p == match[tid] if match[tid] is not None else np.zeros_like(truth_px)
+            ious.append(np.count_nonzero(truth_px & ours_px) / max(1, np.count_nonzero(truth_px | ours_px)))
+            best = int(np.argmax(counts[i, :len(ours)])) if ours else -1
+            if ours and counts[i, best] > 0 and ours[best] != match[tid]:
+                swaps += 1
+    return {"iou_mean": float(np.mean(ious)) if ious else 0.0, "iou_min": float(np.min(ious)) if ious else 0.0,
+            "players_true": len(true_ids), "players_found": len(ours), "swaps": swaps, "camera_frames": len(ious),
+            "match": {str(k): v for k, v in match.items()}}
+
+
+def main(argv=None) -> int:
+    from addon.core.capture import Capture
+    from addon.core.prepare import PrepareSettings, prepare
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("captures", nargs="+", type=Path, help="capture folders with footage/ and true masks")
+    parser.add_argument("--database", type=Path, help="also run estimate on both mask sets (a held-out database)")
+    parser.add_argument("--out", type=Path, help="keep the prepared captures here (default: a temporary folder)")
+    parser.add_argument("--json", type=Path, help="write the table as JSON")
+    args = parser.parse_args(argv)
+    out_root = args.out or Path(tempfile.mkdtemp(prefix="prepared-"))
+    out_root.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for root in args.captures:
+        truth = Capture.open(root)
+        videos = {c: truth.root / "footage" / f"{c}.mp4" for c in truth.camera_names}
+        if not all(p.is_file() for p in videos.values()):
+            print(f"{root.name}: no footage/*.mp4, skipped")
+            continue
+        target = out_root / root.name
+        if target.exists():
+            import shutil
+
+            shutil.rmtree(target)
+        start = time.perf_counter()
+        report = prepare(videos, truth.cameras, target, PrepareSettings(frame_start=truth.frame_start))
+        seconds = time.perf_counter() - start
+        prepared = Capture.open(target)
+        row = {"capture": root.name, "seconds": round(seconds, 2), "frames": report["frames"],
+               "cameras": len(truth.cameras), **score_masks(truth, prepared)}
+        if args.database:
+            row.update(compare_estimates(truth, prepared, args.database, row["match"]))
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    if rows:
+        print(f"mean IoU {np.mean([r['iou_mean'] for r in rows]):.3f}; swaps {sum(r['swaps'] for r in rows)}; "
+              f"players right in {sum(r['players_true'] == r['players_found'] for r in rows)}/{len(rows)}")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+def compare_estimates(truth, prepared, database: Path, match: dict) -> dict:
+    """Pelvis-relative distance between the estimates on the two mask sets, and each one's error against gt."""
+    from addon.core.database import PoseDatabase
+    from addon.core.joints import read_joints
+    from addon.core.metrics import score
+    from addon.core.pipeline import estimate
+
+    db = PoseDatabase.load(database)
+    out = {}
+    fits = {}
+    for name, capture, pids in (("shipped", truth, [p.id for p in truth.players]),
+                                ("prepared", prepared, [v for v in match.values() if v is not None])):
+        fits[name] = estimate(capture, db, pids, ("initial", "consistency", "optimise"))
+    gt = read_joints(truth.root / "gt.json") if (truth.root / "gt.json").is_file() else None
+    diffs = []
+    for tid, oid in match.items():
+        a, b = fits["shipped"].get(str(tid)), fits["prepared"].get(str(oid)) if oid is not None else None
+        if a is None or b is None:
+            continue
+        ja, jb = _final(a), _final(b)
+        common = np.intersect1d(ja[0], jb[0])
+        pa = ja[1][np.searchsorted(ja[0], common)]
+        pb = jb[1][np.searchsorted(jb[0], common)]
+        pa = pa - pa[:, :1]
+        pb = pb - pb[:, :1]
+        diffs.append(np.linalg.norm(pa - pb, axis=-1).mean() * 1000)
+    out["rr_between_mm"] = round(float(np.mean(diffs)), 1) if diffs else None
+    if gt is not None:
+        from addon.core.joints import JointsFile, PlayerTrack
+
+        for name in fits:
+            ids = {int(t): o for t, o in match.items()} if name == "prepared" else {int(t): int(t) for t in match}
+            tracks = {}
+            for tid, oid in ids.items():
+                fit = fits[name].get(str(oid))
+                if fit is not None:
+                    frames, pos = _final(fit)
+                    tracks[str(tid)] = PlayerTrack(frames, pos)
+            out[f"rr_{name}_mm"] = round(score(gt, JointsFile(tracks))["rr_mpjpe_mm"], 1)
+    return out
+
+
+def _final(by_stage):
+    """(frames, positions) of a pipeline result's last stage."""
+    last = by_stage["optimise"] if "optimise" in by_stage else by_stage[list(by_stage)[-1]]
+    return np.asarray(last.frames), np.asarray(last.positions)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
