@@ -7,7 +7,9 @@ Per camera-frame IoU is that of each true player's pixels (shipped label k) with
 matched to it (the prepared id that overlaps it most over the whole capture). An identity swap is a frame where a
 true player's best-overlapping prepared id is not the one matched to it. Note that shipped masks of the
 development set carry their generator's mask noise (a fifth of the camera-frames eroded by 1 px, a fifth dilated),
-so even the clean silhouette scores below 1 there.
+so even the clean silhouette scores below 1 there: ``iou_tolerant_mean`` takes, per camera-frame, the best IoU
+against the truth as shipped, eroded by 1 px and dilated by 1 px. On a capture from ``bench.generate`` with clean
+masks, the clean masks score 0.923 against a copy with that noise applied.
 """
 from __future__ import annotations
 
@@ -50,18 +52,26 @@ def score_masks(truth, prepared) -> dict:
     for i, tid in enumerate(true_ids):
         j = int(np.argmax(overlap[i, :len(ours)])) if ours else -1
         match[tid] = ours[j] if j >= 0 and overlap[i, j] > 0 else None
-    ious, swaps = [], 0
+    import cv2
+
+    ious, tolerant, swaps = [], [], 0
+    kernel = np.ones((3, 3), np.uint8)
+    iou = lambda a, b: np.count_nonzero(a & b) / max(1, np.count_nonzero(a | b))  # noqa: E731
     for cam, f, t, p, counts in per_frame:
         for i, tid in enumerate(true_ids):
             truth_px = t == tid
             if not truth_px.any():
                 continue
             ours_px = p == match[tid] if match[tid] is not None else np.zeros_like(truth_px)
-            ious.append(np.count_nonzero(truth_px & ours_px) / max(1, np.count_nonzero(truth_px | ours_px)))
+            ious.append(iou(truth_px, ours_px))
+            # the truth's own +-1 px noise taken out: the best of it, it eroded and it dilated by one pixel
+            u8 = truth_px.view(np.uint8)
+            tolerant.append(max(ious[-1], iou(cv2.erode(u8, kernel) > 0, ours_px), iou(cv2.dilate(u8, kernel) > 0, ours_px)))
             best = int(np.argmax(counts[i, :len(ours)])) if ours else -1
             if ours and counts[i, best] > 0 and ours[best] != match[tid]:
                 swaps += 1
     return {"iou_mean": float(np.mean(ious)) if ious else 0.0, "iou_min": float(np.min(ious)) if ious else 0.0,
+            "iou_tolerant_mean": float(np.mean(tolerant)) if tolerant else 0.0,
             "players_true": len(true_ids), "players_found": len(ours), "swaps": swaps, "camera_frames": len(ious),
             "match": {str(k): v for k, v in match.items()}}
 
@@ -101,7 +111,8 @@ def main(argv=None) -> int:
         rows.append(row)
         print(json.dumps(row), flush=True)
     if rows:
-        print(f"mean IoU {np.mean([r['iou_mean'] for r in rows]):.3f}; swaps {sum(r['swaps'] for r in rows)}; "
+        print(f"mean IoU {np.mean([r['iou_mean'] for r in rows]):.3f} (against the truth +-1 px: "
+              f"{np.mean([r['iou_tolerant_mean'] for r in rows]):.3f}); swaps {sum(r['swaps'] for r in rows)}; "
               f"players right in {sum(r['players_true'] == r['players_found'] for r in rows)}/{len(rows)}")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))

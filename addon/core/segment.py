@@ -7,14 +7,14 @@ Two models, learned per camera from the footage itself:
   one model covers both;
 - the *static background*: per pixel, the median of sampled frames. Where a player stands on a pixel in most of the
   samples (a jump, a player who barely moves) the plain median is the player, so a pixel whose median is not grass
-  but that shows grass in some samples takes the median of those grass samples instead.
+  but that shows grass in some samples takes the median of those grass samples instead, and a region that never
+  shows grass and is no line marking is painted in from the background around it.
 
 A pixel is foreground when it differs from the static background (hysteresis: weak differences count where they
 touch strong ones, which keeps a silhouette's edge without the compression noise of the grass) and is not
-grass-coloured (which drops shadows and the grass itself). Line markings, boards, scoreboards and the crowd's
-stands are part of the static background, so they drop out, and a player crossing a line keeps every pixel that
-differs from it. Pixels whose background was never seen (not grass in any sample and not a white line) fall back to
-the grass model alone.
+grass-coloured (which drops shadows and the grass itself). Its edge is then placed where the colour is more player
+than background (:func:`_matte`). Line markings, boards, scoreboards and the crowd's stands are part of the static
+background, so they drop out, and a player crossing a line keeps every pixel that differs from it.
 
 Connected pieces close to each other are grouped (a sock on a white line can split a leg), and :func:`detections`
 keeps the groups whose size fits a player standing where the group touches the pitch, which the calibration gives.
@@ -87,12 +87,18 @@ def fit_grass(samples: np.ndarray) -> GrassModel:
     return GrassModel(mean, np.linalg.inv(cov * 1.5))
 
 
+def is_white(rgb: np.ndarray) -> np.ndarray:
+    """Bright and unsaturated: line markings."""
+    x = rgb.astype(np.int16)
+    return (x.min(axis=-1) > 110) & (x.max(axis=-1) - x.min(axis=-1) < 70)
+
+
 @dataclass
 class Background:
     """The static background of one camera and what its pixels are."""
     image: np.ndarray  # (H, W, 3) uint8
     grass: GrassModel
-    unseen: np.ndarray  # (H, W) bool: never grass and not a line: a region whose background no sample showed
+    filled: np.ndarray  # (H, W) bool: no sample showed the background here; it was painted in from around
     low: int = 12  # weak / strong colour differences (0-255, largest channel) of the hysteresis
     high: int = 30
 
@@ -105,28 +111,33 @@ def learn_background(samples: np.ndarray, grass: GrassModel | None = None) -> Ba
     suspicious = ~grass.is_grass(median)
     ys, xs = np.nonzero(suspicious)
     image = median.copy()
-    unseen = np.zeros(suspicious.shape, bool)
+    filled = np.zeros(suspicious.shape, bool)
     if len(ys):
         values = samples[:, ys, xs]  # (S, P, 3)
         grassy = grass.is_grass(values)  # (S, P)
         count = grassy.sum(axis=0)
-        seen = count >= max(2, n // 8)
+        seen = count >= max(2, n // 5)  # a few grass samples may be mixed edge pixels: measured best at 1 in 5
         if seen.any():
             v = values[:, seen].astype(np.float32)
             v[~grassy[:, seen]] = np.nan
             image[ys[seen], xs[seen]] = np.rint(np.nanmedian(v, axis=0)).astype(np.uint8)
-        # Never grass in any sample: a line marking, a board, the stands, or a player who stays on the pixel.
-        # Markings are white, and the edges of lines (white blurred into green) are thin; what is neither has no
-        # background seen, and the grass model alone decides there.
+        # Never grass in any sample: a line marking, a board, the stands, or a player who stays on the pixel
+        # (a jump on the spot). Markings are white, and the edges of lines (white blurred into green) are thin;
+        # what is neither had its background hidden in every sample, and is painted in from around it (which
+        # continues the grass and the lines it crosses; measured on the development set against taking the grass
+        # model alone there: IoU 0.793 -> 0.819 on the jump, 0.837 -> 0.854 on a walk).
         import cv2
 
-        m = median[ys, xs].astype(np.int16)
-        white = (m.min(axis=1) > 110) & (m.max(axis=1) - m.min(axis=1) < 70)  # markings are white (or nearly)
+        white = is_white(median[ys, xs])
         static = np.zeros(suspicious.shape, np.uint8)
         static[ys[~seen & ~white], xs[~seen & ~white]] = 1
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (LINE_WIDTH_PX + 2, LINE_WIDTH_PX + 2))
-        unseen = cv2.morphologyEx(static, cv2.MORPH_OPEN, kernel).astype(bool)
-    return Background(image, grass, unseen)
+        hidden = cv2.morphologyEx(static, cv2.MORPH_OPEN, kernel)
+        if hidden.any():
+            hidden = cv2.dilate(hidden, np.ones((5, 5), np.uint8))
+            image = cv2.inpaint(image, hidden, 5, cv2.INPAINT_TELEA)
+            filled = hidden.astype(bool)
+    return Background(image, grass, filled)
 
 
 def foreground(background: Background, frame: np.ndarray) -> np.ndarray:
@@ -141,11 +152,6 @@ def foreground(background: Background, frame: np.ndarray) -> np.ndarray:
     if len(candidates):
         flat = frame.reshape(-1, 3)
         weak.reshape(-1)[candidates[background.grass.is_grass(flat[candidates])]] = False
-    if background.unseen.any():
-        ys, xs = np.nonzero(background.unseen)
-        weak[ys, xs] = ~background.grass.is_grass(frame[ys, xs])
-        diff = diff.copy()
-        diff[ys, xs] = np.where(weak[ys, xs], 255, 0)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(weak.view(np.uint8), connectivity=8)
     out = np.zeros_like(weak)
     if n <= 1:
@@ -159,12 +165,11 @@ def foreground(background: Background, frame: np.ndarray) -> np.ndarray:
         x1, y1 = min(x + w + 4, weak.shape[1]), min(y + h + 4, weak.shape[0])
         region = labels[y0:y1, x0:x1] == k
         out[y0:y1, x0:x1] |= _matte(frame[y0:y1, x0:x1], background.image[y0:y1, x0:x1], region,
-                                    diff[y0:y1, x0:x1] > background.high, background.unseen[y0:y1, x0:x1])
+                                    diff[y0:y1, x0:x1] > background.high)
     return out
 
 
-def _matte(frame: np.ndarray, background: np.ndarray, region: np.ndarray, strong: np.ndarray,
-           unseen: np.ndarray) -> np.ndarray:
+def _matte(frame: np.ndarray, background: np.ndarray, region: np.ndarray, strong: np.ndarray) -> np.ndarray:
     """The pixels of ``region`` that are more player than background.
 
     Compression and the camera's blur mix the colours along a silhouette's edge, so a threshold on the colour
@@ -181,9 +186,8 @@ def _matte(frame: np.ndarray, background: np.ndarray, region: np.ndarray, strong
     bg = background.astype(np.float32)
     towards = player - bg
     alpha = ((frame.astype(np.float32) - bg) * towards).sum(axis=2) / np.maximum((towards * towards).sum(axis=2), 1.0)
-    # no solid player pixel nearby (thin parts: fingers, a far player's arm): the hysteresis decides; where the
-    # background was never seen the grass model has decided
-    return region & (unseen | (count == 0) | (alpha > ALPHA))
+    # no solid player pixel nearby (thin parts: fingers, a far player's arm): the hysteresis decides
+    return region & ((count == 0) | (alpha > ALPHA))
 
 
 @dataclass
