@@ -108,8 +108,10 @@ def parse_frame_list(text: str | None, capture) -> list[int] | None:
         if not a.isdigit() or (sep and not b.isdigit()):
             raise SpacetimeError(f"--frames takes frame numbers and ranges such as 1,5,10-20, not {text!r}")
         lo, hi = int(a), int(b) if sep else int(a)
-        if hi < lo or hi - lo > 10_000_000:
+        if hi < lo:
             raise SpacetimeError(f"--frames: {part!r} is not a range from low to high")
+        if hi - lo > 10_000_000:
+            raise SpacetimeError(f"--frames: {part!r} spans more than 10 million frames")
         frames.extend(range(lo, hi + 1))
     return sorted(set(frames))
 

@@ -462,6 +462,42 @@ def argument_cases(box: Sandbox) -> list[Case]:
     add("no_command", lambda f: [])
     add("billboards_no_result", lambda f: ["billboards", cap, str(f / "nope.json"), "--out", str(f / "bb"), "--database", db])
     add("tune_budget_zero", lambda f: ["tune", cap, "--out", str(f / "w.json"), "--database", db, "--budget", "0"])
+    # prepare: footage and calibration of the shipped sample, arguments hostile
+    sample = Path(__file__).resolve().parent / "data" / "s02_walk_3cam"
+    videos = [f"--video=cam_left={sample / 'footage' / 'cam_left.mp4'}", f"--video=cam_right={sample / 'footage' / 'cam_right.mp4'}"]
+    prep = ["prepare", *videos, "--calibration", str(sample / "capture.json")]
+    add("prepare_frames_0", lambda f: prep + ["--out", str(f / "c"), "--frames", "0"])
+    add("prepare_frames_huge", lambda f: prep + ["--out", str(f / "c"), "--frames", str(10 ** 30)])
+    add("prepare_frames_text", lambda f: prep + ["--out", str(f / "c"), "--frames", "all"])
+    add("prepare_frame_start_negative", lambda f: prep + ["--out", str(f / "c"), "--frame-start", "-5"])
+    add("prepare_frame_start_huge", lambda f: prep + ["--out", str(f / "c"), "--frame-start", str(10 ** 30)])
+    for value in ("0", "nan", "inf", "-25", "1e300"):
+        add(f"prepare_fps_{value}", lambda f, v=value: prep + ["--out", str(f / "c"), "--fps", v])
+    add("prepare_offset_text", lambda f: prep + ["--out", str(f / "c"), "--offset", "cam_left=abc"])
+    add("prepare_offset_unknown_camera", lambda f: prep + ["--out", str(f / "c"), "--offset", "nope=3"])
+    add("prepare_offset_past_the_end", lambda f: prep + ["--out", str(f / "c"), "--offset", "cam_left=100000"])
+    add("prepare_units_zero", lambda f: prep + ["--out", str(f / "c"), "--units-to-metres", "0"])
+    add("prepare_video_no_name", lambda f: ["prepare", "--video", "=x.mp4", *videos[1:], "--calibration",
+                                            str(sample / "capture.json"), "--out", str(f / "c")])
+    add("prepare_video_garbage", lambda f: ((f / "v.mp4").write_bytes(b"\x00garbage" * 50), ["prepare", videos[0],
+                                            f"--video=cam_right={f / 'v.mp4'}", "--calibration", str(sample / "capture.json"),
+                                            "--out", str(f / "c")])[1])
+    add("prepare_calibration_missing", lambda f: ["prepare", *videos, "--calibration", str(f / "nope.toml"), "--out", str(f / "c")])
+    add("prepare_calibration_qca_garbage", lambda f: ((f / "c.qca.txt").write_text("<calibration><cameras>"),
+                                                      ["prepare", *videos, "--calibration", str(f / "c.qca.txt"), "--out", str(f / "c")])[1])
+    add("prepare_out_is_file", lambda f: ((f / "file").write_text("x"), prep + ["--out", str(f / "file")])[1])
+    add("prepare_out_not_empty", lambda f: ((f / "c").mkdir(), (f / "c" / "x").write_text("x"), prep + ["--out", str(f / "c")])[2])
+    add("overlay_frames_text", lambda f: ["overlay", cap, res, "--out", str(f / "o"), "--frames", "abc"])
+    add("overlay_frames_backwards", lambda f: ["overlay", cap, res, "--out", str(f / "o"), "--frames", "5-1"])
+    add("overlay_frames_huge", lambda f: ["overlay", cap, res, "--out", str(f / "o"), "--frames", f"1-{10 ** 30}"])
+    add("overlay_result_missing", lambda f: ["overlay", cap, str(f / "nope.json"), "--out", str(f / "o")])
+    add("overlay_into_masks", lambda f: ["overlay", str(_capture_copy(box, f)), res, "--out", str(f / "capture" / "masks")],
+        outputs=["capture"])
+    for name, extra in (("from_zero", ["--from", "0", "--to", "1"]), ("to_huge", ["--from", "1", "--to", "70000"]),
+                        ("same", ["--from", "1", "--to", "1"]), ("unknown", ["--from", "9", "--to", "1"]),
+                        ("frames_outside", ["--from", "1", "--to", "2", "--frames", "500-600"]),
+                        ("camera_unknown", ["--from", "1", "--to", "2", "--camera", "nope"])):
+        add(f"relabel_{name}", lambda f, e=extra: ["relabel", str(_capture_copy(box, f)), *e], outputs=["capture"])
     return cases
 
 

@@ -330,6 +330,33 @@ def test_blender_capture_from_footage_relabel_and_overlay(blender, tmp_path, sam
     assert drawn.mean() < 0.2
 
 
+def test_blender_relabel_reestimates_the_changed_players(blender, sample_copy, walks_db, tmp_path):
+    """Relabel Player with Re-estimate: the masks change, the changed players are fitted again into the scene's
+    result, whose other players stay, and the result before is kept."""
+    bpy = blender
+    from addon.blender import scene_io
+    from addon.core.joints import JointsFile, PlayerTrack, read_joints, write_joints
+
+    scene = bpy.context.scene
+    scene_io.import_capture(scene, sample_copy)
+    other = read_joints(sample_copy / "gt.json").players["1"]
+    result = tmp_path / "result.json"
+    write_joints(result, JointsFile({"1": other, "9": PlayerTrack(other.frames, other.positions + [5.0, 0.0, 0.0])}))
+    scene.spacetime.result_path = str(result)
+    scene.spacetime.database_path = str(walks_db.path)
+    scene.spacetime.window = 3
+    assert bpy.ops.spacetime.relabel_player(source=1, target=2, rerun=True) == {"FINISHED"}
+    fitted = read_joints(result)
+    assert sorted(fitted.players) == ["2", "9"]  # 1 became 2 and was refitted; 9 was kept as it was
+    np.testing.assert_allclose(fitted.players["9"].positions, other.positions + [5.0, 0.0, 0.0], atol=1e-5)
+    track = fitted.players["2"]
+    assert len(track.frames) == 60
+    err = np.linalg.norm((track.positions - track.positions[:, :1]) - (other.positions - other.positions[:, :1]), axis=-1)
+    assert err.mean() < 0.06  # a real fit: measured 37 mm; the centroid standing pose scores 96 mm on this walk
+    assert (tmp_path / "result.before-relabel-1.json").is_file()
+    assert [p.player_id for p in scene.spacetime.players] == [2]
+
+
 def test_import_calibration_sets_the_cameras_resolution(blender, tmp_path):
     bpy = blender
     from addon.core.calibration_io import write_toml

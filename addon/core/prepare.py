@@ -179,7 +179,8 @@ def open_videos(paths: dict[str, str | os.PathLike], cameras: list[Camera], sett
                            + (" after its offset" if settings.frame_offsets.get(shortest) else ""))
     if settings.frame_count is not None:
         if not 1 <= settings.frame_count <= n:
-            raise CaptureError(f"--frames {settings.frame_count}: the shortest footage ({shortest!r}) has {n} frames")
+            raise CaptureError(f"--frames must be from 1 to {n} (the frames of the shortest footage, {shortest!r}), "
+                               f"not {settings.frame_count}")
         n = settings.frame_count
     elif counts[longest] != n:
         raise CaptureError(f"camera {shortest!r} has {counts[shortest]} frames and camera {longest!r} "
