@@ -4,7 +4,7 @@ PYTHON := $(VENV)/bin/python
 # bpy writes its user configuration here instead of ~/.config/blender.
 export BLENDER_USER_RESOURCES ?= $(CURDIR)/.cache/blender-user
 
-.PHONY: setup test test-bpy5 demo extension database bench-database bench bench-quick clean
+.PHONY: setup test test-bpy5 demo extension database bench-database bench bench-quick bench-prepare clean
 
 $(VENV)/.ready: requirements.txt packaging/setup.sh
 	bash packaging/setup.sh
@@ -40,6 +40,10 @@ bench: $(VENV)/.ready
 
 bench-quick: $(VENV)/.ready
 	$(PYTHON) -m bench.run --quick
+
+# prepare (footage to masks and identities) on the development set beside a checkout: IoU, players, swaps, speed.
+bench-prepare: $(VENV)/.ready
+	$(PYTHON) -m bench.bench_prepare ../shared/samples/s0*
 
 # Installable zips for Blender 4.2-5.0 (cp311) and 5.1+ (cp313), one per platform, in dist/.
 extension: $(VENV)/.ready

@@ -51,19 +51,26 @@ def blender_chatter_muted():
     """
     import sys
 
+    with fd_muted(sys.stdout):
+        yield
+
+
+@contextlib.contextmanager
+def fd_muted(stream):
+    """Send what C code writes to ``stream``'s file descriptor to /dev/null for a while (library start-up chatter)."""
     try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, OSError, ValueError):  # no real stdout (an embedded interpreter): nothing to mute
+        fd = stream.fileno()
+    except (AttributeError, OSError, ValueError):  # no real file behind it (an embedded interpreter): nothing to mute
         yield
         return
-    sys.stdout.flush()
+    stream.flush()
     saved = os.dup(fd)
     devnull = os.open(os.devnull, os.O_WRONLY)
     try:
         os.dup2(devnull, fd)
         yield
     finally:
-        sys.stdout.flush()
+        stream.flush()
         os.dup2(saved, fd)
         os.close(saved)
         os.close(devnull)

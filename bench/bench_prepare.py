@@ -27,6 +27,8 @@ if str(REPO) not in sys.path:
 
 import numpy as np  # noqa: E402
 
+from addon.core.capture import Capture  # noqa: E402
+
 
 def score_masks(truth, prepared) -> dict:
     """IoU, player count and identity swaps of a prepared capture against one with true masks."""
@@ -77,7 +79,6 @@ def score_masks(truth, prepared) -> dict:
 
 
 def main(argv=None) -> int:
-    from addon.core.capture import Capture
     from addon.core.prepare import PrepareSettings, prepare
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -85,6 +86,10 @@ def main(argv=None) -> int:
     parser.add_argument("--database", type=Path, help="also run estimate on both mask sets (a held-out database)")
     parser.add_argument("--out", type=Path, help="keep the prepared captures here (default: a temporary folder)")
     parser.add_argument("--json", type=Path, help="write the table as JSON")
+    parser.add_argument("--segmenter", choices=["pitch", "person"], default="pitch")
+    parser.add_argument("--perturb", choices=["erode", "dilate"], default=None,
+                        help="instead of preparing from footage, compare with the shipped masks every silhouette of "
+                             "which is eroded (dilated) by 1 px: how far the estimate moves for a 1-px mask change")
     args = parser.parse_args(argv)
     out_root = args.out or Path(tempfile.mkdtemp(prefix="prepared-"))
     out_root.mkdir(parents=True, exist_ok=True)
@@ -101,11 +106,15 @@ def main(argv=None) -> int:
 
             shutil.rmtree(target)
         start = time.perf_counter()
-        report = prepare(videos, truth.cameras, target, PrepareSettings(frame_start=truth.frame_start))
+        if args.perturb:
+            report = perturbed_copy(truth, target, args.perturb)
+        else:
+            report = prepare(videos, truth.cameras, target, PrepareSettings(segmenter=args.segmenter,
+                                                                            frame_start=truth.frame_start))
         seconds = time.perf_counter() - start
         prepared = Capture.open(target)
         row = {"capture": root.name, "seconds": round(seconds, 2), "frames": report["frames"],
-               "cameras": len(truth.cameras), **score_masks(truth, prepared)}
+               "cameras": len(truth.cameras), "segmenter": args.segmenter, **score_masks(truth, prepared)}
         if args.database:
             row.update(compare_estimates(truth, prepared, args.database, row["match"]))
         rows.append(row)
@@ -117,6 +126,30 @@ def main(argv=None) -> int:
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0
+
+
+def perturbed_copy(truth, target: Path, how: str) -> dict:
+    """A copy of a capture whose player silhouettes are all eroded or dilated by one pixel."""
+    import shutil
+
+    import cv2
+
+    shutil.copytree(truth.root, target, ignore=shutil.ignore_patterns("masks"))
+    copy = Capture.open(target, check=False)
+    kernel = np.ones((3, 3), np.uint8)
+    for cam in truth.camera_names:
+        (target / "masks" / cam).mkdir(parents=True)
+        for f in truth.frames:
+            labels = truth.read_mask(cam, f)
+            out = labels.copy()
+            for p in truth.players:
+                mine = (labels == p.id).astype(np.uint8)
+                if how == "erode":
+                    out[(mine > 0) & (cv2.erode(mine, kernel) == 0)] = 0
+                else:
+                    out[(cv2.dilate(mine, kernel) > 0) & (labels == 0)] = p.id
+            copy.write_mask(cam, f, out)
+    return {"frames": len(truth.frames)}
 
 
 def compare_estimates(truth, prepared, database: Path, match: dict) -> dict:

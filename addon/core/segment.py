@@ -21,7 +21,7 @@ keeps the groups whose size fits a player standing where the group touches the p
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -190,29 +190,26 @@ def _matte(frame: np.ndarray, background: np.ndarray, region: np.ndarray, strong
     return region & ((count == 0) | (alpha > ALPHA))
 
 
-@dataclass
 class Detection:
-    """One group of foreground pixels in one camera and frame."""
-    x0: int
-    y0: int
-    mask: np.ndarray  # bool crop of the group, its top-left at (x0, y0)
-    centroid: np.ndarray  # (2,) pixels
-    foot: np.ndarray  # (2,) pixels: the middle of the group's lowest pixels
-    expected_height: float  # px of a standing player whose feet are at ``foot`` (0 when the foot is off the pitch)
-    touches_border: bool = False
-    players: list = field(default_factory=list)  # track ids this detection belongs to (filled by the tracker)
+    """One group of foreground pixels in one camera and frame. The pixels are kept bit-packed (a shot's
+    detections stay in memory until the tracker has numbered the players)."""
+
+    def __init__(self, x0: int, y0: int, mask: np.ndarray, centroid: np.ndarray, foot: np.ndarray,
+                 expected_height: float, touches_border: bool = False):
+        self.x0, self.y0 = int(x0), int(y0)
+        self.height, self.width = mask.shape
+        self._bits = np.packbits(mask, axis=None)
+        self.area = int(np.count_nonzero(mask))
+        self.centroid = centroid  # (2,) pixels
+        self.foot = foot  # (2,) pixels: the middle of the group's lowest pixels
+        self.expected_height = expected_height  # px of a standing player with the feet at ``foot`` (0: off the pitch)
+        self.touches_border = touches_border
+        self.players: list = []  # track keys this detection belongs to (filled by the tracker)
 
     @property
-    def height(self) -> int:
-        return self.mask.shape[0]
-
-    @property
-    def width(self) -> int:
-        return self.mask.shape[1]
-
-    @property
-    def area(self) -> int:
-        return int(self.mask.sum())
+    def mask(self) -> np.ndarray:
+        """Bool crop of the group, its top-left at (x0, y0)."""
+        return np.unpackbits(self._bits, count=self.height * self.width).reshape(self.height, self.width).astype(bool)
 
     def bbox(self) -> tuple[int, int, int, int]:
         return self.x0, self.y0, self.x0 + self.width - 1, self.y0 + self.height - 1

@@ -17,6 +17,10 @@ INSTALL_HINT = ("the person segmenter needs MediaPipe with its bundled selfie-se
 
 
 def load_mediapipe():
+    import os
+
+    os.environ.setdefault("GLOG_minloglevel", "2")  # MediaPipe's and TensorFlow Lite's start-up chatter on stderr
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     try:
         import mediapipe as mp  # noqa: F401
     except ImportError:
@@ -41,8 +45,15 @@ class PersonSegmenter:
 
     def foreground(self, model, frame: np.ndarray) -> np.ndarray:
         if self._model is None:
-            self._model = self._module.SelfieSegmentation(model_selection=1)  # the landscape model: whole bodies
-        result = self._model.process(np.ascontiguousarray(frame))
+            import sys
+
+            from ..blender_env import fd_muted
+
+            with fd_muted(sys.stderr):  # absl and TensorFlow Lite announce themselves from C++ at the first frame
+                self._model = self._module.SelfieSegmentation(model_selection=1)  # the landscape model: whole bodies
+                result = self._model.process(np.ascontiguousarray(frame))
+        else:
+            result = self._model.process(np.ascontiguousarray(frame))
         mask = getattr(result, "segmentation_mask", None)
         if mask is None:
             return np.zeros(frame.shape[:2], bool)
