@@ -17,6 +17,7 @@ cameras, footage, masks and one keyed armature per player, and
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 
 from .core.calibration_io import write_calibration
@@ -66,6 +67,7 @@ def run_demo(out: Path, capture_path: Path | None = None) -> int:
           + ", ".join(f"player {p}: {n} camera-frames" for p, n in seen.items()))
     write_calibration(out / "calibration.toml", capture.cameras)
     write_calibration(out / "calibration.yml", capture.cameras)
+    footage_lines = _prepare_from_footage(capture, out)
 
     from .blender_env import import_bpy
 
@@ -83,7 +85,7 @@ def run_demo(out: Path, capture_path: Path | None = None) -> int:
           f"{len(db.header.get('clips', []))} clips); contact sheet {db_path / 'contact_sheet.png'}")
     held = (f"Database `{db_path}`: every shipped clip but {', '.join(DEMO_HELD_OUT)} ({len(clips)} of "
             f"{len(DEFAULT_CLIPS)} clips), so the demo's motion is new to it.")
-    lines = [held, ""] + _estimate_and_report(capture_path, out, db_path, "result.json")
+    lines = [held, ""] + footage_lines + _estimate_and_report(capture_path, out, db_path, "result.json")
     if SHARED_SAMPLE.is_dir() and SHARED_SAMPLE != capture_path:  # the independent check, where shared/ is beside
         lines += _estimate_and_report(SHARED_SAMPLE, out, db_path, "result_sample.json")
     from .core import atomic
@@ -99,6 +101,33 @@ def run_demo(out: Path, capture_path: Path | None = None) -> int:
     print(f"wrote {out / 'calibration.toml'} and {out / 'calibration.yml'}")
     _overlays(capture, out)
     return 0
+
+
+def _prepare_from_footage(capture: Capture, out: Path) -> list[str]:
+    """The front end on the demo's footage alone: masks and identities as `addon.cli prepare` makes them, compared
+    with the masks the capture was rendered with. Report lines."""
+    import shutil
+
+    from .core.prepare import PrepareSettings, mask_agreement, prepare
+    from .core.progress import TextProgress
+
+    videos = {c: capture.root / "footage" / f"{c}.mp4" for c in capture.camera_names}
+    if not all(p.is_file() for p in videos.values()):
+        return []
+    target = out / "from_footage"
+    if (target / "capture.json").is_file():  # this demo's own output of an earlier run
+        shutil.rmtree(target)
+    started = time.perf_counter()
+    prepare(videos, capture.cameras, target, PrepareSettings(frame_start=capture.frame_start),
+            progress=TextProgress("preparing masks from the footage"))
+    seconds = time.perf_counter() - started
+    agreement = mask_agreement(capture, Capture.open(target))
+    line = (f"From the footage alone (`addon.cli prepare`, {seconds:.0f} s): {agreement['players_found']} players "
+            f"(the capture has {agreement['players_true']}), {agreement['swaps']} identity swaps, mean IoU "
+            f"{agreement['iou_mean']:.3f} with the rendered masks (merged silhouettes are labelled unknown, so they "
+            f"count 0); capture in `{target}`.")
+    print(line)
+    return [line, ""]
 
 
 def _overlays(capture: Capture, out: Path) -> None:

@@ -30,56 +30,8 @@ import numpy as np  # noqa: E402
 from addon.core.capture import Capture  # noqa: E402
 
 
-def score_masks(truth, prepared) -> dict:
-    """IoU, player count and identity swaps of a prepared capture against one with true masks."""
-    true_ids = [p.id for p in truth.players]
-    ours = [p.id for p in prepared.players]
-    overlap = np.zeros((len(true_ids), len(ours) + 1))
-    frames = list(truth.frames)
-    per_frame = []
-    for cam in truth.camera_names:
-        for f in frames:
-            t = truth.read_mask(cam, f)
-            p = prepared.read_mask(cam, f)
-            counts = np.zeros((len(true_ids), len(ours) + 1))
-            for i, tid in enumerate(true_ids):
-                mine = t == tid
-                if mine.any():
-                    vals = p[mine]
-                    for j, oid in enumerate(ours):
-                        counts[i, j] = np.count_nonzero(vals == oid)
-            overlap += counts
-            per_frame.append((cam, f, t, p, counts))
-    match = {}
-    for i, tid in enumerate(true_ids):
-        j = int(np.argmax(overlap[i, :len(ours)])) if ours else -1
-        match[tid] = ours[j] if j >= 0 and overlap[i, j] > 0 else None
-    import cv2
-
-    ious, tolerant, swaps = [], [], 0
-    kernel = np.ones((3, 3), np.uint8)
-    iou = lambda a, b: np.count_nonzero(a & b) / max(1, np.count_nonzero(a | b))  # noqa: E731
-    for cam, f, t, p, counts in per_frame:
-        for i, tid in enumerate(true_ids):
-            truth_px = t == tid
-            if not truth_px.any():
-                continue
-            ours_px = p == match[tid] if match[tid] is not None else np.zeros_like(truth_px)
-            ious.append(iou(truth_px, ours_px))
-            # the truth's own +-1 px noise taken out: the best of it, it eroded and it dilated by one pixel
-            u8 = truth_px.view(np.uint8)
-            tolerant.append(max(ious[-1], iou(cv2.erode(u8, kernel) > 0, ours_px), iou(cv2.dilate(u8, kernel) > 0, ours_px)))
-            best = int(np.argmax(counts[i, :len(ours)])) if ours else -1
-            if ours and counts[i, best] > 0 and ours[best] != match[tid]:
-                swaps += 1
-    return {"iou_mean": float(np.mean(ious)) if ious else 0.0, "iou_min": float(np.min(ious)) if ious else 0.0,
-            "iou_tolerant_mean": float(np.mean(tolerant)) if tolerant else 0.0,
-            "players_true": len(true_ids), "players_found": len(ours), "swaps": swaps, "camera_frames": len(ious),
-            "match": {str(k): v for k, v in match.items()}}
-
-
 def main(argv=None) -> int:
-    from addon.core.prepare import PrepareSettings, prepare
+    from addon.core.prepare import PrepareSettings, mask_agreement, prepare
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("captures", nargs="+", type=Path, help="capture folders with footage/ and true masks")
@@ -114,7 +66,7 @@ def main(argv=None) -> int:
         seconds = time.perf_counter() - start
         prepared = Capture.open(target)
         row = {"capture": root.name, "seconds": round(seconds, 2), "frames": report["frames"],
-               "cameras": len(truth.cameras), "segmenter": args.segmenter, **score_masks(truth, prepared)}
+               "cameras": len(truth.cameras), "segmenter": args.segmenter, **mask_agreement(truth, prepared)}
         if args.database:
             row.update(compare_estimates(truth, prepared, args.database, row["match"]))
         rows.append(row)

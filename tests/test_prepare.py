@@ -10,7 +10,7 @@ import pytest
 
 from addon import cli
 from addon.core.capture import Capture
-from bench.bench_prepare import score_masks
+from addon.core.prepare import mask_agreement as score_masks
 
 
 def run_cli(capsys, *argv):

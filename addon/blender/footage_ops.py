@@ -91,8 +91,15 @@ class SPACETIME_OT_capture_from_footage(bpy.types.Operator):
                               f"{self._report.get('frames', 0)} frames")
 
     def execute(self, context):
+        interactive = context.window is not None and not bpy.app.background
         try:
             self._start()
+            if interactive:  # after the dialog: the work runs a few frames per timer tick, Esc cancels
+                wm = context.window_manager
+                self._timer = wm.event_timer_add(0.05, window=context.window)
+                wm.progress_begin(0, max(self._total, 1))
+                wm.modal_handler_add(self)
+                return {"RUNNING_MODAL"}
             self._advance(float("inf"))
             self._finish(context)
         except SpacetimeError as exc:
@@ -103,16 +110,13 @@ class SPACETIME_OT_capture_from_footage(bpy.types.Operator):
     def invoke(self, context, event):
         if context.window is None or bpy.app.background:
             return self.execute(context)
-        try:
-            self._start()
-        except SpacetimeError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.05, window=context.window)
-        wm.progress_begin(0, max(self._total, 1))
-        wm.modal_handler_add(self)
-        return {"RUNNING_MODAL"}
+        return context.window_manager.invoke_props_dialog(self, width=460)
+
+    def draw(self, context):
+        layout = self.layout
+        for name in ("footage_directory", "calibration", "units_to_metres", "directory", "segmenter", "fit_footage",
+                     "frame_start"):
+            layout.prop(self, name)
 
     def _close(self, context):
         wm = context.window_manager

@@ -370,6 +370,59 @@ def _paint(labels: np.ndarray, d, value: int) -> None:
     region[d.mask] = value
 
 
+def mask_agreement(truth, prepared) -> dict:
+    """IoU, player count and identity swaps of a prepared capture against one with true masks.
+
+    Each true player is matched to the prepared id that overlaps it most over the whole capture; IoU is per
+    camera-frame of the true player's pixels and its match's; an identity swap is a camera-frame where another
+    prepared id overlaps the true player more. ``iou_tolerant_mean`` takes per camera-frame the best IoU against the
+    truth as it is, eroded by 1 px and dilated by 1 px (true masks made by a segmenter carry such noise)."""
+    true_ids = [p.id for p in truth.players]
+    ours = [p.id for p in prepared.players]
+    overlap = np.zeros((len(true_ids), len(ours) + 1))
+    frames = list(truth.frames)
+    per_frame = []
+    for cam in truth.camera_names:
+        for f in frames:
+            t = truth.read_mask(cam, f)
+            p = prepared.read_mask(cam, f)
+            counts = np.zeros((len(true_ids), len(ours) + 1))
+            for i, tid in enumerate(true_ids):
+                mine = t == tid
+                if mine.any():
+                    vals = p[mine]
+                    for j, oid in enumerate(ours):
+                        counts[i, j] = np.count_nonzero(vals == oid)
+            overlap += counts
+            per_frame.append((cam, f, t, p, counts))
+    match = {}
+    for i, tid in enumerate(true_ids):
+        j = int(np.argmax(overlap[i, :len(ours)])) if ours else -1
+        match[tid] = ours[j] if j >= 0 and overlap[i, j] > 0 else None
+    import cv2
+
+    ious, tolerant, swaps = [], [], 0
+    kernel = np.ones((3, 3), np.uint8)
+    iou = lambda a, b: np.count_nonzero(a & b) / max(1, np.count_nonzero(a | b))  # noqa: E731
+    for cam, f, t, p, counts in per_frame:
+        for i, tid in enumerate(true_ids):
+            truth_px = t == tid
+            if not truth_px.any():
+                continue
+            ours_px = p == match[tid] if match[tid] is not None else np.zeros_like(truth_px)
+            ious.append(iou(truth_px, ours_px))
+            # the truth's own +-1 px noise taken out: the best of it, it eroded and it dilated by one pixel
+            u8 = truth_px.view(np.uint8)
+            tolerant.append(max(ious[-1], iou(cv2.erode(u8, kernel) > 0, ours_px), iou(cv2.dilate(u8, kernel) > 0, ours_px)))
+            best = int(np.argmax(counts[i, :len(ours)])) if ours else -1
+            if ours and counts[i, best] > 0 and ours[best] != match[tid]:
+                swaps += 1
+    return {"iou_mean": float(np.mean(ious)) if ious else 0.0, "iou_min": float(np.min(ious)) if ious else 0.0,
+            "iou_tolerant_mean": float(np.mean(tolerant)) if tolerant else 0.0,
+            "players_true": len(true_ids), "players_found": len(ours), "swaps": swaps, "camera_frames": len(ious),
+            "match": {str(k): v for k, v in match.items()}}
+
+
 def prepare(videos: dict[str, str | os.PathLike], cameras: list[Camera], out: str | os.PathLike,
             settings: PrepareSettings | None = None, progress: Callable[[int, int], None] | None = None) -> dict:
     """Run :func:`prepare_steps` to the end; returns its report."""
