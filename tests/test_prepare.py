@@ -289,7 +289,35 @@ def test_blender_capture_from_footage_relabel_and_overlay(blender, tmp_path, sam
 
     # the live overlay: the draw callback is registered, and drawing it through a camera puts the skeleton where
     # the result's joints project
-    assert footage_ops._overlay["handle"] is not None
+    assert footage_ops._overlay["handle"] is not None and footage_ops._overlay["pixel_handle"] is not None
+    assert not footage_ops.through_capture_camera(scene, None)  # no viewport here: the world-space drawing
+    # looking through a capture camera (a viewport whose region is exactly the camera's frame, with Blender's own
+    # projection of that camera), the skeleton is drawn at the joints' pixels plus the fit's shift for the camera
+    from types import SimpleNamespace
+
+    from addon.core.joints import JointsFile, PlayerTrack, read_joints, write_joints
+
+    truth = read_joints(sample_path / "gt.json").players["1"]
+    names = Capture.open(out).camera_names
+    shifts = np.zeros((len(truth.frames), len(names), 2))
+    shifts[:, names.index("cam_left")] = [6.0, -4.0]
+    shifted = tmp_path / "shifted.json"
+    write_joints(shifted, JointsFile({"1": PlayerTrack(truth.frames, truth.positions, extra={"final": {"shifts": shifts.tolist()}})}))
+    scene.spacetime.result_path = str(shifted)
+    scene.camera = scene.objects["cam_left"]
+    scene.frame_set(20)
+    import mathutils
+
+    cam_obj = scene.camera
+    region = SimpleNamespace(width=cam_obj.data.spacetime.width, height=cam_obj.data.spacetime.height)
+    rv3d = SimpleNamespace(view_perspective="CAMERA",
+                           perspective_matrix=mathutils.Matrix(scene_io.blender_projection(cam_obj, scene).tolist()))
+    assert footage_ops.through_capture_camera(scene, rv3d)
+    drawn = np.concatenate(list(footage_ops.camera_view_segments(scene, region, rv3d).values()))
+    cam = Capture.open(out).camera("cam_left")
+    uv = cam.project(truth.positions[list(truth.frames).index(20)]) + [6.0, -4.0]
+    expected = np.c_[uv[:, 0] + 0.5, region.height - (uv[:, 1] + 0.5)]  # region pixels run bottom-up
+    assert np.abs(drawn[:, None] - expected[None]).sum(axis=2).min(axis=1).max() < 0.05
     naive = sample_path.parent / "reference_results" / "s02_walk_3cam.naive.json"
     scene.spacetime.result_path = str(naive)
     scene.frame_set(30)
@@ -376,3 +404,31 @@ def test_import_calibration_sets_the_cameras_resolution(blender, tmp_path):
 
     follow_camera_resolution(scene)
     assert (scene.render.resolution_x, scene.render.resolution_y) == (1920, 1080)
+
+
+def test_overlay_segments_follow_the_camera_shift(sample_path):
+    """What the camera-view overlay draws: each bone's ends at the joints' pixels plus the fit's shift for that
+    camera, mapped onto the viewport's camera frame."""
+    from addon.core.joints import JointsFile, PlayerTrack, read_joints
+    from addon.core.overlay import image_to_frame, skeleton_segments_2d
+
+    capture = Capture.open(sample_path)
+    gt = read_joints(sample_path / "gt.json").players["1"]
+    names = capture.camera_names
+    shifts = np.zeros((len(gt.frames), len(names), 2))
+    shifts[:, 1] = [4.0, -3.0]
+    track = PlayerTrack(gt.frames, gt.positions, extra={"final": {"shifts": shifts.tolist()}})
+    joints = JointsFile({"1": track})
+    cam = capture.camera(names[1])
+    segments = skeleton_segments_2d(joints, 10, cam, names)
+    points = np.concatenate(list(segments.values()))
+    assert len(points) == 28  # 14 bones
+    expected = cam.project(gt.positions[list(gt.frames).index(10)]) + [4.0, -3.0]
+    assert np.abs(points[:, None] - expected[None]).sum(axis=2).min(axis=1).max() < 1e-9
+    other = np.concatenate(list(skeleton_segments_2d(joints, 10, capture.camera(names[0]), names).values()))
+    assert np.abs(other[:, None] - capture.camera(names[0]).project(gt.positions[9])[None]).sum(axis=2).min(axis=1).max() < 1e-9
+    assert skeleton_segments_2d(joints, 10_000, cam, names) == {}
+    w, h = cam.width, cam.height
+    frame = image_to_frame(np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w / 2 - 0.5, h / 2 - 0.5]]),
+                           (10, 500), (970, 500), (10, -40), w, h)
+    np.testing.assert_allclose(frame, [[10, 500], [970, 500], [10, -40], [490, 230]])

@@ -4,8 +4,9 @@
   status bar, Esc cancels and leaves nothing behind), then the capture is imported.
 * Relabel Player: ``core.relabel`` (reassign or merge ids in the masks, with a backup), then optionally a new
   estimate of the players that changed, merged into the scene's result.
-* Skeleton overlay: a viewport draw handler that draws the loaded result's skeletons at the current frame in
-  world space, so that looking through a camera shows them over its footage background while scrubbing.
+* Skeleton overlay: viewport draw handlers that draw the loaded result's skeletons at the current frame: in world
+  space, and looking through a capture camera in its image pixels with the camera shift the fit found, so that they
+  sit on its footage background while scrubbing.
 """
 from __future__ import annotations
 
@@ -225,7 +226,7 @@ class SPACETIME_OT_relabel_player(bpy.types.Operator):
 # --------------------------------------------------------------------------- #
 # The live skeleton overlay
 # --------------------------------------------------------------------------- #
-_overlay = {"handle": None, "path": None, "stamp": None, "joints": None}
+_overlay = {"handle": None, "pixel_handle": None, "path": None, "stamp": None, "joints": None}
 
 
 def _result_joints(scene):
@@ -245,16 +246,11 @@ def _result_joints(scene):
     return _overlay["joints"]
 
 
-def draw_skeletons(scene, width: float = 2.0) -> int:
-    """Draw the result's skeletons at the scene's frame with the current GPU matrices; returns the lines drawn."""
+def _draw_lines(segments: dict, width: float) -> int:
+    """Coloured line segments {colour (0-255 RGB): (2N, 2 or 3) points} with the current GPU matrices."""
     import gpu
     from gpu_extras.batch import batch_for_shader
 
-    from ..core.overlay import skeleton_segments
-
-    joints = _result_joints(scene)
-    if joints is None:
-        return 0
     shader = gpu.shader.from_builtin("POLYLINE_UNIFORM_COLOR")  # wide lines (UNIFORM_COLOR's are deprecated)
     gpu.state.depth_test_set("NONE")  # over the footage background and the armatures
     gpu.state.blend_set("ALPHA")
@@ -262,8 +258,9 @@ def draw_skeletons(scene, width: float = 2.0) -> int:
     shader.uniform_float("viewportSize", (float(vw), float(vh)))
     shader.uniform_float("lineWidth", width)
     drawn = 0
-    for colour, points in skeleton_segments(joints, scene.frame_current).items():
-        batch = batch_for_shader(shader, "LINES", {"pos": [tuple(p) for p in points]})
+    for colour, points in segments.items():
+        pts = [tuple(p) + (0.0,) * (3 - len(p)) for p in points]
+        batch = batch_for_shader(shader, "LINES", {"pos": pts})
         shader.uniform_float("color", (*[c / 255 for c in colour], 1.0))
         batch.draw(shader)
         drawn += len(points) // 2
@@ -271,21 +268,92 @@ def draw_skeletons(scene, width: float = 2.0) -> int:
     return drawn
 
 
+def draw_skeletons(scene, width: float = 2.0) -> int:
+    """Draw the result's skeletons at the scene's frame in world space with the current GPU matrices; returns the
+    lines drawn."""
+    from ..core.overlay import skeleton_segments
+
+    joints = _result_joints(scene)
+    if joints is None:
+        return 0
+    return _draw_lines(skeleton_segments(joints, scene.frame_current), width)
+
+
+def _capture_camera_names(scene) -> list[str] | None:
+    """The capture's camera order (the result's camera shifts follow it), read once per capture."""
+    from ..core.capture import Capture
+
+    path = bpy.path.abspath(scene.spacetime.capture_path) if scene.spacetime.capture_path else ""
+    if _overlay.get("capture_path") != path:
+        try:
+            _overlay["camera_names"] = Capture.open(path, check=False).camera_names if path else None
+        except SpacetimeError:
+            _overlay["camera_names"] = None
+        _overlay["capture_path"] = path
+    return _overlay["camera_names"]
+
+
+def through_capture_camera(scene, rv3d) -> bool:
+    """The view looks through the scene camera, which is one of the capture's, and a result is loaded."""
+    obj = scene.camera
+    if rv3d is None or rv3d.view_perspective != "CAMERA" or obj is None or obj.type != "CAMERA":
+        return False
+    names = _capture_camera_names(scene)
+    return bool(names) and (obj.data.spacetime.capture_name or obj.name) in names and _result_joints(scene) is not None
+
+
+def camera_view_segments(scene, region, rv3d) -> dict | None:
+    """Through a capture camera: the skeletons in region pixels, with the camera shift the fit found for that camera
+    (so they sit on the footage as `overlay` draws them). None when the view is not through such a camera."""
+    from bpy_extras.view3d_utils import location_3d_to_region_2d
+
+    from ..core.overlay import image_to_frame, skeleton_segments_2d
+
+    if not through_capture_camera(scene, rv3d):
+        return None
+    obj = scene.camera
+    names = _capture_camera_names(scene)
+    joints = _result_joints(scene)
+    camera = scene_io.camera_from_object(obj, scene)
+    camera.name = obj.data.spacetime.capture_name or obj.name
+    # view_frame: top-right, bottom-right, bottom-left, top-left, in the camera's space
+    corners = [location_3d_to_region_2d(region, rv3d, obj.matrix_world @ v) for v in obj.data.view_frame(scene=scene)]
+    if any(c is None for c in corners):
+        return None
+    tr, _br, bl, tl = ([c.x, c.y] for c in corners)
+    segments = skeleton_segments_2d(joints, scene.frame_current, camera, names)
+    return {colour: image_to_frame(points, tl, tr, bl, camera.width, camera.height) for colour, points in segments.items()}
+
+
 def _draw_callback():
     scene = bpy.context.scene
-    if scene is not None and getattr(scene, "spacetime", None) is not None and scene.spacetime.show_overlay:
-        draw_skeletons(scene)
+    if scene is None or getattr(scene, "spacetime", None) is None or not scene.spacetime.show_overlay:
+        return
+    if through_capture_camera(scene, bpy.context.region_data):
+        return  # drawn in pixels instead, with the camera's shift
+    draw_skeletons(scene)
+
+
+def _draw_pixel_callback():
+    scene = bpy.context.scene
+    if scene is None or getattr(scene, "spacetime", None) is None or not scene.spacetime.show_overlay:
+        return
+    segments = camera_view_segments(scene, bpy.context.region, bpy.context.region_data)
+    if segments is not None:
+        _draw_lines(segments, 2.0)
 
 
 def overlay_on() -> None:
     if _overlay["handle"] is None:
         _overlay["handle"] = bpy.types.SpaceView3D.draw_handler_add(_draw_callback, (), "WINDOW", "POST_VIEW")
+        _overlay["pixel_handle"] = bpy.types.SpaceView3D.draw_handler_add(_draw_pixel_callback, (), "WINDOW", "POST_PIXEL")
 
 
 def overlay_off() -> None:
     if _overlay["handle"] is not None:
         bpy.types.SpaceView3D.draw_handler_remove(_overlay["handle"], "WINDOW")
-        _overlay["handle"] = None
+        bpy.types.SpaceView3D.draw_handler_remove(_overlay["pixel_handle"], "WINDOW")
+        _overlay["handle"] = _overlay["pixel_handle"] = None
 
 
 @bpy.app.handlers.persistent

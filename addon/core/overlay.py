@@ -152,3 +152,35 @@ def skeleton_segments(joints, frame: int) -> dict[tuple, np.ndarray]:
             colour = LEFT if name.startswith("l_") else RIGHT if name.startswith("r_") else CENTRE
             out.setdefault(colour, []).extend([pose[FIT_SKELETON.parents[j]], pose[j]])
     return {c: np.asarray(v, dtype=np.float64) for c, v in out.items()}
+
+
+def skeleton_segments_2d(joints, frame: int, camera, camera_names: list[str]) -> dict[tuple, np.ndarray]:
+    """Like :func:`skeleton_segments`, in ``camera``'s image pixels and through the camera shifts the fit found
+    for it (which absorb calibration error): {colour: (2N, 2) line endpoints}."""
+    out: dict[tuple, list] = {}
+    index = camera_names.index(camera.name) if camera.name in camera_names else None
+    for _pid, track in joints.players.items():
+        hit = np.flatnonzero(track.frames == frame)
+        if not len(hit):
+            continue
+        shift = camera_shift(track, camera_names, index, int(hit[0])) if index is not None else np.zeros(2)
+        uv, depth = camera.project_with_depth(track.positions[hit[0]])
+        uv = uv + shift
+        for j in range(1, FIT_SKELETON.n_joints):
+            p = FIT_SKELETON.parents[j]
+            if depth[j] <= 0 or depth[p] <= 0:
+                continue
+            name = FIT_JOINTS[j]
+            colour = LEFT if name.startswith("l_") else RIGHT if name.startswith("r_") else CENTRE
+            out.setdefault(colour, []).extend([uv[p], uv[j]])
+    return {c: np.asarray(v, dtype=np.float64) for c, v in out.items()}
+
+
+def image_to_frame(uv: np.ndarray, top_left, top_right, bottom_left, width: int, height: int) -> np.ndarray:
+    """Image pixels (pixel (0, 0) is the centre of the top-left pixel) to points of the camera's frame drawn with
+    those corners anywhere, e.g. a viewport's camera frame in region pixels."""
+    tl, tr, bl = (np.asarray(c, dtype=np.float64) for c in (top_left, top_right, bottom_left))
+    uv = np.asarray(uv, dtype=np.float64)
+    a = (uv[..., :1] + 0.5) / width
+    b = (uv[..., 1:2] + 0.5) / height
+    return tl + a * (tr - tl) + b * (bl - tl)
