@@ -432,3 +432,42 @@ def test_overlay_segments_follow_the_camera_shift(sample_path):
     frame = image_to_frame(np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w / 2 - 0.5, h / 2 - 0.5]]),
                            (10, 500), (970, 500), (10, -40), w, h)
     np.testing.assert_allclose(frame, [[10, 500], [970, 500], [10, -40], [490, 230]])
+
+
+def test_prepare_ignores_a_crowd_and_a_scoreboard(tmp_path, sample_path):
+    """The sample's footage with a crowd that moves in every frame along the top and a scoreboard whose clock runs:
+    still one player with the same silhouettes, and neither the crowd nor the board is ever a player."""
+    from addon.core.prepare import prepare
+
+    rng = np.random.default_rng(1)
+    videos = {}
+    for cam in ("cam_left", "cam_centre", "cam_right"):
+        src = cv2.VideoCapture(str(sample_path / "footage" / f"{cam}.mp4"))
+        videos[cam] = tmp_path / f"{cam}.mp4"
+        out = cv2.VideoWriter(str(videos[cam]), cv2.VideoWriter_fourcc(*"mp4v"), 25, (1920, 1080))
+        heads = rng.uniform(0, 1920, 80)
+        i = 0
+        while True:
+            ok, frame = src.read()
+            if not ok:
+                break
+            frame[:120] = (40, 40, 50)
+            for k, x in enumerate(heads):  # spectators in many colours, moving every frame
+                centre = (int(x + 6 * np.sin(0.7 * i + k)), 30 + (37 * k) % 80)
+                cv2.ellipse(frame, centre, (9, 14), 0, 0, 360, tuple(int(c) for c in rng.integers(0, 255, 3)), -1)
+            cv2.rectangle(frame, (60, 160), (420, 210), (120, 20, 20), -1)
+            cv2.putText(frame, f"HOME 1-0 AWAY  12:{i // 25:02d}", (70, 195), cv2.FONT_HERSHEY_SIMPLEX, 0.8,
+                        (255, 255, 255), 2)
+            out.write(frame)
+            i += 1
+        out.release()
+    truth = Capture.open(sample_path)
+    report = prepare(videos, truth.cameras, tmp_path / "prepared")
+    assert report["players"] == 1
+    ours = Capture.open(tmp_path / "prepared")
+    scores = score_masks(truth, ours)
+    assert scores["iou_mean"] > 0.85 and scores["swaps"] == 0, scores  # measured 0.886 (0.887 without the clutter)
+    for cam in truth.camera_names:
+        for f in (1, 30, 60):
+            labels = ours.read_mask(cam, f)
+            assert not np.isin(labels[:215], [1]).any()  # the stands and the board hold no player pixels

@@ -41,16 +41,18 @@ class GrassModel:
 
     def distance(self, rgb: np.ndarray) -> np.ndarray:
         """Squared Mahalanobis distance of each pixel's chromaticity from the grass colour."""
-        x = rgb.astype(np.float32)
-        total = x.sum(axis=-1) + 1.0
-        d0 = x[..., 0] / total - np.float32(self.mean[0])
-        d1 = x[..., 1] / total - np.float32(self.mean[1])
-        a, b, c = (np.float32(v) for v in (self.inv_cov[0, 0], self.inv_cov[0, 1], self.inv_cov[1, 1]))
-        return a * d0 * d0 + 2 * b * d0 * d1 + c * d1 * d1
+        # channel by channel: numpy's reductions over a last axis of 3 are several times slower
+        r, g, b = (rgb[..., i].astype(np.float32) for i in range(3))
+        total = r + g + b + np.float32(1.0)
+        d0 = r / total - np.float32(self.mean[0])
+        d1 = g / total - np.float32(self.mean[1])
+        a, ab, c = (np.float32(v) for v in (self.inv_cov[0, 0], self.inv_cov[0, 1], self.inv_cov[1, 1]))
+        return a * d0 * d0 + 2 * ab * d0 * d1 + c * d1 * d1
 
     def is_grass(self, rgb: np.ndarray) -> np.ndarray:
         # very dark pixels have no reliable chromaticity (black boots, shadowed shorts): never grass
-        return (self.distance(rgb) < self.limit) & (rgb.max(axis=-1) > 24)
+        bright = np.maximum(np.maximum(rgb[..., 0], rgb[..., 1]), rgb[..., 2]) > 24
+        return (self.distance(rgb) < self.limit) & bright
 
 
 def fit_grass(samples: np.ndarray) -> GrassModel:
