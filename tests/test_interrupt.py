@@ -189,3 +189,14 @@ def test_sigint_during_a_parallel_database_build(tmp_path, walks_db):
     assert "Traceback" not in err
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     assert _listing(tmp_path) == {"db.stpdb", "db.stpdb.work"}  # no half-built database beside it
+
+
+@pytest.mark.parametrize("after", [1.5, 4.0])  # while learning the backgrounds, and while tracking
+def test_sigint_during_prepare_leaves_no_capture(tmp_path, sample_path, after):
+    videos = [f"--video={c}={sample_path / 'footage' / (c + '.mp4')}" for c in ("cam_left", "cam_centre", "cam_right")]
+    out = tmp_path / "prepared"
+    code, seconds, err = _interrupt(_cli("prepare", *videos, "--calibration", sample_path / "capture.json",
+                                         "--out", out), after=after)
+    assert code == 130 and seconds < 2.0, err
+    assert "Traceback" not in err
+    assert _listing(tmp_path) == set()  # neither the capture nor its staging folder
