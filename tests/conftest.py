@@ -62,3 +62,27 @@ def walks_db(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("walks-db") / "walks.stpdb"
     return build_database(BuildConfig(clips=WALKS_DB_CLIPS, azimuths=12, elevations=(12.0, 28.0)), out, log=lambda _l: None)
+
+
+# Measured in a full run (CI at this commit's parent): after the last test, the interpreter's exit hung in bpy's C++
+# static destructors: sound.cc's GlobalState destroys a condition variable its delayed audio-device-close thread
+# still waits on (gdb: pthread_cond_destroy in GlobalState::~GlobalState, called from exit()). Single test files
+# exit cleanly. Once pytest has reported, the session leaves without running those destructors.
+_exit_status = {"code": None}
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _exit_status["code"] = int(exitstatus)
+
+
+def pytest_unconfigure(config):
+    if "bpy" not in sys.modules or _exit_status["code"] is None:
+        return
+    try:
+        from addon import blender as layer
+
+        layer.unregister()
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_exit_status["code"])
