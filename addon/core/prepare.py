@@ -246,19 +246,23 @@ def prepare_steps(videos: dict[str, str | os.PathLike], cameras: list[Camera], o
         skip = settings.frame_offsets.get(v.name, 0)
         if getattr(segmenter, "needs_samples", False):
             wanted = _sample_indices(n)
-            samples = []
+            # filled frame by frame: one np.stack of 40 full frames is a single C call of seconds (its pages are
+            # faulted in there), during which Ctrl-C waits
+            samples = np.empty((len(wanted), cam.height, cam.width, 3), np.uint8)
+            taken = 0
             for i, frame in enumerate(v.frames(skip)):
                 if i >= n:
                     break
                 if i in wanted:
-                    samples.append(fit_frame(frame, cam.width, cam.height, settings.fit_footage))
+                    samples[taken] = fit_frame(frame, cam.width, cam.height, settings.fit_footage)
+                    taken += 1
                 done += 1
                 if i % 10 == 9:
                     yield done, total
-            if len(samples) < len(wanted):
-                raise CaptureError(f"camera {v.name!r}: {v.path.name} ended after {len(samples)} sampled frames: the "
+            if taken < len(wanted):
+                raise CaptureError(f"camera {v.name!r}: {v.path.name} ended after {taken} sampled frames: the "
                                    f"file is damaged or shorter than it says")
-            models.append(segmenter.learn(np.stack(samples)))
+            models.append(segmenter.learn(samples))
             del samples
         else:
             models.append(None)

@@ -108,9 +108,14 @@ class Background:
 
 def learn_background(samples: np.ndarray, grass: GrassModel | None = None) -> Background:
     """The background from RGB samples (S, H, W, 3) uint8 of one static camera, spread over the shot."""
-    grass = grass or fit_grass(samples[:: max(1, len(samples) // 5)])
+    grass = grass or fit_grass(samples[:: max(1, len(samples) // 5), ::4, ::4])  # a small copy: 5 numbers to fit
     n = len(samples)
-    median = np.partition(samples, n // 2, axis=0)[n // 2]
+    # by bands of rows: a whole-frame partition of 40 frames is one C call of about a second, during which Ctrl-C
+    # waits; bands let it through at once (and need less memory)
+    median = np.empty(samples.shape[1:], samples.dtype)
+    for top in range(0, samples.shape[1], 64):
+        band = samples[:, top:top + 64]
+        median[top:top + 64] = np.partition(band, n // 2, axis=0)[n // 2]
     suspicious = ~grass.is_grass(median)
     ys, xs = np.nonzero(suspicious)
     image = median.copy()
