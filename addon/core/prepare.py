@@ -221,6 +221,8 @@ def _sample_indices(n: int) -> set[int]:
 def prepare_steps(videos: dict[str, str | os.PathLike], cameras: list[Camera], out: str | os.PathLike,
                   settings: PrepareSettings | None = None, report: dict | None = None) -> Iterator[tuple[int, int]]:
     """Yield (done, total) while making the capture ``out``; ``report`` (a dict) receives what was found."""
+    import cv2
+
     from .atomic import check_output
     from .capture import Capture, Player
     from .segment import detections
@@ -282,8 +284,6 @@ def prepare_steps(videos: dict[str, str | os.PathLike], cameras: list[Camera], o
                 if plain:
                     shutil.copyfile(v.path, staging / "footage" / f"{cam.name}.mp4")
                 else:
-                    import cv2
-
                     writers[v.name] = cv2.VideoWriter(str(staging / "footage" / f"{cam.name}.mp4"),
                                                       cv2.VideoWriter_fourcc(*"mp4v"), fps, (cam.width, cam.height))
         # pass 2: foreground, detections and tracking, all cameras frame by frame
@@ -298,8 +298,6 @@ def prepare_steps(videos: dict[str, str | os.PathLike], cameras: list[Camera], o
                     raise CaptureError(f"camera {v.name!r}: {v.path.name} ended at frame {f}, before the {n} it says it has")
                 frame = fit_frame(frame, cam.width, cam.height, settings.fit_footage)
                 if v.name in writers:
-                    import cv2
-
                     writers[v.name].write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
                 players, others = detections(cam, segmenter.foreground(model, frame))
                 per_camera.append(players)

@@ -63,7 +63,10 @@ def relabel(capture: Capture, source: int, target: int, frames=None, cameras=Non
                 progress(c * len(frames) + i + 1, total)
     if not changed:
         raise SpacetimeError(f"player {source} has no pixels in the chosen frames and cameras: nothing changed")
-    remains = any((capture.read_mask(cam, f) == source).any() for cam in capture.camera_names for f in capture.frames)
+    # every pixel of ``source`` in the chosen frames and cameras changed: only the others can still hold it
+    chosen = set(frames)
+    remains = any((capture.read_mask(cam, f) == source).any() for cam in capture.camera_names for f in capture.frames
+                  if cam not in names or f not in chosen)
     players = [p for p in capture.players if p.id != source or remains]
     if target not in {p.id for p in players}:
         players.append(Player(target, f"player_{target}"))

@@ -228,13 +228,19 @@ class Detection:
         return self.x0, self.y0, self.x0 + self.width - 1, self.y0 + self.height - 1
 
 
-def ground_point(camera: Camera, uv: np.ndarray) -> np.ndarray | None:
-    """Where the ray through a pixel meets the pitch plane Z = 0 (None above the horizon)."""
+def point_at_height(camera: Camera, uv: np.ndarray, height: float) -> np.ndarray | None:
+    """Where the ray through a pixel meets the horizontal plane Z = ``height`` (None if it never does ahead)."""
     origin, direction = camera.rays(np.asarray(uv, dtype=np.float64)[None])
     d = direction[0]
-    if d[2] > -1e-6:
+    if abs(d[2]) < 1e-6:
         return None
-    return origin + d * (-origin[2] / d[2])
+    s = (height - origin[2]) / d[2]
+    return origin + s * d if s > 0 else None
+
+
+def ground_point(camera: Camera, uv: np.ndarray) -> np.ndarray | None:
+    """Where the ray through a pixel meets the pitch plane Z = 0 (None above the horizon)."""
+    return point_at_height(camera, uv, 0.0)
 
 
 def expected_height(camera: Camera, ground: np.ndarray | None) -> float:

@@ -26,10 +26,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .camera import Camera
-from .segment import PLAYER_HEIGHT_M, Detection, ground_point
+from .segment import PLAYER_HEIGHT_M, Detection, ground_point, point_at_height
 
 UNKNOWN = 255
 CENTRE_HEIGHT_M = 0.95  # the middle of a standing player's silhouette
+CENTRE_RANGE_M = (0.3, 2.0)  # where a body's centre can be: lying down to the top of a header
 
 
 @dataclass
@@ -71,14 +72,6 @@ def _ray(camera: Camera, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return origin, direction[0]
 
 
-def _on_height(camera: Camera, uv: np.ndarray, height: float) -> np.ndarray | None:
-    origin, d = _ray(camera, uv)
-    if abs(d[2]) < 1e-6:
-        return None
-    s = (height - origin[2]) / d[2]
-    return origin + s * d if s > 0 else None
-
-
 def _projected(camera: Camera, centre: np.ndarray) -> tuple[np.ndarray, float] | None:
     """The track's centre in the image and a standing player's height there (None when behind the camera)."""
     feet = centre * [1.0, 1.0, 0.0]
@@ -86,6 +79,22 @@ def _projected(camera: Camera, centre: np.ndarray) -> tuple[np.ndarray, float] |
     if (z <= 0).any():
         return None
     return uv[0], max(float(np.linalg.norm(uv[2] - uv[1])), 8.0)
+
+
+def _share(detections: list[Detection], key: int, uv: np.ndarray, height: float) -> None:
+    """A track whose centre falls inside (a margin around) a claimed detection shares it: merged players."""
+    margin = 0.15 * height
+    for d in detections:
+        x0, y0, x1, y1 = d.bbox()
+        if d.players and x0 - margin <= uv[0] <= x1 + margin and y0 - margin <= uv[1] <= y1 + margin:
+            d.players.append(key)
+            return
+
+
+def _body_centre(point: np.ndarray) -> np.ndarray:
+    point = np.asarray(point, dtype=np.float64).copy()
+    point[2] = np.clip(point[2], *CENTRE_RANGE_M)
+    return point
 
 
 class Tracker:
@@ -125,15 +134,8 @@ class Tracker:
                         dets[j].players.append(keys[i])
                         paired.add(keys[i])
                 for key in keys:
-                    if key in paired:
-                        continue
-                    uv, height = views[key]
-                    margin = 0.15 * height
-                    for d in dets:
-                        x0, y0, x1, y1 = d.bbox()
-                        if d.players and x0 - margin <= uv[0] <= x1 + margin and y0 - margin <= uv[1] <= y1 + margin:
-                            d.players.append(key)
-                            break
+                    if key not in paired:
+                        _share(dets, key, *views[key])
             for d in dets:
                 if len(d.players) == 1:
                     own[d.players[0]].append((k, d))
@@ -144,11 +146,10 @@ class Tracker:
             new = None
             if len(mine) >= 2:
                 rays = [_ray(self.cameras[k], d.centroid) for k, d in mine]
-                new, _gap = closest_point(np.array([r[0] for r in rays]), np.array([r[1] for r in rays]))
-                new[2] = np.clip(new[2], 0.3, 2.0)
+                new = _body_centre(closest_point(np.array([r[0] for r in rays]), np.array([r[1] for r in rays]))[0])
             elif len(mine) == 1:
                 k, d = mine[0]
-                new = _on_height(self.cameras[k], d.centroid, t.position[2])
+                new = point_at_height(self.cameras[k], d.centroid, t.position[2])
             if new is not None:
                 t.velocity = 0.5 * t.velocity + 0.5 * (new - t.position) * [1.0, 1.0, 0.0]
                 t.position = new
@@ -178,7 +179,7 @@ class Tracker:
                     continue
                 ra, rb = rays[id(da)], rays[id(db)]
                 point, gap = closest_point(np.array([ra[0], rb[0]]), np.array([ra[1], rb[1]]))
-                if gap < s.birth_gap_m and 0.2 < point[2] < 2.0:
+                if gap < s.birth_gap_m and 0.2 < point[2] < CENTRE_RANGE_M[1]:
                     # two players make four plausible pairs between two cameras; the wrong ones disagree with the
                     # other cameras and with where the feet touch the pitch
                     cost = gap / s.birth_gap_m + self._elsewhere(point, {ka, kb}, free)
@@ -188,7 +189,7 @@ class Tracker:
                     pairs.append((cost, a, b, point))
         used = set()
         groups = []
-        for gap, a, b, point in sorted(pairs, key=lambda p: p[0]):
+        for _cost, a, b, point in sorted(pairs, key=lambda p: p[0]):
             if a in used or b in used:
                 continue
             used.update((a, b))
@@ -211,14 +212,13 @@ class Tracker:
             births.append((point, members))
         for i, (k, d) in enumerate(free):
             if i not in used:
-                point = _on_height(self.cameras[k], d.centroid, CENTRE_HEIGHT_M)
+                point = point_at_height(self.cameras[k], d.centroid, CENTRE_HEIGHT_M)
                 if point is not None:
                     births.append((point, [(k, d)]))
         taken = [t.position for t in self.tracks if t.alive]
         born = []
         for point, members in births:
-            point = np.asarray(point, dtype=np.float64)
-            point[2] = np.clip(point[2], 0.3, 2.0)
+            point = _body_centre(point)
             if any(np.linalg.norm((point - p)[:2]) < 0.8 for p in taken):
                 for _k, d in members:  # an existing player's stray part, or a second look at one: unknown
                     d.players = [-1]
@@ -237,14 +237,7 @@ class Tracker:
                 view = _projected(camera, track.position)
                 if view is None:
                     continue
-                uv, height = view
-                margin = 0.15 * height
-                for d in per_camera[k]:
-                    x0, y0, x1, y1 = d.bbox()
-                    if d.players and d.players[0] != track.key and x0 - margin <= uv[0] <= x1 + margin \
-                            and y0 - margin <= uv[1] <= y1 + margin:
-                        d.players.append(track.key)
-                        break
+                _share([d for d in per_camera[k] if d.players and d.players[0] != track.key], track.key, *view)
 
     def _elsewhere(self, point: np.ndarray, cameras: set, free) -> float:
         """How badly the other cameras' free detections agree with a body centred at ``point`` (0 to 1 each)."""
