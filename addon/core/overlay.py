@@ -76,8 +76,10 @@ def draw_legend(image: np.ndarray, lines: list[tuple[str, tuple]]) -> np.ndarray
 
 def mask_as_image(labels: np.ndarray) -> np.ndarray:
     """A label mask drawn as an RGB image: players light grey, unknown foreground dark grey."""
+    from .capture import UNKNOWN_LABEL
+
     out = np.full(labels.shape + (3,), 30, np.uint8)
-    top = 65535 if labels.dtype == np.uint16 else 255
+    top = UNKNOWN_LABEL if labels.dtype == np.uint16 else 255
     out[(labels > 0) & (labels != top)] = 200
     out[labels == top] = 90
     return out

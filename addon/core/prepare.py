@@ -315,8 +315,6 @@ def prepare_steps(videos: dict[str, str | os.PathLike], cameras: list[Camera], o
         if not ids:
             raise CaptureError("no player found in the footage: no moving foreground of a player's size seen by two "
                                "cameras (check the calibration against the footage, e.g. with addon.cli overlay)")
-        dtype = np.uint8 if len(ids) < 255 else np.uint16
-        unknown = UNKNOWN if dtype == np.uint8 else 65535
         frame_end = settings.frame_start + n - 1
         capture = Capture.create(staging, fps, settings.frame_start, frame_end, cams,
                                  [Player(i, f"player_{i}") for i in sorted(ids.values())],
@@ -328,13 +326,13 @@ def prepare_steps(videos: dict[str, str | os.PathLike], cameras: list[Camera], o
         merged = 0
         for f in range(n):
             for k, cam in enumerate(cams):
-                labels = np.zeros((cam.height, cam.width), dtype)
+                # uint16 with the capture's unknown label: the PNG writer picks 8 bits (unknown 255) when ids fit
+                labels = np.zeros((cam.height, cam.width), np.uint16)
                 for d in fragments[f][k]:
-                    _paint(labels, d, unknown)
+                    _paint(labels, d, UNKNOWN)
                 for d, label in tracker.labels_of(ids, f, k):
-                    value = label if label != UNKNOWN else unknown
-                    merged += value == unknown and len(d.players) > 1
-                    _paint(labels, d, value)
+                    merged += label == UNKNOWN and len(d.players) > 1
+                    _paint(labels, d, label)
                 capture.write_mask(cam.name, settings.frame_start + f, labels)
             done += 1
             if f % 10 == 9:

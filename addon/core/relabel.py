@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from . import atomic
-from .capture import Capture, Player
+from .capture import UNKNOWN_LABEL, Capture, Player
 from .errors import SpacetimeError
 
 
@@ -23,7 +23,7 @@ def relabel(capture: Capture, source: int, target: int, frames=None, cameras=Non
     Returns {"changed": number of mask files rewritten, "players": the ids whose silhouettes changed,
     "backup": the history folder, "removed": True when ``source`` no longer appears anywhere}.
     """
-    top = 65535
+    top = UNKNOWN_LABEL
     for name, value in (("--from", source), ("--to", target)):
         if not isinstance(value, (int, np.integer)) or not 1 <= value < top:
             raise SpacetimeError(f"{name} must be a player id from 1 to 65534, not {value!r}")

@@ -26,9 +26,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .camera import Camera
+from .capture import UNKNOWN_LABEL
 from .segment import PLAYER_HEIGHT_M, Detection, ground_point, point_at_height
 
-UNKNOWN = 255
+UNKNOWN = UNKNOWN_LABEL  # unknown foreground, possibly occluding (255 in an 8-bit mask)
 CENTRE_HEIGHT_M = 0.95  # the middle of a standing player's silhouette
 CENTRE_RANGE_M = (0.3, 2.0)  # where a body's centre can be: lying down to the top of a header
 
@@ -261,7 +262,7 @@ class Tracker:
         return {t.key: i + 1 for i, t in enumerate(kept)}, kept
 
     def labels_of(self, ids: dict[int, int], frame: int, camera: int) -> list[tuple[Detection, int]]:
-        """(detection, label) of one frame and camera: the player's id, or 255 for merged and unexplained ones."""
+        """(detection, label) of one frame and camera: the player's id, or UNKNOWN for merged and unexplained ones."""
         out = []
         for d in self.frames[frame][camera]:
             if len(d.players) == 1 and d.players[0] in ids:
