@@ -122,8 +122,9 @@ def energies(capture, db, player: int, result: dict) -> dict:
     views = prepare_views(capture, player, init.frames[keep], (init.entries >= 0)[keep])
     shifts = chosen_shifts(init, result.get("consistency"))[keep]
     prior = np.asarray(db.pose_swing)[:, 1:]
-    fit_e, _ = sequence_energy(init.frames[keep], final.positions[keep], shifts, views, prior, lengths=final.lengths)
-    truth_e, _ = sequence_energy(init.frames[keep], truth, shifts, views, prior)
+    fit_e, _ = sequence_energy(init.frames[keep], final.positions[keep], shifts, views, prior, lengths=final.lengths,
+                               fps=capture.fps)
+    truth_e, _ = sequence_energy(init.frames[keep], truth, shifts, views, prior, fps=capture.fps)
     return {"fit": fit_e, "truth": truth_e}
 
 

@@ -76,13 +76,18 @@ def test_mirrored_views_and_pruning():
 
 
 def test_a_capture_at_another_frame_rate_matches_in_time():
-    from addon.core.initial import frame_stride
+    """Eq. 1's window term i compares the database neighbour i frames on with the capture frame nearest its time."""
+    from addon.core.matching import frame_ratio, window_offsets
 
-    assert frame_stride(25.0, 25.0) == 1 and frame_stride(50.0, 25.0) == 2 and frame_stride(60.0, 30.0) == 2
-    with pytest.raises(SpacetimeError, match="capture runs at 30 fps and the database at 25 fps"):
-        frame_stride(30.0, 25.0)
-    with pytest.raises(SpacetimeError):
-        frame_stride(12.5, 25.0)
+    assert window_offsets(5, 1.0).tolist() == [-2, -1, 0, 1, 2]
+    assert window_offsets(5, 50 / 25).tolist() == [-4, -2, 0, 2, 4]
+    assert window_offsets(5, 60 / 25).tolist() == [-5, -2, 0, 2, 5]  # 2.4 and 4.8 frames on: the nearest frames
+    assert window_offsets(5, 29.97 / 25).tolist() == [-2, -1, 0, 1, 2]
+    assert window_offsets(5, 23.976 / 25).tolist() == [-2, -1, 0, 1, 2]
+    assert window_offsets(7, 120 / 25).tolist() == [-14, -10, -5, 0, 5, 10, 14]
+    assert window_offsets(5, 12.5 / 25).tolist() == [-1, -1, 0, 1, 1]  # slower than the database: still symmetric
+    assert frame_ratio(60.0, 25.0, 1) == 1.0 and window_offsets(1, 7.3).tolist() == [0]  # one frame: no time at all
+    assert frame_ratio(59.94, 25.0, 5) == pytest.approx(2.3976)
 
 
 def test_an_empty_database_neighbour_is_a_missing_term(walks_db):

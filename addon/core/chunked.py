@@ -121,7 +121,8 @@ _INITIAL_FIELDS = ("frames", "positions", "error", "entries", "shifts", "joints2
 
 def initial_task(capture_path: str, database: str, window: Window, settings: dict, part: str) -> dict:
     """Task 1: the initial stage of one player on one window (its halo read, not reported)."""
-    from .initial import InitialSettings, estimate_initial, frame_stride
+    from .initial import InitialSettings, database_fps, estimate_initial
+    from .matching import frame_ratio, window_offsets
 
     path = Path(part)
     if load_part(path) is not None:
@@ -131,7 +132,8 @@ def initial_task(capture_path: str, database: str, window: Window, settings: dic
         capture = Capture.open(capture_path, check=False)  # a missing mask fails this window, not the match
         db = _database(database)
         initial = InitialSettings(**settings)
-        halo = (initial.window // 2) * frame_stride(capture.fps, float(db.header.get("fps", capture.fps)))
+        ratio = frame_ratio(capture.fps, database_fps(db), initial.window)
+        halo = int(np.abs(window_offsets(initial.window, ratio)).max())
         lo, hi = max(capture.frame_start, window.start - halo), min(capture.frame_end, window.end + halo)
         view = Capture(capture.root, capture.fps, lo, hi, capture.cameras, capture.players, capture.extra)
         init = estimate_initial(view, db, window.player, initial, matcher=_matcher(db), prior=_prior(db))

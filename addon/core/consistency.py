@@ -309,8 +309,9 @@ class ConsistencyWeights:
 
     * ``t``: E_t, the triangulation error of the chosen combination (per 0.01 = 1 px at a 100 px player);
     * ``db``: E_DB (eq. 3), radians of angle-space distance to the nearest database pose (per 0.3 rad);
-    * ``motion``: how far the body moves between frames, joints relative to the pelvis and the pelvis itself
-      (per 0.03 m, a walk's typical step from frame to frame at 25 fps);
+    * ``motion``: how fast the body moves between frames, joints relative to the pelvis and the pelvis itself
+      (per 0.03 m in 0.04 s, a walk's typical step from frame to frame at 25 fps; at 60 fps the same speed is
+      0.0125 m per frame, so the term is a speed and its weight means the same at every frame rate);
     * ``heading``: a moving player mostly faces where he goes: 1 - cos of the angle between the torso's facing
       and the direction of travel, where the player moves faster than 0.6 m/s.
     """
@@ -323,6 +324,7 @@ class ConsistencyWeights:
 
 
 SCALE_T, SCALE_DB, SCALE_MOTION = 0.01, 0.3, 0.03
+MOTION_FPS = 25.0  # the frame rate SCALE_MOTION is a typical move per frame at
 MOVING_M_S = 0.6
 
 
@@ -394,6 +396,7 @@ def choose_sequence(frames, candidates: np.ndarray, errors: np.ndarray, prior: "
     unary[~valid] = np.inf
     # the relative (arms, legs) flip between two labellings, for the flow evidence
     rel_flip = np.array([[FLIPS.index((a[1] ^ b[1], a[2] ^ b[2])) for b in LABELLINGS] for a in LABELLINGS])
+    motion_scale = SCALE_MOTION * MOTION_FPS / fps  # a typical move per frame at this frame rate
     for seg in segments(frames):
         idx = list(range(seg.start, seg.stop))
         n = len(idx)
@@ -401,7 +404,7 @@ def choose_sequence(frames, candidates: np.ndarray, errors: np.ndarray, prior: "
         back = np.zeros((n, M * L), np.int64)
         for k in range(1, n):
             a, b = idx[k - 1], idx[k]
-            pair = weights.motion * _motion_costs(safe[a], safe[b]) / SCALE_MOTION
+            pair = weights.motion * _motion_costs(safe[a], safe[b]) / motion_scale
             evidence = pair_costs.get((a, b)) if pair_costs else None
             if evidence is not None:
                 table = np.array([evidence[f] for f in FLIPS])

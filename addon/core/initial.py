@@ -30,7 +30,7 @@ from .camera import Camera
 from .capture import Capture, player_silhouette
 from .database import PoseDatabase
 from .errors import SpacetimeError
-from .matching import DEFAULT_WINDOW, Matcher, Query, top_hypotheses
+from .matching import DEFAULT_WINDOW, Matcher, Query, frame_ratio, top_hypotheses
 from .silhouette import GRID_H, GRID_W, fit_to_grid
 from .skeleton import FIT_JOINTS, FIT_SKELETON, AnglePose
 
@@ -255,10 +255,11 @@ def estimate_initial(capture: Capture, db: PoseDatabase, player: int, settings: 
     cams = capture.cameras
     T = len(capture.frames)
     hyps = {}  # camera -> (entries (T, k), costs (T, k))
-    stride = frame_stride(capture.fps, float(db.header.get("fps", capture.fps)))
+    # eq. 1's window compares the capture at the database neighbours' times, whatever the two frame rates
+    ratio = frame_ratio(capture.fps, database_fps(db), settings.window)
     for cam in cams:
         obs = observations[player, cam.name]
-        candidates, costs = matcher.candidates(obs.query, settings.window, stride=stride)
+        candidates, costs = matcher.candidates(obs.query, settings.window, frame_ratio=ratio)
         hyps[cam.name] = top_hypotheses(candidates, costs, db, settings.hypotheses)
     t2 = time.perf_counter()
     joints2d_grid = np.asarray(db.joints2d)
@@ -343,15 +344,6 @@ def _relabel_3d(positions: np.ndarray, state) -> np.ndarray:
     return relabel(positions, *state)
 
 
-def frame_stride(capture_fps: float, database_fps: float) -> int:
-    """How many capture frames one database frame spans in eq. 1's window (2 for a 50 fps capture on a 25 fps database).
-
-    A capture slower than the database, or at a rate that is not a whole multiple of it, is refused: its window
-    would compare motions at different speeds.
-    """
-    ratio = capture_fps / database_fps
-    stride = int(round(ratio))
-    if stride < 1 or abs(ratio - stride) > 0.02 * ratio:
-        raise SpacetimeError(f"the capture runs at {capture_fps:g} fps and the database at {database_fps:g} fps: build a "
-                             f"database at the capture's rate (database_builder.build --fps) or one it is a multiple of")
-    return stride
+def database_fps(db: PoseDatabase) -> float:
+    """The frame rate the database's clips were resampled to (its temporal neighbours are that far apart)."""
+    return float(db.header.get("fps", 25.0))

@@ -29,6 +29,30 @@ from .silhouette import GRID_CELLS, unpack
 DEFAULT_WINDOW = 5
 
 
+def window_offsets(window: int, frame_ratio: float = 1.0) -> np.ndarray:
+    """Capture-frame offsets of eq. 1's window terms: term i (i = -(n//2) .. n//2) compares the database
+    neighbour i frames on with the capture frame nearest to that neighbour's time.
+
+    ``frame_ratio`` is the capture's frame rate over the database's (2.4 for 60 fps on a 25 fps database, 1.1988
+    for 29.97): neighbour i lies i / database_fps seconds on, which is i * frame_ratio capture frames. Rounded half
+    away from zero, so the window stays symmetric. A single-frame window never looks at the rate.
+    """
+    half = window // 2
+    i = np.arange(-half, half + 1, dtype=np.float64)
+    if window <= 1:
+        return np.zeros(1, np.int64)
+    x = i * float(frame_ratio)
+    return (np.sign(x) * np.floor(np.abs(x) + 0.5)).astype(np.int64)
+
+
+def frame_ratio(capture_fps: float, database_fps: float, window: int) -> float:
+    """The capture's frame rate over the database's, for eq. 1's window (1.0 for a single-frame window, which
+    compares no times)."""
+    if window <= 1:
+        return 1.0
+    return float(capture_fps) / float(database_fps)
+
+
 def gaussian_weights(n: int, sigma: float | None = None) -> np.ndarray:
     """Window weights theta(i), i = -(n//2) .. n//2 (unnormalised; normalised per entry later)."""
     half = n // 2
@@ -96,13 +120,13 @@ class Matcher:
         return out
 
     def window_errors(self, rows: np.ndarray, present: np.ndarray, window: int = DEFAULT_WINDOW,
-                      start: int = 0, halo: int = 0, stride: int = 1) -> np.ndarray:
+                      start: int = 0, halo: int = 0, frame_ratio: float = 1.0) -> np.ndarray:
         """Eq. 1 for every query frame and entry: (T, E'), +inf where no window term is usable.
 
         ``rows`` cover entries [start - halo, start - halo + rows.shape[1]); the
         result covers the same range less ``halo`` entries at both ends (all of it when halo is 0).
-        The database neighbour i frames on pairs with the query frame ``i * stride`` frames on (a capture at
-        twice the database's frame rate matches with stride 2). A neighbour that does not exist, or whose
+        The database neighbour i frames on pairs with the query frame nearest to its time
+        (:func:`window_offsets`: ``i * frame_ratio`` frames on, rounded). A neighbour that does not exist, or whose
         silhouette is empty (the body left the render), is a missing term: its weight is zero, not its error.
         """
         T, width = rows.shape
@@ -110,6 +134,7 @@ class Matcher:
         V = self.db.n_views
         theta = gaussian_weights(window)
         half = window // 2
+        offsets = window_offsets(window, frame_ratio)
         entries = np.arange(first, first + width)
         pose = entries // V
         pose_frame = np.asarray(self.db.frame_of_pose)[pose]
@@ -120,7 +145,7 @@ class Matcher:
         finite_rows = np.where(finite, rows, 0.0).astype(np.float32)
         for k, i in enumerate(range(-half, half + 1)):
             has_neighbour = (pose_frame + i >= 0) & (pose_frame + i < pose_len)  # (width,)
-            t_src = np.arange(T) + i * stride
+            t_src = np.arange(T) + offsets[k]
             t_ok = (t_src >= 0) & (t_src < T)
             t_ok[t_ok] &= present[t_src[t_ok]]
             if not t_ok.any():
@@ -141,7 +166,7 @@ class Matcher:
         return core.astype(np.float32)
 
     def candidates(self, query: Query, window: int = DEFAULT_WINDOW, count: int = 64,
-                   block: int = 1 << 17, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                   block: int = 1 << 17, frame_ratio: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """The ``count`` best entries per query frame under eq. 1: (T, count) indices and costs, best first.
 
         A database with an index (:mod:`.index`) is searched through it; a small one is scanned in blocks
@@ -149,7 +174,7 @@ class Matcher:
         break on the lower entry index; -1 / +inf pad frames with fewer usable entries.
         """
         if self.index is not None and not self.exhaustive:
-            return self._indexed_candidates(query, window, count, stride)
+            return self._indexed_candidates(query, window, count, frame_ratio)
         T = len(query.present)
         halo = (window // 2) * self.db.n_views if window > 1 else 0
         best_idx = np.full((T, 0), -1, np.int64)
@@ -161,7 +186,7 @@ class Matcher:
             if window > 1:
                 padded = np.full((T, (stop - start) + 2 * halo), np.nan, np.float32)
                 padded[:, lo - (start - halo):hi - (start - halo)] = rows
-                errors = self._window_padded(padded, query.present, window, start, halo, stride)
+                errors = self._window_padded(padded, query.present, window, start, halo, frame_ratio)
             else:
                 errors = np.where(np.isfinite(rows), rows, np.inf)
             idx = np.arange(start, stop)
@@ -185,7 +210,7 @@ class Matcher:
         out[:, ~self.nonempty[rows]] = np.inf
         return out
 
-    def _indexed_candidates(self, query: Query, window: int, count: int, stride: int, frame_block: int = 16,
+    def _indexed_candidates(self, query: Query, window: int, count: int, frame_ratio: float, frame_block: int = 16,
                             rerank: int = 128, union: bool = True, neighbour_shortlist: int = 768):
         """Eq. 1 over the index's survivors (see :mod:`.index`).
 
@@ -197,6 +222,8 @@ class Matcher:
         half = window // 2 if window > 1 else 0
         theta = gaussian_weights(window) if window > 1 else np.ones(1)
         offsets = np.arange(-half, half + 1)
+        query_offsets = window_offsets(window, frame_ratio)  # capture frames of each window term
+        reach = int(np.abs(query_offsets).max())
         pose_frame = self._pose_frame
         pose_len = self._pose_len
         z = self.index.project(query.grids, query.valid)
@@ -213,7 +240,7 @@ class Matcher:
             total = np.zeros(len(c), np.float32)
             weight = np.zeros(len(c), np.float32)
             for k, i in enumerate(offsets):
-                s = t + i * stride
+                s = t + query_offsets[k]
                 if not (0 <= s < T and query.present[s]):
                     continue
                 fwd, ok = shifted(c, i)
@@ -231,8 +258,8 @@ class Matcher:
                 if not query.present[t]:
                     continue
                 parts = []
-                for i in (offsets if union else [0]):
-                    s = t + i * stride
+                for k, i in (enumerate(offsets) if union else [(half, 0)]):
+                    s = t + query_offsets[k]
                     if 0 <= s < T and len(lists[s]):
                         # the other frames' survivors, best first, moved back to frame t
                         survivors = lists[s] if i == 0 else lists[s][:neighbour_shortlist]
@@ -253,7 +280,7 @@ class Matcher:
                     fwd, ok = shifted(c, i)
                     needed.append(fwd[ok])
             rows = np.unique(np.concatenate(needed))
-            qf = np.arange(max(0, b0 - half * stride), min(T, b1 + half * stride))
+            qf = np.arange(max(0, b0 - reach), min(T, b1 + reach))
             errors = self._row_errors(query, rows, qf)  # (len(qf), len(rows))
             for t, c in cands.items():
                 cost = window_sum(t, c, lambda s, e: errors[s - qf[0], np.searchsorted(rows, e).clip(0, len(rows) - 1)])
@@ -265,13 +292,13 @@ class Matcher:
         return best_idx, best_cost
 
     def _window_padded(self, padded: np.ndarray, present: np.ndarray, window: int, start: int, halo: int,
-                       stride: int = 1) -> np.ndarray:
+                       frame_ratio: float = 1.0) -> np.ndarray:
         """window_errors over a block whose halo may run past the database's ends (those columns are NaN)."""
         first = start - halo
         clip_lo, clip_hi = max(0, first), min(self.n_entries, first + padded.shape[1])
         # evaluate on the in-range part; the window never reads past a clip, so the NaN padding is never used
         inner = self.window_errors(padded[:, clip_lo - first:clip_hi - first], present, window, start=clip_lo, halo=0,
-                                   stride=stride)
+                                   frame_ratio=frame_ratio)
         return inner[:, start - clip_lo:start - clip_lo + (padded.shape[1] - 2 * halo)]
 
 

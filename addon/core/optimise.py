@@ -21,6 +21,9 @@ on the paper's definitions:
   orientation compared as the angle of the rotation between the two frames, not as a difference of rotation
   vectors (near a 180 degree heading those jump).
 * E_p (eq. 8): the norm of the root's move to both neighbours.
+  Both are rates in time, not per frame: a change from frame to frame is divided by the frame time in units of
+  REFERENCE_FRAME_S (a change of change by its square), so that a weight means the same at 25, 50 or 60 fps
+  (the weights were chosen at 25 fps, where the factor is 1).
 * E_l (eq. 9): the mean squared change of the bone lengths from their initial values.
 
 Optimiser: Levenberg-Marquardt on the whole sequence. E_s, E_f, E_DB and E_p are sums of distances, not of
@@ -47,6 +50,8 @@ from .skeleton import FIT_SKELETON, AnglePose
 N_JOINTS = FIT_SKELETON.n_joints
 _SEGMENTS = np.arange(1, N_JOINTS)
 LOCAL = 34  # root position 3, root rotation 3, swings 28
+# The time unit of the temporal terms: the frame time of the 25 fps captures the weights were chosen on.
+REFERENCE_FRAME_S = 1.0 / 25.0
 # shared bone lengths: one variable per left/right pair (and per unpaired segment)
 _LENGTH_GROUPS = [sorted({j, int(FIT_SKELETON.mirror[j])}) for j in range(1, N_JOINTS) if FIT_SKELETON.mirror[j] >= j]
 
@@ -299,16 +304,24 @@ def _rotation_angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return (Rotation.from_rotvec(a).inv() * Rotation.from_rotvec(b)).magnitude()
 
 
-def temporal_terms(xa: np.ndarray, xb: np.ndarray, xc: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def time_scale(fps: float) -> float:
+    """Per-frame changes to rates per REFERENCE_FRAME_S: 1 at 25 fps, 2.4 at 60 fps."""
+    return float(fps) * REFERENCE_FRAME_S
+
+
+def temporal_terms(xa: np.ndarray, xb: np.ndarray, xc: np.ndarray | None = None,
+                   scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """E_rot's sum of squared angle changes (N,) and the root's move (N,) between consecutive frames a, b; with a
-    third frame c, of the change of change (a, b, c)."""
+    third frame c, of the change of change (a, b, c). ``scale`` (:func:`time_scale`) turns a change per frame into
+    a rate per reference frame time (a change of change takes it squared)."""
     if xc is None:
         swings = ((xb[:, 6:LOCAL] - xa[:, 6:LOCAL]) ** 2).sum(axis=1)
         root = _rotation_angles(xa[:, 3:6], xb[:, 3:6]) ** 2
-        return (swings + root) / (2.0 * N_JOINTS), np.linalg.norm(xb[:, :3] - xa[:, :3], axis=1)
+        return scale ** 2 * (swings + root) / (2.0 * N_JOINTS), scale * np.linalg.norm(xb[:, :3] - xa[:, :3], axis=1)
     swings = ((xa[:, 6:LOCAL] - 2.0 * xb[:, 6:LOCAL] + xc[:, 6:LOCAL]) ** 2).sum(axis=1)
     root = _rotation_change(xa[:, 3:6], xb[:, 3:6], xc[:, 3:6]) ** 2
-    return (swings + root) / (2.0 * N_JOINTS), np.linalg.norm(xa[:, :3] - 2.0 * xb[:, :3] + xc[:, :3], axis=1)
+    return (scale ** 4 * (swings + root) / (2.0 * N_JOINTS),
+            scale ** 2 * np.linalg.norm(xa[:, :3] - 2.0 * xb[:, :3] + xc[:, :3], axis=1))
 
 
 def _rotation_change(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -365,10 +378,12 @@ def robust_lengths(positions: np.ndarray, errors: np.ndarray | None = None) -> n
 class _Sequence:
     """The state of the optimisation and the energy of eq. 4 summed over the sequence."""
 
-    def __init__(self, problem: Problem, frames: np.ndarray, X: np.ndarray, lengths: np.ndarray, shifts: np.ndarray):
+    def __init__(self, problem: Problem, frames: np.ndarray, X: np.ndarray, lengths: np.ndarray, shifts: np.ndarray,
+                 fps: float = 25.0):
         from .joints import frame_runs
 
         self.p = problem
+        self.time_scale = time_scale(fps)
         self.F = len(X)
         self.X = X
         self.lengths = lengths
@@ -399,7 +414,8 @@ class _Sequence:
             acc["E_f"] += float(d["f"][0] @ d["f_w"])
         acc["E_DB"] = float(self.p.prior_distance(X)[0].sum())
         if len(self.tuples):
-            rot, move = temporal_terms(*(X[self.tuples[:, k]] for k in range(self.tuples.shape[1])))
+            rot, move = temporal_terms(*(X[self.tuples[:, k]] for k in range(self.tuples.shape[1])),
+                                       scale=self.time_scale)
             acc["E_rot"] = self.tuple_weight * float(rot.sum())
             acc["E_p"] = self.tuple_weight * float(move.sum())
         acc["E_l"] = self.F * float(((lengths - self.p.lengths0)[1:] ** 2).mean())
@@ -477,9 +493,10 @@ class _Sequence:
             tw = self.tuple_weight
             frames_of = [self.tuples[:, k] for k in range(self.tuples.shape[1])]
             xs = [self.X[f] for f in frames_of]
-            _rot0, move0 = temporal_terms(*xs)
+            _rot0, move0 = temporal_terms(*xs, scale=self.time_scale)
             norm = np.maximum(move0, 0.01)
-            rot_scale = np.sqrt(tw * s.w_rot / (2.0 * N_JOINTS))
+            rate = self.time_scale ** (len(xs) - 1)  # per frame to per reference frame time (squared for a change of change)
+            rot_scale = rate * np.sqrt(tw * s.w_rot / (2.0 * N_JOINTS))
 
             def residuals(states):
                 if len(states) == 2:
@@ -491,7 +508,7 @@ class _Sequence:
                     ang = _rotation_change(states[0][:, 3:6], states[1][:, 3:6], states[2][:, 3:6])
                     move = states[0][:, :3] - 2.0 * states[1][:, :3] + states[2][:, :3]
                 return np.concatenate([rot_scale * dsw, rot_scale * ang[:, None],
-                                       np.sqrt(tw * s.w_p / norm)[:, None] * move], axis=1)
+                                       np.sqrt(tw * s.w_p * rate / norm)[:, None] * move], axis=1)
 
             r0 = residuals(xs)
             jac = []
@@ -578,13 +595,14 @@ def _solve_banded_bordered(blocks: dict, g: np.ndarray, F: int, G: int, damping:
 
 def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, views, prior_swings: np.ndarray,
              settings: OptimiseSettings | None = None, lengths: np.ndarray | None = None,
-             errors: np.ndarray | None = None) -> OptimiseResult:
+             errors: np.ndarray | None = None, fps: float = 25.0) -> OptimiseResult:
     """Minimise eq. 4 over one player's sequence (frames in runs; neighbours only within a run).
 
     ``shifts`` (F, C, 2) are the earlier stages' per-frame camera shifts; the optimisation keeps one per camera,
     started from their median. ``lengths`` are the sequence's bone lengths when known (re-optimising a segment of
     a fitted sequence); by default the robust median of the per-frame lengths (:func:`robust_lengths`, over the
-    frames whose triangulation ``errors`` are lowest).
+    frames whose triangulation ``errors`` are lowest). ``fps`` is the capture's frame rate: the temporal terms are
+    rates in time.
     """
     settings = settings or OptimiseSettings()
     if settings.filling_points not in ("bones", "joints+midpoints", "joints"):
@@ -608,7 +626,7 @@ def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, view
     for c in range(C):
         if seen[:, c].any():
             camera_shifts[c] = np.median(shifts[seen[:, c], c], axis=0)
-    seq = _Sequence(problem, np.asarray(frames), problem.pack(angles), lengths0.copy(), camera_shifts)
+    seq = _Sequence(problem, np.asarray(frames), problem.pack(angles), lengths0.copy(), camera_shifts, fps)
     energy_before, terms_before = seq.energy(per_term=True)
     energy = energy_before
     damping = settings.damping
@@ -639,7 +657,7 @@ def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, view
 
 
 def sequence_energy(frames, positions, shifts, views, prior_swings, settings: OptimiseSettings | None = None,
-                    lengths: np.ndarray | None = None) -> tuple[float, dict]:
+                    lengths: np.ndarray | None = None, fps: float = 25.0) -> tuple[float, dict]:
     """Eq. 4 per frame (and its terms) of given poses, e.g. of the truth beside a fit's: says whether the energy or
     the search is at fault when a fit is far from the truth."""
     settings = settings or OptimiseSettings()
@@ -652,7 +670,7 @@ def sequence_energy(frames, positions, shifts, views, prior_swings, settings: Op
     camera_shifts = np.array([np.median(shifts[seen[:, c], c], axis=0) if seen[:, c].any() else np.zeros(2)
                               for c in range(C)])
     seq = _Sequence(problem, np.asarray(frames), problem.pack(FIT_SKELETON.inverse(positions).with_lengths(lengths)),
-                    np.asarray(lengths, dtype=np.float64), camera_shifts)
+                    np.asarray(lengths, dtype=np.float64), camera_shifts, fps)
     total, terms = seq.energy(per_term=True)
     return total / max(F, 1), terms
 

@@ -136,7 +136,7 @@ def run_optimise(capture: Capture, db: PoseDatabase, player: int, init: InitialR
         settings = replace(settings, lengths=False)
     views = prepare_views(capture, player, init.frames, init.entries >= 0, settings.cell_stride)
     return optimise(init.frames, positions, init.shifts if shifts is None else shifts, views,
-                    np.asarray(db.pose_swing)[:, 1:], settings, lengths, errors=errors)
+                    np.asarray(db.pose_swing)[:, 1:], settings, lengths, errors=errors, fps=capture.fps)
 
 
 def _default_optimise():

@@ -231,7 +231,7 @@ class _Case:
                                    fps=self.capture.fps)
             fit = optimise(init.frames, cons.positions, chosen_shifts(init, cons), views,
                            np.asarray(self.db.pose_swing)[:, 1:], weights.optimise_settings(),
-                           errors=chosen_errors(init, cons))
+                           errors=chosen_errors(init, cons), fps=self.capture.fps)
             errs.append(projection_error(self.capture, fit.frames, fit.positions, fit.shifts, self.annotations[pid]))
         return float(np.nanmean(errs)) if errs else float("nan")
 
