@@ -493,7 +493,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="the capture folder to write (must not exist or be empty)")
     p.add_argument("--segmenter", choices=["pitch", "person"], default="pitch",
                    help="pitch: broadcast football (grass model, static background; default); person: footage "
-                        "without a pitch, with MediaPipe (pip install mediapipe==0.10.14)")
+                        "without a pitch (a lab, a gym, a street), MediaPipe Pose per person (make person-segmenter)")
     p.add_argument("--frame-start", type=int, default=1, help="capture frame number of each video's first frame (default 1)")
     p.add_argument("--frames", type=int, default=None,
                    help="use the first N frames of each video (default: all; the videos must then be equally long)")
@@ -509,7 +509,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_prepare)
     p = sub.add_parser("relabel", help="fix identities in a capture's masks: give a player's pixels another id (or merge two)")
     p.add_argument("capture", help="capture folder")
-    p.add_argument("--from", dest="source", type=int, required=True, help="the player id to change")
+    p.add_argument("--from", dest="source", type=int, required=True, help="the player id to change (255: unknown foreground, e.g. merged silhouettes)")
     p.add_argument("--to", dest="target", type=int, required=True, help="the id it becomes (an existing id: a merge)")
     p.add_argument("--frames", default=None, help="only these frames, such as 40-120 (default: every frame)")
     p.add_argument("--camera", default=None, help="only these cameras, comma-separated (default: every camera)")

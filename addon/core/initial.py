@@ -29,7 +29,6 @@ import numpy as np
 from .camera import Camera
 from .capture import Capture, player_silhouette
 from .database import PoseDatabase
-from .errors import SpacetimeError
 from .matching import DEFAULT_WINDOW, Matcher, Query, frame_ratio, top_hypotheses
 from .silhouette import GRID_H, GRID_W, fit_to_grid
 from .skeleton import FIT_JOINTS, FIT_SKELETON, AnglePose
@@ -129,10 +128,11 @@ def observe(capture: Capture, player_ids: list[int], frames: range | None = None
 
 def triangulate(origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
     """Least-squares closest points to rays: origins (C, 3), directions (..., C, J, 3) unit -> (..., J, 3)."""
-    eye = np.eye(3)
-    proj = eye - directions[..., :, None] * directions[..., None, :]  # (..., C, J, 3, 3)
-    A = proj.sum(axis=-4)
-    b = np.einsum("...cjab,cb->...ja", proj, origins)
+    # sum_c (I - d d^T) X = sum_c (I - d d^T) o_c, without forming the (..., C, J, 3, 3) projectors
+    C = directions.shape[-3]
+    A = C * np.eye(3) - np.einsum("...cja,...cjb->...jab", directions, directions)
+    along = np.einsum("...cja,ca->...cj", directions, origins)
+    b = origins.sum(axis=0) - np.einsum("...cja,...cj->...ja", directions, along)
     return np.linalg.solve(A, b[..., None])[..., 0]
 
 
@@ -140,6 +140,20 @@ def _translation_jacobian(camera: Camera, point: np.ndarray, eps: float = 1e-3) 
     """(..., 2, 3) image motion of ``point`` (..., 3) per metre of 3D translation."""
     base = camera.project(point)
     return np.stack([(camera.project(point + eps * np.eye(3)[k]) - base) / eps for k in range(3)], axis=-1)
+
+
+def pinhole(camera: Camera) -> Camera:
+    """The camera without its lens distortion (for points given in :func:`undistorted_pixels`)."""
+    if not camera.has_distortion:
+        return camera
+    return Camera(camera.name, camera.width, camera.height, camera.K, np.zeros(5), camera.R, camera.t)
+
+
+def undistorted_pixels(camera: Camera, uv: np.ndarray) -> np.ndarray:
+    """Pixels (..., 2) where the pinhole camera (:func:`pinhole`) sees what ``camera`` shows at ``uv``."""
+    if not camera.has_distortion:
+        return np.asarray(uv, dtype=np.float64)
+    return camera.normalised_to_pixels(camera.undistort(camera.pixels_to_normalised(uv)))
 
 
 def lift(cameras: list[Camera], uv: np.ndarray, heights: np.ndarray, settings: InitialSettings):
@@ -153,6 +167,9 @@ def lift(cameras: list[Camera], uv: np.ndarray, heights: np.ndarray, settings: I
     if single:
         uv = uv[None]
     N, C = uv.shape[:2]
+    if any(cam.has_distortion for cam in cameras):  # the rays and projections below then skip the lens model
+        uv = np.stack([undistorted_pixels(cam, uv[:, c]) for c, cam in enumerate(cameras)], axis=1)
+        cameras = [pinhole(cam) for cam in cameras]
     origins = np.array([cam.centre for cam in cameras])
     shifts = np.zeros((N, C, 2))
 
@@ -210,6 +227,39 @@ def _combinations(sizes: list[int]) -> np.ndarray:
     return np.stack([g.ravel() for g in grids], axis=1)
 
 
+# Every combination of the cameras' options is lifted up to this many (two or three cameras: 2 hypotheses x 8
+# labellings each give 256 or 4,096). With more cameras (16^4 = 65,536 for four) the cameras are added one at a
+# time, each time keeping the BEAM_WIDTH combinations the cameras so far triangulate best.
+MAX_COMBINATIONS = 4096
+BEAM_WIDTH = 256
+
+
+def _beam_combinations(cams: list[Camera], per_option: list[np.ndarray], heights: np.ndarray,
+                       settings: InitialSettings) -> np.ndarray:
+    """(N, C) the combinations of one option per camera to lift: all of them, or a beam over the cameras.
+
+    A beam keeps both of a combination and its all-swapped twin (they tie), so the canonical choice among the
+    final ones is the same as among all."""
+    sizes = [len(o) for o in per_option]
+    if int(np.prod(sizes, dtype=np.float64)) <= MAX_COMBINATIONS:
+        return _combinations(sizes)
+    C = len(cams)
+    combos = _combinations(sizes[:2])
+    from dataclasses import replace
+
+    rough = replace(settings, shift_iterations=min(settings.shift_iterations, 1))  # a ranking, not the final lift
+    for c in range(2, C):
+        if len(combos) > BEAM_WIDTH:
+            uv = np.stack([per_option[k][combos[:, k]] for k in range(c)], axis=1)
+            finite = np.all(np.isfinite(uv), axis=(1, 2, 3))
+            _X, _S, error = lift(cams[:c], np.where(finite[:, None, None, None], uv, 0.0), heights[:c], rough)
+            error = np.where(finite, np.round(error, 9), np.inf)
+            combos = combos[np.lexsort((np.arange(len(combos)), error))[:BEAM_WIDTH]]
+        combos = np.concatenate([np.repeat(combos, sizes[c], axis=0),
+                                 np.tile(np.arange(sizes[c]), len(combos))[:, None]], axis=1)
+    return combos
+
+
 def lift_frame(cams: list[Camera], options: list[list[tuple]], heights: np.ndarray, settings: InitialSettings):
     """Every combination of one option per camera, triangulated at once, best first.
 
@@ -218,9 +268,13 @@ def lift_frame(cams: list[Camera], options: list[list[tuple]], heights: np.ndarr
     notes warn about): of each such pair only the one with fewer swapped cameras is kept (the consistency
     stage decides the labels). Returns (order of the kept combinations, combos (N, C), X, shifts, E_t, swaps).
     """
-    combos = _combinations([len(o) for o in options])
     C = len(cams)
-    uv = np.stack([np.stack([options[c][k][3] for k in combos[:, c]]) for c in range(C)], axis=1)  # (N, C, 15, 2)
+    # lens distortion removed once per option, not once per combination and shift iteration: the lifting then
+    # works on pinhole cameras (identical where a camera has no distortion; the shifts act on undistorted pixels)
+    per_option = [undistorted_pixels(cam, np.stack([o[3] for o in options[c]])) for c, cam in enumerate(cams)]
+    cams = [pinhole(cam) for cam in cams]
+    combos = _beam_combinations(cams, per_option, heights, settings)
+    uv = np.stack([per_option[c][combos[:, c]] for c in range(C)], axis=1)  # (N, C, 15, 2)
     labels = np.stack([np.array([options[c][k][2] for k in range(len(options[c]))], bool)[combos[:, c]]
                        for c in range(C)], axis=1)  # (N, C, 3): torso, arms, legs swapped
     counts = labels.sum(axis=1)  # (N, 3)
@@ -231,7 +285,8 @@ def lift_frame(cams: list[Camera], options: list[list[tuple]], heights: np.ndarr
     if len(keep) == 0:
         return keep, combos, None, None, None, None
     X, shifts, error = lift(cams, uv[keep], heights, settings)
-    match = np.array([sum(options[c][k][1] for c, k in enumerate(combos[i])) for i in keep])
+    costs = [np.array([o[1] for o in options[c]]) for c in range(C)]
+    match = sum(costs[c][combos[keep, c]] for c in range(C))
     swaps = counts[keep].sum(axis=1)
     order = np.lexsort((keep, np.round(match, 9), swaps, np.round(error, 9)))  # deterministic, never float noise
     return keep[order], combos, X[order], shifts[order], error[order], labels

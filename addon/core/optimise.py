@@ -52,6 +52,7 @@ _SEGMENTS = np.arange(1, N_JOINTS)
 LOCAL = 34  # root position 3, root rotation 3, swings 28
 # The time unit of the temporal terms: the frame time of the 25 fps captures the weights were chosen on.
 REFERENCE_FRAME_S = 1.0 / 25.0
+DT_SIDE_PX = 256  # silhouettes larger than this get their distance transform at this size
 # shared bone lengths: one variable per left/right pair (and per unpaired segment)
 _LENGTH_GROUPS = [sorted({j, int(FIT_SKELETON.mirror[j])}) for j in range(1, N_JOINTS) if FIT_SKELETON.mirror[j] >= j]
 
@@ -95,6 +96,7 @@ class View:
     cells: np.ndarray  # (M, 2) pixels of the silhouette's grid cells
     base_dirs: np.ndarray  # (M, 3) unnormalised ray directions at zero shift (distortion removed)
     shift_dirs: np.ndarray  # (2, 3) change of the directions per pixel of shift
+    scale: float = 1.0  # dt's pixels per image pixel (a tall silhouette's distances are computed scaled down)
 
 
 @dataclass
@@ -152,12 +154,21 @@ def view_of(cam: Camera, mine: np.ndarray, others: np.ndarray | None = None, cel
     inside = mine[cy0:cy1, cx0:cx1]
     if others is not None:  # a point on another player may be this one, hidden
         inside = inside | others[cy0:cy1, cx0:cx1]
-    dt = cv2.distanceTransform((~inside).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float32)
+    # E_s is in units of the box side, so a silhouette taller than DT_SIDE_PX loses nothing when its distance
+    # transform is computed scaled down to that size: a 1,500 px person costs what a broadcast player costs
+    scale = min(1.0, DT_SIDE_PX / size)
+    if scale < 1.0:
+        small = cv2.resize(inside.astype(np.float32), (max(1, round(inside.shape[1] * scale)),
+                                                       max(1, round(inside.shape[0] * scale))),
+                           interpolation=cv2.INTER_AREA) > 0.5
+        scale = small.shape[1] / inside.shape[1]
+        inside = small
+    dt = cv2.distanceTransform((~inside).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float32) / scale
     grid, occluded, fit = fit_to_grid(mine, others)
     rr, cc = np.nonzero(grid & ~occluded)
     pick = slice(None, None, max(1, cell_stride))
     cells = fit.grid_to_image(np.stack([cc[pick] + 0.5, rr[pick] + 0.5], axis=-1))
-    return View(cam, dt, (cx0, cy0), size, cells, *_ray_directions(cam, cells))
+    return View(cam, dt, (cx0, cy0), size, cells, *_ray_directions(cam, cells), scale=scale)
 
 
 def _ray_directions(cam: Camera, cells: np.ndarray, eps: float = 0.5):
@@ -176,10 +187,11 @@ def _ray_directions(cam: Camera, cells: np.ndarray, eps: float = 0.5):
     return base, shift_dirs
 
 
-def _sample(dt: np.ndarray, origin, uv: np.ndarray) -> np.ndarray:
-    """Bilinear distance-transform values at pixels uv (..., 2); beyond the crop, the distance grows on."""
-    x = uv[..., 0] - origin[0]
-    y = uv[..., 1] - origin[1]
+def _sample(dt: np.ndarray, origin, uv: np.ndarray, scale: float = 1.0) -> np.ndarray:
+    """Bilinear distance-transform values (image pixels) at pixels uv (..., 2); beyond the crop, the distance grows
+    on. ``dt`` holds image-pixel distances on a grid of ``scale`` cells per image pixel."""
+    x = (uv[..., 0] - origin[0]) * scale
+    y = (uv[..., 1] - origin[1]) * scale
     h, w = dt.shape
     xc, yc = np.clip(x, 0, w - 1.001), np.clip(y, 0, h - 1.001)
     outside = np.hypot(x - xc, y - yc)
@@ -187,7 +199,7 @@ def _sample(dt: np.ndarray, origin, uv: np.ndarray) -> np.ndarray:
     fx, fy = xc - x0, yc - y0
     v = (dt[y0, x0] * (1 - fx) * (1 - fy) + dt[y0, x0 + 1] * fx * (1 - fy)
          + dt[y0 + 1, x0] * (1 - fx) * fy + dt[y0 + 1, x0 + 1] * fx * fy)
-    return v + outside
+    return v + outside / scale
 
 
 def _points_plus(positions: np.ndarray) -> np.ndarray:
@@ -273,7 +285,7 @@ class Problem:
             view = self.views[t][c]
             cam = view.camera
             uv = cam.project(points) + shifts[:, c][:, None, :]
-            s_parts.append(_sample(view.dt, view.origin, uv) / view.size)
+            s_parts.append(_sample(view.dt, view.origin, uv, view.scale) / view.size)
             s_w.append(np.full(points.shape[1], 1.0 / (len(used) * points.shape[1])))
             if len(view.cells):
                 dirs = view.base_dirs[None] + np.einsum("nk,kd->nd", shifts[:, c], view.shift_dirs)[:, None]
@@ -595,14 +607,14 @@ def _solve_banded_bordered(blocks: dict, g: np.ndarray, F: int, G: int, damping:
 
 def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, views, prior_swings: np.ndarray,
              settings: OptimiseSettings | None = None, lengths: np.ndarray | None = None,
-             errors: np.ndarray | None = None, fps: float = 25.0) -> OptimiseResult:
+             errors: np.ndarray | None = None, fps: float = 25.0, on_iteration=None) -> OptimiseResult:
     """Minimise eq. 4 over one player's sequence (frames in runs; neighbours only within a run).
 
     ``shifts`` (F, C, 2) are the earlier stages' per-frame camera shifts; the optimisation keeps one per camera,
     started from their median. ``lengths`` are the sequence's bone lengths when known (re-optimising a segment of
     a fitted sequence); by default the robust median of the per-frame lengths (:func:`robust_lengths`, over the
     frames whose triangulation ``errors`` are lowest). ``fps`` is the capture's frame rate: the temporal terms are
-    rates in time.
+    rates in time. ``on_iteration(i)`` is called after iteration i (progress).
     """
     settings = settings or OptimiseSettings()
     if settings.filling_points not in ("bones", "joints+midpoints", "joints"):
@@ -645,6 +657,8 @@ def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, view
         else:
             break  # no step lowers the energy: a minimum
         done += 1
+        if on_iteration:
+            on_iteration(done)
     energy_after, terms_after = seq.energy(per_term=True)
     pose = problem.unpack(seq.X, seq.lengths)
     final = FIT_SKELETON.forward(pose)

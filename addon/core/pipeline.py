@@ -35,12 +35,13 @@ def check_stages(stages: list[str]) -> list[str]:
 
 
 def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = None, stages=("initial",),
-             initial: InitialSettings | None = None, progress: Callable[[int, int], None] | None = None,
+             initial: InitialSettings | None = None, progress: Callable[[int, int, str], None] | None = None,
              evidence: str = "temporal", optimise_settings=None, lambdas=None, consistency_weights=None,
              matcher: Matcher | None = None, warnings: list | None = None) -> dict:
     """{player id: {stage: result}} for the chosen players (default: every listed player).
 
     A player no two cameras see in any frame is left out of the result and named in ``warnings``.
+    ``progress(done, total, note)`` (e.g. a TextProgress) hears of every stage and optimisation iteration.
     """
     check_stages(list(stages))
     ids = players or [p.id for p in capture.players]
@@ -52,6 +53,21 @@ def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = Non
         raise SpacetimeError(f"{capture.root} has {len(capture.cameras)} camera: a 3D pose needs at least two")
     warnings = warnings if warnings is not None else []
     matcher = matcher or Matcher(db)
+    # progress in units of work, so that a long fit says how far each player is, terminal or not: reading the
+    # masks, then per player the initial stage, the consistency stage and each optimisation iteration
+    iterations = (optimise_settings.iterations if optimise_settings is not None else _default_optimise().iterations) \
+        if "optimise" in stages else 0
+    per_player = 1 + ("consistency" in stages) + iterations
+    total = 1 + per_player * len(ids)
+    done = 0
+
+    def report(units: int, note: str) -> None:
+        nonlocal done
+        done += units
+        if progress:
+            progress(done, total, note)
+
+    report(0, f"reading the masks of {len(ids)} player(s) in {len(capture.cameras)} cameras")
     started = time.perf_counter()
     observations = observe(capture, ids)
     observe_each = (time.perf_counter() - started) / len(ids)  # the masks are read once for all players
@@ -63,26 +79,35 @@ def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = Non
         from .template import template_from_database
 
         template = template_from_database(db)
+    report(1, f"player {ids[0]}: initial poses")
     out = {}
     for k, pid in enumerate(ids):
+        who = f"player {pid} ({k + 1} of {len(ids)})"
         init = estimate_initial(capture, db, pid, initial, observations, matcher, prior)
         init.timings["observe_s"] = observe_each
+        report(1, f"{who}: initial poses of {len(init.frames)} frames done")
         if len(init.frames) == 0:
             warnings.append(f"player {pid} is not seen by two cameras in any frame of {capture.root}: not fitted")
-            if progress:
-                progress(k + 1, len(ids))
+            report(per_player - 1, f"{who}: not fitted")
             continue
         check_in_front(capture, init)
         out[str(pid)] = {"initial": init}
         if "consistency" in stages:
             out[str(pid)]["consistency"] = run_consistency(capture, init, template, prior, evidence, lambdas,
                                                            consistency_weights)
+            report(1, f"{who}: consistency done")
         if "optimise" in stages:
             start = out[str(pid)].get("consistency", init)
+            steps = {"n": 0}
+
+            def on_iteration(i: int) -> None:
+                steps["n"] += 1
+                report(1, f"{who}: optimisation iteration {i} of {iterations}")
+
             out[str(pid)]["optimise"] = run_optimise(capture, db, pid, init, start.positions, optimise_settings,
-                                                     shifts=chosen_shifts(init, start), errors=chosen_errors(init, start))
-        if progress:
-            progress(k + 1, len(ids))
+                                                     shifts=chosen_shifts(init, start), errors=chosen_errors(init, start),
+                                                     on_iteration=on_iteration)
+            report(iterations - steps["n"], f"{who}: optimised")  # a converged optimisation stops early
     return out
 
 
@@ -122,7 +147,7 @@ def chosen_errors(init: InitialResult, consistent=None):
 
 
 def run_optimise(capture: Capture, db: PoseDatabase, player: int, init: InitialResult, positions, settings=None,
-                 lengths=None, shifts=None, errors=None):
+                 lengths=None, shifts=None, errors=None, on_iteration=None):
     import numpy as np
 
     from .optimise import optimise, prepare_views
@@ -136,7 +161,8 @@ def run_optimise(capture: Capture, db: PoseDatabase, player: int, init: InitialR
         settings = replace(settings, lengths=False)
     views = prepare_views(capture, player, init.frames, init.entries >= 0, settings.cell_stride)
     return optimise(init.frames, positions, init.shifts if shifts is None else shifts, views,
-                    np.asarray(db.pose_swing)[:, 1:], settings, lengths, errors=errors, fps=capture.fps)
+                    np.asarray(db.pose_swing)[:, 1:], settings, lengths, errors=errors, fps=capture.fps,
+                    on_iteration=on_iteration)
 
 
 def _default_optimise():
@@ -219,7 +245,7 @@ def run(capture_path: Path, out: Path, database: Path, players=None, stages=("in
                 results.update(part)
                 warnings += part_warnings
                 if progress:
-                    progress(k + 1, len(ids))
+                    progress(k + 1, len(ids), f"{k + 1} of {len(ids)} players fitted")
         except BaseException:
             # Ctrl-C (or a failed player) stops the workers now: leaving the pool's block normally would wait
             # for every running fit to finish first

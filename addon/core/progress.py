@@ -22,7 +22,8 @@ class TextProgress:
         isatty = getattr(self.stream, "isatty", None)
         self.interactive = bool(isatty and isatty())
 
-    def __call__(self, done: int, total: int) -> None:
+    def __call__(self, done: int, total: int, note: str = "") -> None:
+        """``note`` says what is being done now (e.g. which player and stage)."""
         now = time.monotonic()
         finished = done >= total
         if not finished and now - self._last < (0.2 if self.interactive else self.log_every):
@@ -34,8 +35,9 @@ class TextProgress:
         if self.interactive:
             bar = "#" * int(frac * 30)
             end = "\n" if finished else ""
-            self.stream.write(f"\r{self.label} [{bar:<30}] {done}/{total} {elapsed:5.1f}s ETA {eta:5.1f}s{end}")
+            tail = f" {note[:40]:<40}" if note else ""
+            self.stream.write(f"\r{self.label} [{bar:<30}] {done}/{total} {elapsed:5.1f}s ETA {eta:5.1f}s{tail}{end}")
         else:
             self.stream.write(f"{self.label}: {done}/{total} ({100 * frac:.0f} %), {elapsed:.0f} s"
-                              + ("" if finished else f", about {eta:.0f} s left") + "\n")
+                              + ("" if finished else f", about {eta:.0f} s left") + (f"; {note}" if note else "") + "\n")
         self.stream.flush()
