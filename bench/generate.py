@@ -1,6 +1,7 @@
 """Synthetic broadcast-like captures with ground truth: the add-on's generator (``addon/synthesis.py``).
 
     .venv/bin/python -m bench.generate OUT --clip data/mocap/cmu_mb/09_01.bvh --cameras 3 --frames 60
+    .venv/bin/python -m bench.generate OUT --preset lab --frames 60      # like real_lab_4cam (addon.synthesis.lab_spec)
 """
 import os
 import sys
@@ -11,7 +12,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 os.environ.setdefault("BLENDER_USER_RESOURCES", str(REPO / ".cache" / "blender-user"))
 
-from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture, main  # noqa: E402,F401
+from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture, lab_spec, main  # noqa: E402,F401
 
 if __name__ == "__main__":
     sys.exit(main())
