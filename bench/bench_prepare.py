@@ -38,7 +38,8 @@ def main(argv=None) -> int:
     parser.add_argument("--database", type=Path, help="also run estimate on both mask sets (a held-out database)")
     parser.add_argument("--out", type=Path, help="keep the prepared captures here (default: a temporary folder)")
     parser.add_argument("--json", type=Path, help="write the table as JSON")
-    parser.add_argument("--segmenter", choices=["pitch", "person"], default="pitch")
+    parser.add_argument("--segmenter", choices=["pitch", "person", "person-selfie"], default="pitch",
+                        help="person-selfie: the previous person segmenter (MediaPipe's selfie model), to compare")
     parser.add_argument("--perturb", choices=["erode", "dilate"], default=None,
                         help="instead of preparing from footage, compare with the shipped masks every silhouette of "
                              "which is eroded (dilated) by 1 px: how far the estimate moves for a 1-px mask change")

@@ -149,7 +149,7 @@ def test_prepare_bad_input_is_one_line(tmp_path, capsys, sample_path):
     except ImportError:
         code, _out, err = run_cli(capsys, "prepare", "--video", left, "--video", right, "--calibration", calib,
                                   "--segmenter", "person", "--out", tmp_path / "p")
-        assert code == 2 and "pip install mediapipe" in err and not (tmp_path / "p").exists()
+        assert code == 2 and "make person-segmenter" in err and "mediapipe==0.10.14" in err and not (tmp_path / "p").exists()
     assert capture.camera_names  # the sample was only read
 
 
@@ -262,6 +262,42 @@ def test_relabel_reassigns_and_merges_with_backups(sample_copy, capsys):
     for bad in (dict(source=5, target=1), dict(source=1, target=1), dict(source=1, target=2, frames=[0])):
         with pytest.raises(SpacetimeError):
             relabel(merged, **bad)
+
+
+def test_relabel_gives_unknown_foreground_to_a_player(sample_copy, capsys):
+    """Merged silhouettes (255) given to a player by hand: ``--from 255``; the unknown label is no player, so the
+    player list only gains the target."""
+    from addon.core.capture import UNKNOWN_LABEL
+    from addon.core.errors import SpacetimeError
+    from addon.core.relabel import relabel
+
+    capture = Capture.open(sample_copy)
+    frames = list(capture.frames)[:3]
+    before = {}
+    for f in frames:  # the player's left half as unknown foreground, as prepare leaves a merged silhouette
+        labels = capture.read_mask("cam_left", f)
+        before[f] = labels.copy()
+        ys, xs = np.nonzero(labels == 1)
+        labels[ys[xs < np.median(xs)], xs[xs < np.median(xs)]] = UNKNOWN_LABEL
+        capture.write_mask("cam_left", f, labels)
+        assert (Capture.open(sample_copy).read_mask("cam_left", f) == UNKNOWN_LABEL).any()
+    code, out, err = run_cli(capsys, "relabel", sample_copy, "--from", 255, "--to", 1, "--frames",
+                             f"{frames[0]}-{frames[1]}", "--camera", "cam_left")
+    assert code == 0, err
+    again = Capture.open(sample_copy)
+    assert [p.id for p in again.players] == [1] and "--players 1 " in out
+    for f in frames[:2]:
+        np.testing.assert_array_equal(again.read_mask("cam_left", f), before[f])
+    assert (again.read_mask("cam_left", frames[2]) == UNKNOWN_LABEL).any()  # outside the chosen frames
+    # to a new id: the capture gains that player
+    holding = sum((again.read_mask(c, f) == UNKNOWN_LABEL).any() for c in again.camera_names for f in again.frames)
+    done = relabel(again, 255, 4)
+    assert done["changed"] == holding >= 1 and done["players"] == [4] and not done["removed"]
+    assert sorted(p.id for p in Capture.open(sample_copy).players) == [1, 4]
+    with pytest.raises(SpacetimeError, match="unknown foreground"):  # none left
+        relabel(Capture.open(sample_copy), 255, 1)
+    with pytest.raises(SpacetimeError, match="both 255"):
+        relabel(Capture.open(sample_copy), 255, 255)
 
 
 def test_blender_capture_from_footage_relabel_and_overlay(blender, tmp_path, sample_path):

@@ -197,6 +197,10 @@ def make_segmenter(name: str):
         from .segment_person import PersonSegmenter
 
         return PersonSegmenter()
+    if name == "person-selfie":  # the previous person segmenter (MediaPipe's selfie model), kept to measure against
+        from .segment_person import SelfieSegmenter
+
+        return SelfieSegmenter()
     raise SpacetimeError(f"--segmenter must be pitch or person, not {name!r}")
 
 
@@ -225,7 +229,7 @@ def prepare_steps(videos: dict[str, str | os.PathLike], cameras: list[Camera], o
 
     from .atomic import check_output
     from .capture import Capture, Player
-    from .segment import detections
+    from .segment import detections, person_detections
     from .tracking import UNKNOWN, Tracker
 
     settings = settings or PrepareSettings()
@@ -267,7 +271,7 @@ def prepare_steps(videos: dict[str, str | os.PathLike], cameras: list[Camera], o
             models.append(segmenter.learn(samples))
             del samples
         else:
-            models.append(None)
+            models.append(segmenter.learn(None))  # the segmenter's own state for this camera
     yield done, total
 
     staging = out.with_name(f".{out.name}.partial-{os.getpid()}")
@@ -299,7 +303,10 @@ def prepare_steps(videos: dict[str, str | os.PathLike], cameras: list[Camera], o
                 frame = fit_frame(frame, cam.width, cam.height, settings.fit_footage)
                 if v.name in writers:
                     writers[v.name].write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-                players, others = detections(cam, segmenter.foreground(model, frame))
+                if hasattr(segmenter, "people"):  # one mask per person: a person's pieces stay together
+                    players, others = person_detections(cam, segmenter.people(model, frame))
+                else:
+                    players, others = detections(cam, segmenter.foreground(model, frame))
                 per_camera.append(players)
                 near.append([o for o in others if _next_to(o, players)])
                 done += 1
@@ -332,7 +339,7 @@ def prepare_steps(videos: dict[str, str | os.PathLike], cameras: list[Camera], o
                     _paint(labels, d, UNKNOWN)
                 for d, label in tracker.labels_of(ids, f, k):
                     merged += label == UNKNOWN and len(d.players) > 1
-                    _paint(labels, d, label)
+                    _paint(labels, d, label, overlap=UNKNOWN)
                 capture.write_mask(cam.name, settings.frame_start + f, labels)
             done += 1
             if f % 10 == 9:
@@ -365,9 +372,17 @@ def _next_to(d, players) -> bool:
     return False
 
 
-def _paint(labels: np.ndarray, d, value: int) -> None:
+def _paint(labels: np.ndarray, d, value: int, overlap: int | None = None) -> None:
+    """``d``'s pixels get ``value``; with ``overlap``, pixels another detection already gave another label get
+    ``overlap`` (the masks of two people that overlap: the pixel is either's)."""
     region = labels[d.y0:d.y0 + d.height, d.x0:d.x0 + d.width]
-    region[d.mask] = value
+    mask = d.mask
+    if overlap is not None:
+        clash = mask & (region != 0) & (region != value)
+        region[mask] = value
+        region[clash] = overlap
+    else:
+        region[mask] = value
 
 
 def mask_agreement(truth, prepared) -> dict:
@@ -402,6 +417,7 @@ def mask_agreement(truth, prepared) -> dict:
     import cv2
 
     ious, tolerant, swaps = [], [], 0
+    per_player = {tid: [] for tid in true_ids}
     kernel = np.ones((3, 3), np.uint8)
     iou = lambda a, b: np.count_nonzero(a & b) / max(1, np.count_nonzero(a | b))  # noqa: E731
     for cam, f, t, p, counts in per_frame:
@@ -411,6 +427,7 @@ def mask_agreement(truth, prepared) -> dict:
                 continue
             ours_px = p == match[tid] if match[tid] is not None else np.zeros_like(truth_px)
             ious.append(iou(truth_px, ours_px))
+            per_player[tid].append(ious[-1])
             # the truth's own +-1 px noise taken out: the best of it, it eroded and it dilated by one pixel
             u8 = truth_px.view(np.uint8)
             tolerant.append(max(ious[-1], iou(cv2.erode(u8, kernel) > 0, ours_px), iou(cv2.dilate(u8, kernel) > 0, ours_px)))
@@ -419,6 +436,8 @@ def mask_agreement(truth, prepared) -> dict:
                 swaps += 1
     return {"iou_mean": float(np.mean(ious)) if ious else 0.0, "iou_min": float(np.min(ious)) if ious else 0.0,
             "iou_tolerant_mean": float(np.mean(tolerant)) if tolerant else 0.0,
+            # per true player: a background person one camera sees is no player (IoU 0) and weighs on the mean
+            "iou_per_player": {str(k): round(float(np.mean(v)), 4) for k, v in per_player.items() if v},
             "players_true": len(true_ids), "players_found": len(ours), "swaps": swaps, "camera_frames": len(ious),
             "match": {str(k): v for k, v in match.items()}}
 

@@ -24,13 +24,22 @@ def relabel(capture: Capture, source: int, target: int, frames=None, cameras=Non
     "backup": the history folder, "removed": True when ``source`` no longer appears anywhere}.
     """
     top = UNKNOWN_LABEL
-    for name, value in (("--from", source), ("--to", target)):
-        if not isinstance(value, (int, np.integer)) or not 1 <= value < top:
-            raise SpacetimeError(f"{name} must be a player id from 1 to 65534, not {value!r}")
-    if source == target:
-        raise SpacetimeError(f"--from and --to are both {source}: nothing to change")
+    # unknown foreground (255 in an 8-bit mask, 65535 in a 16-bit one) as a source: merged silhouettes, or a player
+    # the tracker could not name, given to a player by hand
+    # (255 stays a player's id in a capture whose 16-bit masks have a player 255)
     known = {p.id for p in capture.players}
-    if source not in known:
+    unknown = isinstance(source, (int, np.integer)) and (source == UNKNOWN_LABEL or (source == 255 and 255 not in known))
+    if unknown:
+        source = UNKNOWN_LABEL
+    for name, value in (("--from", source), ("--to", target)):
+        if unknown and name == "--from":
+            continue
+        if not isinstance(value, (int, np.integer)) or not 1 <= value < top:
+            raise SpacetimeError(f"{name} must be a player id from 1 to 65534"
+                                 + (" (or 255, unknown foreground)" if name == "--from" else "") + f", not {value!r}")
+    if source == target or (unknown and target == 255):
+        raise SpacetimeError(f"--from and --to are both {target}: nothing to change")
+    if not unknown and source not in known:
         raise SpacetimeError(f"player {source} is not in {capture.root / 'capture.json'} (players: "
                              f"{', '.join(map(str, sorted(known))) or 'none'})")
     frames = list(capture.frames) if frames is None else list(frames)
@@ -38,9 +47,9 @@ def relabel(capture: Capture, source: int, target: int, frames=None, cameras=Non
     if outside:
         raise SpacetimeError(f"frame {outside[0]} is outside the capture's {capture.frame_start}-{capture.frame_end}")
     names = capture.camera_names if cameras is None else list(cameras)
-    unknown = [c for c in names if c not in capture.camera_names]
-    if unknown:
-        raise SpacetimeError(f"camera {unknown[0]!r} is not in the capture (it has {', '.join(capture.camera_names)})")
+    strangers = [c for c in names if c not in capture.camera_names]
+    if strangers:
+        raise SpacetimeError(f"camera {strangers[0]!r} is not in the capture (it has {', '.join(capture.camera_names)})")
     history = capture.root / ".history"
     n = 1
     while (history / f"relabel-{n}").exists():
@@ -61,8 +70,15 @@ def relabel(capture: Capture, source: int, target: int, frames=None, cameras=Non
                 changed += 1
             if progress:
                 progress(c * len(frames) + i + 1, total)
+    what = "unknown foreground (255)" if unknown else f"player {source}"
     if not changed:
-        raise SpacetimeError(f"player {source} has no pixels in the chosen frames and cameras: nothing changed")
+        raise SpacetimeError(f"{what} has no pixels in the chosen frames and cameras: nothing changed")
+    if unknown:  # no player leaves: unknown foreground is not one
+        players = list(capture.players)
+        if target not in {p.id for p in players}:
+            players.append(Player(target, f"player_{target}"))
+        _write_players(capture, players, backup)
+        return {"changed": changed, "players": [target], "backup": backup, "removed": False}
     # every pixel of ``source`` in the chosen frames and cameras changed: only the others can still hold it
     chosen = set(frames)
     remains = any((capture.read_mask(cam, f) == source).any() for cam in capture.camera_names for f in capture.frames
@@ -70,12 +86,16 @@ def relabel(capture: Capture, source: int, target: int, frames=None, cameras=Non
     players = [p for p in capture.players if p.id != source or remains]
     if target not in {p.id for p in players}:
         players.append(Player(target, f"player_{target}"))
+    _write_players(capture, players, backup)
+    return {"changed": changed, "players": sorted({source, target}), "backup": backup, "removed": not remains}
+
+
+def _write_players(capture: Capture, players: list, backup: Path) -> None:
     shutil.copy2(capture.root / "capture.json", backup / "capture.json")
     capture.players = sorted(players, key=lambda p: p.id)
     data = capture.to_dict()
     Capture.from_dict(capture.root, json.loads(json.dumps(data)))  # must read back
     atomic.write_json(capture.root / "capture.json", data)
-    return {"changed": changed, "players": sorted({source, target}), "backup": backup, "removed": not remains}
 
 
 def replace_players(result_path: Path, fitted, removed: list[int] = ()):

@@ -269,21 +269,38 @@ def detections(camera: Camera, fg: np.ndarray, min_size: float = 0.3, max_size: 
     for k in range(1, n):
         x, y, bw, bh, _area = stats[k]
         crop = (labels[y:y + bh, x:x + bw] == k) & fg[y:y + bh, x:x + bw]
-        if not crop.any():
-            continue
-        rows = np.flatnonzero(crop.any(axis=1))
-        cols = np.flatnonzero(crop.any(axis=0))
-        crop = crop[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
-        x0, y0 = x + cols[0], y + rows[0]
-        ys, xs = np.nonzero(crop)
-        bottom = ys >= ys.max() - max(1, crop.shape[0] // 20)
-        foot = np.array([x0 + xs[bottom].mean(), y0 + ys.max() + 0.5])
-        centroid = np.array([x0 + xs.mean(), y0 + ys.mean()])
-        border = x0 == 0 or y0 == 0 or x0 + crop.shape[1] >= w or y0 + crop.shape[0] >= h
-        e = expected_height(camera, ground_point(camera, foot))
-        det = Detection(int(x0), int(y0), crop, centroid, foot, e, border)
-        tall = crop.shape[0]
-        fits = e > 0 and tall <= max_size * e and crop.shape[1] <= 4.0 * e and (border or tall >= min_size * e) \
-            and len(ys) >= 0.01 * e * e
-        (players if fits else others).append(det)
+        _add(camera, crop, x, y, (h, w), min_size, max_size, players, others)
     return players, others
+
+
+def person_detections(camera: Camera, people: list[np.ndarray], min_size: float = 0.3,
+                      max_size: float = 1.7) -> tuple[list[Detection], list[Detection]]:
+    """One detection per person's mask (a segmenter that tells people apart): every piece of a person is that
+    person's, however far apart (an arm cut off by the other arm's shadow), and two people stay two even where their
+    silhouettes touch. The size test is :func:`detections`'s."""
+    players, others = [], []
+    for mask in people:
+        if mask.any():
+            _add(camera, mask, 0, 0, mask.shape, min_size, max_size, players, others)
+    return players, others
+
+
+def _add(camera, crop, x, y, shape, min_size, max_size, players, others) -> None:
+    h, w = shape
+    if not crop.any():
+        return
+    rows = np.flatnonzero(crop.any(axis=1))
+    cols = np.flatnonzero(crop.any(axis=0))
+    crop = crop[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
+    x0, y0 = x + cols[0], y + rows[0]
+    ys, xs = np.nonzero(crop)
+    bottom = ys >= ys.max() - max(1, crop.shape[0] // 20)
+    foot = np.array([x0 + xs[bottom].mean(), y0 + ys.max() + 0.5])
+    centroid = np.array([x0 + xs.mean(), y0 + ys.mean()])
+    border = x0 == 0 or y0 == 0 or x0 + crop.shape[1] >= w or y0 + crop.shape[0] >= h
+    e = expected_height(camera, ground_point(camera, foot))
+    det = Detection(int(x0), int(y0), crop, centroid, foot, e, border)
+    tall = crop.shape[0]
+    fits = e > 0 and tall <= max_size * e and crop.shape[1] <= 4.0 * e and (border or tall >= min_size * e) \
+        and len(ys) >= 0.01 * e * e
+    (players if fits else others).append(det)

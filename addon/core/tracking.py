@@ -220,6 +220,17 @@ class Tracker:
         born = []
         for point, members in births:
             point = _body_centre(point)
+            # a second pair of cameras on a player born in this frame (four cameras make two pairs of one body):
+            # that player's, seen by those cameras too
+            twin = next((i for i, (t, cams) in enumerate(born) if np.linalg.norm((point - t.position)[:2])
+                         < s.birth_gap_m and not cams & {k for k, _d in members}), None)
+            if twin is not None:
+                track, cams = born[twin]
+                for k, d in members:
+                    d.players = [track.key]
+                    track.cameras.add(k)
+                    cams.add(k)
+                continue
             if any(np.linalg.norm((point - p)[:2]) < 0.8 for p in taken):
                 for _k, d in members:  # an existing player's stray part, or a second look at one: unknown
                     d.players = [-1]
@@ -265,8 +276,11 @@ class Tracker:
         """(detection, label) of one frame and camera: the player's id, or UNKNOWN for merged and unexplained ones."""
         out = []
         for d in self.frames[frame][camera]:
-            if len(d.players) == 1 and d.players[0] in ids:
-                out.append((d, ids[d.players[0]]))
+            # a track that is no player (seen briefly, or by one camera) occludes no one: a detection it shared with
+            # one player is that player's
+            kept = {key for key in d.players if key in ids}
+            if len(kept) == 1 and all(key in ids or key >= 0 for key in d.players):
+                out.append((d, ids[kept.pop()]))
             else:
                 out.append((d, UNKNOWN))
         return out
