@@ -4,14 +4,15 @@ PYTHON := $(VENV)/bin/python
 # bpy writes its user configuration here instead of ~/.config/blender.
 export BLENDER_USER_RESOURCES ?= $(CURDIR)/.cache/blender-user
 
-.PHONY: setup test test-bpy5 demo extension database bench-database bench bench-quick bench-prepare clean
+.PHONY: setup test test-bpy5 demo extension database bench-database bench bench-quick bench-prepare person-segmenter clean
 
 $(VENV)/.ready: requirements.txt packaging/setup.sh
 	bash packaging/setup.sh
 
 setup: $(VENV)/.ready
 
-test: $(VENV)/.ready
+# the person segmenter is optional for users, but its tests run on the real MediaPipe
+test: $(VENV)/.ready person-segmenter
 	$(PYTHON) -m pytest
 
 # The same tests on bpy 5.0 (Blender 5.0), in a second venv; CI runs both.
@@ -44,6 +45,14 @@ bench-quick: $(VENV)/.ready
 # prepare (footage to masks and identities) on the development set beside a checkout: IoU, players, swaps, speed.
 bench-prepare: $(VENV)/.ready
 	$(PYTHON) -m bench.bench_prepare ../shared/samples/s0*
+
+# The optional person segmenter (prepare --segmenter person): MediaPipe 0.10.14, whose wheel carries BlazePose's models,
+# without its declared opencv-contrib-python (it would overwrite the venv's cv2), jax, matplotlib or sounddevice,
+# which the pose solution never imports; a no-op once installed.
+MEDIAPIPE := mediapipe==0.10.14 absl-py 'attrs>=19.1.0' 'flatbuffers>=2.0' 'protobuf>=4.25.3,<5'
+person-segmenter: $(VENV)/.ready
+	$(PYTHON) -c "import mediapipe.python.solutions.pose" 2>/dev/null || $(PYTHON) -m pip install -q --no-deps $(MEDIAPIPE)
+	$(PYTHON) -c "import cv2, mediapipe.python.solutions.pose as p; p.Pose(enable_segmentation=True).close(); print('person segmenter: mediapipe', __import__('mediapipe').__version__, 'with cv2', cv2.__version__)"
 
 # Installable zips for Blender 4.2-5.0 (cp311) and 5.1+ (cp313), one per platform, in dist/.
 extension: $(VENV)/.ready
