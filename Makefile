@@ -4,7 +4,7 @@ PYTHON := $(VENV)/bin/python
 # bpy writes its user configuration here instead of ~/.config/blender.
 export BLENDER_USER_RESOURCES ?= $(CURDIR)/.cache/blender-user
 
-.PHONY: setup test test-bpy5 demo extension database bench-database bench bench-quick bench-prepare person-segmenter clean
+.PHONY: setup test test-bpy5 demo extension database bench-database bench bench-quick bench-prepare bench-framerate bench-lab bench-real person-segmenter clean
 
 $(VENV)/.ready: requirements.txt packaging/setup.sh
 	bash packaging/setup.sh
@@ -45,6 +45,19 @@ bench-quick: $(VENV)/.ready
 # prepare (footage to masks and identities) on the development set beside a checkout: IoU, players, swaps, speed.
 bench-prepare: $(VENV)/.ready
 	$(PYTHON) -m bench.bench_prepare ../shared/samples/s0*
+
+# One motion at 23.976-120 fps on a 25 fps database, and seconds per player-frame (bench/out/framerate.md).
+bench-framerate: $(VENV)/.ready
+	$(PYTHON) -m bench.bench_framerate
+
+# A lab-like synthetic capture (portrait, distorted, close cameras, 60 fps) beside a broadcast one of the same clip.
+bench-lab: $(VENV)/.ready
+	$(PYTHON) -m bench.bench_lab
+
+# The real lab recording end to end as a user runs it (needs `make database`): players, unknown share, seconds,
+# the fitted joints on the person's silhouette per camera (bench/out/real.md).
+bench-real: $(VENV)/.ready person-segmenter
+	$(PYTHON) -m bench.bench_real
 
 # The optional person segmenter (prepare --segmenter person): MediaPipe 0.10.14, whose wheel carries BlazePose's models,
 # without its declared opencv-contrib-python (it would overwrite the venv's cv2), jax, matplotlib or sounddevice,
