@@ -552,6 +552,17 @@ def generate_capture(spec: CaptureSpec, out: str | os.PathLike, progress=None) -
         writers = {c.name: cv2.VideoWriter(str(staging / "footage" / f"{c.name}.mp4"), fourcc, spec.fps,
                                            (spec.width, spec.height)) for c in truth}
     light = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+
+    def write_frame(camera: str, frame: int, labels: np.ndarray, frame_rgb: np.ndarray) -> None:
+        """One camera-frame's mask (with the segmenter-like noise when asked) and footage."""
+        if spec.mask_noise:
+            labels = _mask_noise(labels, rng)
+        capture.write_mask(camera, frame, labels)
+        if spec.footage == "video":
+            writers[camera].write(cv2.cvtColor(frame_rgb, cv2.COLOR_RGB2BGR))
+        elif spec.footage == "images":
+            capture.write_footage_image(camera, frame, frame_rgb)
+
     try:
         for f in range(n_frames):
             meshes = []
@@ -588,13 +599,7 @@ def generate_capture(spec: CaptureSpec, out: str | os.PathLike, progress=None) -
                         frame_rgb = backgrounds[k].copy()
                         covered = warped[..., 3] > 127
                         frame_rgb[covered] = warped[..., :3][covered]
-                    if spec.mask_noise:
-                        labels = _mask_noise(labels, rng)
-                    capture.write_mask(cam.name, f + 1, labels)
-                    if spec.footage == "video":
-                        writers[cam.name].write(cv2.cvtColor(frame_rgb, cv2.COLOR_RGB2BGR))
-                    elif spec.footage == "images":
-                        capture.write_footage_image(cam.name, f + 1, frame_rgb)
+                    write_frame(cam.name, f + 1, labels, frame_rgb)
                 if progress:
                     progress(f + 1, n_frames)
                 continue
@@ -617,13 +622,7 @@ def generate_capture(spec: CaptureSpec, out: str | os.PathLike, progress=None) -
                     covered = rgba[..., 3] > 0
                     region = frame_rgb[y0:y1 + 1, x0:x1 + 1]
                     region[covered] = rgba[..., :3][covered]
-                if spec.mask_noise:
-                    labels = _mask_noise(labels, rng)
-                capture.write_mask(cam.name, f + 1, labels)
-                if spec.footage == "video":
-                    writers[cam.name].write(cv2.cvtColor(frame_rgb, cv2.COLOR_RGB2BGR))
-                elif spec.footage == "images":
-                    capture.write_footage_image(cam.name, f + 1, frame_rgb)
+                write_frame(cam.name, f + 1, labels, frame_rgb)
             if progress:
                 progress(f + 1, n_frames)
     finally:
