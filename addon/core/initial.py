@@ -98,6 +98,92 @@ class InitialResult:
         return out
 
 
+# A capture camera closer to the player than this share of the database's view distance sees the body in a
+# perspective of its own (from 3 m and 2 m high the pelvis sits at 0.44 of the silhouette's height, from 50 m at
+# 0.40): the database's 2D joints are then corrected for it before lifting. Broadcast cameras are left as they are.
+PERSPECTIVE_RATIO = 0.5
+_HEAD_TOP_M, _SOLE_M = 0.12, 0.07  # the body's extent beyond the head and ankle joints, for its bounding box
+
+
+def _view_projection(points: np.ndarray, target: np.ndarray, azimuth: np.ndarray, elevation: np.ndarray,
+                     distance: np.ndarray) -> np.ndarray:
+    """Normalised image coordinates (..., P, 2) of points (..., P, 3) seen from ``distance`` metres away in the
+    direction (azimuth, elevation) (degrees; (...) each) from ``target`` (..., 3), looking at it (the database's
+    view cameras, at any distance)."""
+    a, e = np.radians(azimuth), np.radians(elevation)
+    back = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1)  # target -> camera
+    forward = -back
+    right = np.cross(forward, np.array([0.0, 0.0, 1.0]))
+    right /= np.linalg.norm(right, axis=-1, keepdims=True)
+    down = np.cross(forward, right)
+    q = points - (target + distance[..., None] * back)[..., None, :]
+    depth = np.maximum(np.einsum("...pk,...k->...p", q, forward), 1e-6)
+    return np.stack([np.einsum("...pk,...k->...p", q, right) / depth,
+                     np.einsum("...pk,...k->...p", q, down) / depth], axis=-1)
+
+
+def _grid_normalised(xy: np.ndarray, body: np.ndarray) -> np.ndarray:
+    """Points (..., P, 2) in grid cells relative to the box of ``body`` (..., B, 2), as fit_to_grid places them."""
+    lo, hi = body.min(axis=-2), body.max(axis=-2)
+    size = np.maximum((hi - lo)[..., 1] / GRID_H, (hi - lo)[..., 0] / GRID_W)
+    return (xy - (0.5 * (lo + hi))[..., None, :]) / np.maximum(size, 1e-12)[..., None, None]
+
+
+def perspective_offsets(db: PoseDatabase, entries: np.ndarray, distance: np.ndarray) -> np.ndarray:
+    """(..., 15, 2) grid-cell corrections of database entries' 2D joints (``entries`` (...), -1 for none) seen from
+    ``distance`` metres (...) instead of the database's view distance: the entry's own 3D pose projected from its
+    view direction at both distances, each relative to the body's box."""
+    from .skeleton import AnglePose
+
+    far = float(db.header.get("view_camera", {}).get("distance_m", db.header.get("distance_m", 50.0)))
+    entries = np.asarray(entries)
+    out = np.zeros(entries.shape + (len(FIT_JOINTS), 2))
+    use = (entries >= 0) & (np.asarray(distance) < PERSPECTIVE_RATIO * far) & np.isfinite(distance)
+    if not use.any():
+        return out
+    e = entries[use]
+    pose, view = e // db.n_views, e % db.n_views
+    joints = FIT_SKELETON.forward(AnglePose(np.asarray(db.pose_root_position)[pose],
+                                            np.asarray(db.pose_root_rotation)[pose], np.asarray(db.pose_swing)[pose],
+                                            np.asarray(db.pose_lengths)[pose]))
+    head, thorax = joints[:, FIT_JOINTS.index("head")], joints[:, FIT_JOINTS.index("thorax")]
+    up = (head - thorax) / np.maximum(np.linalg.norm(head - thorax, axis=-1, keepdims=True), 1e-9)
+    soles = joints[:, [FIT_JOINTS.index("l_ankle"), FIT_JOINTS.index("r_ankle")]] - np.array([0.0, 0.0, _SOLE_M])
+    body = np.concatenate([joints, (head + _HEAD_TOP_M * up)[:, None], soles], axis=1)
+    az, el = np.asarray(db.view_azimuth)[view], np.asarray(db.view_elevation)[view]
+    pelvis = joints[:, _PELVIS]
+    shifted = []
+    for d in (np.full(len(e), far), np.asarray(distance, dtype=np.float64)[use]):
+        xy = _view_projection(body, pelvis, az, el, d)
+        shifted.append(_grid_normalised(xy[:, :len(FIT_JOINTS)], xy))
+    out[use] = shifted[1] - shifted[0]
+    return out
+
+
+def camera_distances(capture: Capture, observations: dict, player: int) -> np.ndarray:
+    """(T, C) distance in metres from each camera to the player, from the rays through the centres of the
+    silhouettes' boxes (NaN where fewer than two cameras see the player)."""
+    from .tracking import closest_point
+
+    cams = capture.cameras
+    T = len(capture.frames)
+    out = np.full((T, len(cams)), np.nan)
+    for t in range(T):
+        seen = [c for c, cam in enumerate(cams) if observations[player, cam.name].query.present[t]]
+        if len(seen) < 2:
+            continue
+        origins, dirs = [], []
+        for c in seen:
+            fit = observations[player, cams[c].name].fits[t]
+            o, d = cams[c].rays(fit.grid_to_image(np.array([GRID_W / 2.0, GRID_H / 2.0])))
+            origins.append(o)
+            dirs.append(d)
+        point, _spread = closest_point(np.array(origins), np.array(dirs))
+        for c in seen:
+            out[t, c] = np.linalg.norm(point - cams[c].centre)
+    return out
+
+
 def observe(capture: Capture, player_ids: list[int], frames: range | None = None) -> dict:
     """{(player, camera): Observations}, reading every mask once for all players."""
     frames = frames or capture.frames
@@ -316,6 +402,11 @@ def estimate_initial(capture: Capture, db: PoseDatabase, player: int, settings: 
         obs = observations[player, cam.name]
         candidates, costs = matcher.candidates(obs.query, settings.window, frame_ratio=ratio)
         hyps[cam.name] = top_hypotheses(candidates, costs, db, settings.hypotheses)
+    # close cameras: the database's 2D joints corrected for the perspective of each camera's distance
+    distances = camera_distances(capture, observations, player)
+    offsets = {cam.name: perspective_offsets(db, hyps[cam.name][0], np.repeat(distances[:, c:c + 1],
+                                                                             settings.hypotheses, axis=1))
+               for c, cam in enumerate(cams)}
     t2 = time.perf_counter()
     joints2d_grid = np.asarray(db.joints2d)
     labellings = LABELLING_SETS[settings.labellings] if settings.flips else LABELLING_SETS["none"]
@@ -333,10 +424,10 @@ def estimate_initial(capture: Capture, db: PoseDatabase, player: int, settings: 
             obs = observations[player, cams[c].name]
             entries_t, costs_t = hyps[cams[c].name][0][t], hyps[cams[c].name][1][t]
             row = []
-            for e, cost in zip(entries_t, costs_t):
+            for j, (e, cost) in enumerate(zip(entries_t, costs_t)):
                 if e < 0:
                     continue
-                uv = obs.fits[t].grid_to_image(joints2d_grid[e])
+                uv = obs.fits[t].grid_to_image(joints2d_grid[e] + offsets[cams[c].name][t, j])
                 row += [(int(e), float(cost), lab, relabel_2d(uv, *lab)) for lab in labellings]
             options.append(row)
         heights = np.array([observations[player, cams[c].name].heights[t] for c in seen])
