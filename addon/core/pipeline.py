@@ -107,7 +107,8 @@ def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = Non
             out[str(pid)]["optimise"] = run_optimise(capture, db, pid, init, start.positions, optimise_settings,
                                                      shifts=chosen_shifts(init, start), errors=chosen_errors(init, start),
                                                      on_iteration=on_iteration)
-            report(iterations - steps["n"], f"{who}: optimised")  # a converged optimisation stops early
+            if steps["n"] < iterations:  # a converged optimisation stops early: the rest of its units at once
+                report(iterations - steps["n"], f"{who}: optimised after {steps['n']} iterations")
     return out
 
 
