@@ -218,6 +218,9 @@ class Detection:
         self.expected_height = expected_height  # px of a standing player with the feet at ``foot`` (0: off the pitch)
         self.touches_border = touches_border
         self.players: list = []  # track keys this detection belongs to (filled by the tracker)
+        # one person's own mask (a segmenter that tells people apart): never two players merged into one blob,
+        # so a track with no detection of its own is hidden or missed here, not inside this one
+        self.one_person = False
 
     @property
     def mask(self) -> np.ndarray:
@@ -282,6 +285,8 @@ def person_detections(camera: Camera, people: list[np.ndarray], min_size: float 
     for mask in people:
         if mask.any():
             _add(camera, mask, 0, 0, mask.shape, min_size, max_size, players, others)
+    for d in players + others:
+        d.one_person = True
     return players, others
 
 

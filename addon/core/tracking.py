@@ -83,9 +83,12 @@ def _projected(camera: Camera, centre: np.ndarray) -> tuple[np.ndarray, float] |
 
 
 def _share(detections: list[Detection], key: int, uv: np.ndarray, height: float) -> None:
-    """A track whose centre falls inside (a margin around) a claimed detection shares it: merged players."""
+    """A track whose centre falls inside (a margin around) a claimed detection shares it: merged players. A
+    detection that is one person's own mask is never shared: the track is hidden behind that person, or missed."""
     margin = 0.15 * height
     for d in detections:
+        if getattr(d, "one_person", False):
+            continue
         x0, y0, x1, y1 = d.bbox()
         if d.players and x0 - margin <= uv[0] <= x1 + margin and y0 - margin <= uv[1] <= y1 + margin:
             d.players.append(key)
