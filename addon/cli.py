@@ -7,6 +7,7 @@
     .venv/bin/python -m addon.cli estimate CAPTURE --out RESULT.json [--database DB] [--players 1,2] [--window 5]
     .venv/bin/python -m addon.cli estimate CAPTURE --out RESULT.json --blend OUT.blend
     .venv/bin/python -m addon.cli export RESULT.json --format bvh|bvh-mixamo|fbx|glb --out DIR
+    .venv/bin/python -m addon.cli retarget RESULT.json --target RIG.blend --armature rig --player 1 --out OUT.blend
     .venv/bin/python -m addon.cli flip RESULT.json --player 1 --frame 40 --legs
     .venv/bin/python -m addon.cli overlay CAPTURE RESULT.json --out overlays [--frames 1,10-20]
     .venv/bin/python -m addon.cli demo [--out demo]
@@ -362,6 +363,80 @@ def cmd_export(args) -> int:
     return 0
 
 
+def cmd_retarget(args) -> int:
+    """retarget: a fitted player's motion onto the armature of a user's .blend, saved as a new .blend (+ FBX/glTF)."""
+    import os
+
+    from .core import retarget as rt
+    from .core.atomic import atomic_path, check_output
+    from .core.joints import read_joints, result_fps
+
+    result = read_joints(args.result)
+    if args.player not in result.players:
+        raise SpacetimeError(f"{args.result}: no player {args.player!r} (players: {', '.join(result.players) or 'none'})")
+    track = result.players[args.player]
+    if len(track.frames) < 2:
+        raise SpacetimeError(f"{args.result}: player {args.player} has {len(track.frames)} fitted frame(s): nothing to retarget")
+    fps = result_fps(result, 25.0, where=str(args.result))
+    target = Path(args.target)
+    if not target.exists():
+        raise SpacetimeError(f"--target {target} does not exist")
+    if not target.is_file() or target.suffix.lower() != ".blend":
+        raise SpacetimeError(f"--target {target}: not a .blend file")
+    if Path(args.out).resolve() == target.resolve():
+        raise SpacetimeError(f"--out {args.out} is the --target file: write the retargeted rig to a new .blend")
+    if Path(args.out).suffix.lower() != ".blend":
+        raise SpacetimeError(f"--out {args.out}: the output is a .blend file")
+    out = check_output(args.out, "--out")
+    export, fmt = None, None
+    if args.export:
+        fmt = Path(args.export).suffix.lower().lstrip(".")
+        if fmt not in ("fbx", "glb", "gltf"):
+            raise SpacetimeError(f"--export {args.export}: the format is chosen by the suffix, .fbx, .glb or .gltf")
+        export = check_output(args.export, "--export")
+    bone_map = rt.read_map(args.map) if args.map else None
+    settings = rt.RetargetSettings(in_place=args.in_place, foot_lock=not args.no_foot_lock,
+                                   feet_on_floor=not args.no_floor)
+
+    from .blender_env import blender_chatter_muted, import_bpy, interrupts_deferred
+
+    bpy = import_bpy()
+    from .blender import retarget_ops
+
+    with blender_chatter_muted():
+        try:
+            bpy.ops.wm.open_mainfile(filepath=str(target.resolve()), load_ui=False)
+        except RuntimeError as exc:
+            raise SpacetimeError(f"--target {target}: Blender cannot open it ({str(exc).strip().splitlines()[-1]})") from None
+    obj = bpy.data.objects.get(args.armature)
+    if obj is None or obj.type != "ARMATURE":
+        armatures = [o.name for o in bpy.data.objects if o.type == "ARMATURE"]
+        raise SpacetimeError(f"{target}: no armature {args.armature!r} "
+                             f"(armatures: {', '.join(armatures) or 'none'})")
+    if bone_map is None:
+        bone_map = retarget_ops.auto_map(obj)
+    rt.check_bone_map(bone_map, obj.data.bones, f"{target}: armature {obj.name}")
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = int(round(fps)), round(fps) / fps
+    for o in bpy.context.view_layer.objects:
+        o.select_set(False)
+    bpy.context.view_layer.objects.active = obj
+    action = retarget_ops.retarget(scene, obj, track.positions, track.frames, fps, bone_map, settings,
+                                   f"Player {args.player} -> {obj.name}")
+    with blender_chatter_muted():
+        with atomic_path(out) as tmp:
+            os.unlink(tmp)  # Blender writes a fresh file: no .blend1 backup of the empty placeholder
+            with interrupts_deferred():
+                bpy.ops.wm.save_as_mainfile(filepath=str(tmp), check_existing=False, copy=True)
+        if export is not None:
+            retarget_ops.export_rig(obj, export, fmt)
+    planted = sum(len(r) for r in action["spacetime_planted"].values())
+    print(f"wrote {out}: action {action.name!r} on {obj.name}, frames {int(track.frames[0])}-{int(track.frames[-1])}, "
+          f"{len(bone_map)} bones mapped, root scaled {action['spacetime_scale']:.3f}, {planted} planted foot run(s)"
+          + (f"; {export}" if export is not None else ""))
+    return 0
+
+
 def cmd_billboards(args) -> int:
     from .core.billboards import export
     from .core.capture import Capture
@@ -559,6 +634,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="folder for player_<id>.<format> (made if missing)")
     p.add_argument("--fps", type=float, default=25.0, help="frame rate when the result does not say (default 25)")
     p.set_defaults(func=cmd_export)
+    p = sub.add_parser("retarget", help="put a fitted player's motion on your character's armature (Rigify, Mixamo, ...)",
+                       description="Retarget a fitted player onto an armature of a .blend: a new action on it, rotations "
+                                   "relative to its rest pose (T or A), the root scaled by leg length, planted feet "
+                                   "pinned; saved as a new .blend (and optionally FBX/glTF of the rig).")
+    p.add_argument("result", help="result.json with the fitted players")
+    p.add_argument("--target", required=True, metavar="FILE.blend", help="the .blend holding your armature (not changed)")
+    p.add_argument("--armature", required=True, help="the armature object's name in that file")
+    p.add_argument("--player", required=True, help="the player's id as in the result")
+    p.add_argument("--out", required=True, metavar="OUT.blend", help=".blend to write with the retargeted action")
+    p.add_argument("--export", default=None, metavar="OUT.fbx|OUT.glb", help="also export the retargeted rig")
+    p.add_argument("--in-place", action="store_true", help="no horizontal root motion")
+    p.add_argument("--no-foot-lock", action="store_true", help="do not pin planted feet")
+    p.add_argument("--no-floor", action="store_true", help="do not offset the motion to put planted feet on z = 0")
+    p.add_argument("--map", default=None, metavar="PRESET.json", help="bone map preset (default: found from the names)")
+    p.set_defaults(func=cmd_retarget)
     p = sub.add_parser("billboards", help="export articulated billboards (per-part crops and camera-facing quads)")
     p.add_argument("capture", help="capture folder whose footage is cut into billboards")
     p.add_argument("result", help="result.json with the fitted players")

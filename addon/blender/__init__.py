@@ -3,10 +3,10 @@ import atexit
 
 import bpy
 
-from . import database_ops, estimate_ops, footage_ops, operators, panels, properties
+from . import database_ops, estimate_ops, footage_ops, operators, panels, properties, retarget_ops
 
 _CLASSES = (properties.CLASSES + operators.CLASSES + database_ops.CLASSES + estimate_ops.CLASSES + footage_ops.CLASSES
-            + panels.CLASSES)
+            + retarget_ops.CLASSES + panels.CLASSES)
 _registered = False
 
 

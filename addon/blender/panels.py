@@ -152,5 +152,41 @@ class SPACETIME_PT_review(_SidebarPanel, bpy.types.Panel):
             layout.label(text=f"{obj.name}: {action}", icon="ARMATURE_DATA")
 
 
+class SPACETIME_UL_bone_map(bpy.types.UIList):
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index):
+        row = layout.row(align=True)
+        row.label(text=item.name)
+        target = context.scene.spacetime.retarget_target
+        if target is not None and target.type == "ARMATURE":
+            row.prop_search(item, "bone", target.data, "bones", text="")
+        else:
+            row.prop(item, "bone", text="")
+
+
+class SPACETIME_PT_retarget(_SidebarPanel, bpy.types.Panel):
+    bl_label = "Retarget"
+    bl_idname = "SPACETIME_PT_retarget"
+    bl_parent_id = "SPACETIME_PT_export"
+
+    def draw(self, context):
+        layout = self.layout
+        props = context.scene.spacetime
+        layout.prop(props, "retarget_source")
+        layout.prop(props, "retarget_target")
+        row = layout.row(align=True)
+        row.prop(props, "retarget_in_place")
+        row.prop(props, "retarget_foot_lock")
+        row.prop(props, "retarget_feet_on_floor")
+        layout.prop(props, "retarget_contact_speed")
+        row = layout.row(align=True)
+        row.operator("spacetime.retarget_find_map", icon="VIEWZOOM")
+        row.operator("spacetime.retarget_load_map", text="", icon="FILE_FOLDER")
+        row.operator("spacetime.retarget_save_map", text="", icon="FILE_TICK")
+        if len(props.retarget_map):
+            layout.label(text=f"Bone map of {props.retarget_map_for}:")
+            layout.template_list("SPACETIME_UL_bone_map", "", props, "retarget_map", props, "retarget_map_active", rows=6)
+        layout.operator("spacetime.retarget", icon="ARMATURE_DATA")
+
+
 CLASSES = (SPACETIME_UL_players, SPACETIME_PT_capture, SPACETIME_PT_database, SPACETIME_PT_estimate,
-           SPACETIME_PT_review, SPACETIME_PT_export)
+           SPACETIME_PT_review, SPACETIME_PT_export, SPACETIME_UL_bone_map, SPACETIME_PT_retarget)

@@ -33,6 +33,16 @@ class SpacetimePlayer(bpy.types.PropertyGroup):
     color: FloatVectorProperty(name="Colour", subtype="COLOR", size=4, min=0.0, max=1.0, default=(0.9, 0.3, 0.2, 1.0))
 
 
+class SpacetimeBonePair(bpy.types.PropertyGroup):
+    # ``name``: the role's label, shown in the list
+    role: StringProperty(name="Role", description="Fitted segment this bone plays (addon.core.retarget.ROLES)")
+    bone: StringProperty(name="Bone", description="The target armature's bone for this role (empty: not retargeted)")
+
+
+def _is_armature(_self, obj):
+    return obj.type == "ARMATURE"
+
+
 class SpacetimeSceneProps(bpy.types.PropertyGroup):
     capture_path: StringProperty(name="Capture", subtype="DIR_PATH", description="Capture folder (capture.json, masks/, footage/)")
     database_path: StringProperty(name="Database", subtype="DIR_PATH",
@@ -60,9 +70,25 @@ class SpacetimeSceneProps(bpy.types.PropertyGroup):
                                                      "(look through a camera to see them over its footage)")
     players: CollectionProperty(type=SpacetimePlayer)
     active_player: IntProperty(name="Active player", default=0)
+    # Retarget (Export section)
+    retarget_source: PointerProperty(name="Fitted player", type=bpy.types.Object, poll=_is_armature,
+                                     description="The fitted player armature whose motion is retargeted")
+    retarget_target: PointerProperty(name="Target", type=bpy.types.Object, poll=_is_armature,
+                                     description="Your character's armature (Rigify, Mixamo, Unreal-style, CMU...)")
+    retarget_map: CollectionProperty(type=SpacetimeBonePair)
+    retarget_map_active: IntProperty(name="Active bone pair", default=0)
+    retarget_map_for: StringProperty(name="Map for", description="The armature the bone map was found for")
+    retarget_in_place: bpy.props.BoolProperty(name="In Place", default=False,
+                                              description="No horizontal root motion (the character stays put)")
+    retarget_foot_lock: bpy.props.BoolProperty(name="Foot Lock", default=True,
+                                               description="Pin the feet where the fit shows them planted (no sliding)")
+    retarget_feet_on_floor: bpy.props.BoolProperty(name="Feet on Floor", default=True,
+                                                   description="Offset the motion so that planted feet touch z = 0")
+    retarget_contact_speed: FloatProperty(name="Contact Speed", default=0.15, min=0.01, max=2.0, unit="VELOCITY",
+                                          description="An ankle slower than this (m/s) near its lowest is planted")
 
 
-CLASSES = (SpacetimeCameraProps, SpacetimePlayer, SpacetimeSceneProps)
+CLASSES = (SpacetimeCameraProps, SpacetimePlayer, SpacetimeBonePair, SpacetimeSceneProps)
 
 
 def register_properties():
