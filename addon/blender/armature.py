@@ -138,6 +138,18 @@ def pose_matrices(obj, angles: AnglePose) -> np.ndarray:
     return basis_matrices(rest, posed, [parent for _name, _joint, parent in order])
 
 
+def key_channels(action, obj, data_path: str, frames: np.ndarray, values: np.ndarray, group: str) -> None:
+    """Key every component of ``values`` (F, K) at ``frames`` (F,) into ``action``, linear, in one bulk write per
+    F-curve (keyframe_points.add + foreach_set: 15x faster than keyframe_insert)."""
+    values = np.asarray(values, dtype=np.float64).reshape(len(frames), -1)
+    for i in range(values.shape[1]):
+        fc = _fcurve(action, obj, data_path, i, group)
+        fc.keyframe_points.add(len(frames))
+        fc.keyframe_points.foreach_set("co", np.c_[frames, values[:, i]].ravel())
+        fc.keyframe_points.foreach_set("interpolation", np.full(len(frames), 2))  # LINEAR
+        fc.update()
+
+
 def _fcurve(action, obj, data_path: str, index: int, group: str):
     if hasattr(action, "fcurve_ensure_for_datablock"):  # Blender 4.4+: slotted actions (5.0 has no action.fcurves)
         fc = action.fcurve_ensure_for_datablock(obj, data_path, index=index)
@@ -181,13 +193,7 @@ def key_armature(obj, frames: np.ndarray, angles: AnglePose, name: str | None = 
         if b == 0:
             channels.append(("location", basis[:, b, :3, 3]))
         for prop, values in channels:
-            path = f'pose.bones["{bone}"].{prop}'
-            for i in range(values.shape[1]):
-                fc = _fcurve(action, obj, path, i, bone)
-                fc.keyframe_points.add(len(frames))
-                fc.keyframe_points.foreach_set("co", np.c_[frames, values[:, i]].ravel())
-                fc.keyframe_points.foreach_set("interpolation", np.full(len(frames), 2))  # LINEAR
-                fc.update()
+            key_channels(action, obj, f'pose.bones["{bone}"].{prop}', frames, values, bone)
     return action
 
 

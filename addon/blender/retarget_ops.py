@@ -69,7 +69,7 @@ def _set_rotation(pb, quat, previous):
 def retarget(scene, target, positions: np.ndarray, frames, fps: float, bone_map: dict,
              settings: rt.RetargetSettings, name: str):
     """Key the fitted 15-joint ``positions`` (F, 15, 3) at ``frames`` onto ``target`` in a new action. Returns it."""
-    from .armature import _fcurve
+    from .armature import key_channels
 
     rt.check_bone_map(bone_map, target.data.bones, f"armature {target.name}")
     frames = np.asarray(frames, dtype=np.int64)
@@ -140,13 +140,7 @@ def retarget(scene, target, positions: np.ndarray, frames, fps: float, bone_map:
     anim.action = action
 
     def key(path, values, group):
-        values = np.asarray(values, dtype=np.float64).reshape(len(co_frames), -1)
-        for i in range(values.shape[1]):
-            fc = _fcurve(action, target, path, i, group)
-            fc.keyframe_points.add(len(co_frames))
-            fc.keyframe_points.foreach_set("co", np.c_[co_frames, values[:, i]].ravel())
-            fc.keyframe_points.foreach_set("interpolation", np.full(len(co_frames), 2))  # LINEAR
-            fc.update()
+        key_channels(action, target, path, co_frames, values, group)
 
     for role, values in keys.items():
         bone = bone_map[role]
