@@ -1,6 +1,6 @@
 """Real footage end to end, as a user runs it: prepare, estimate with the default database, overlay.
 
-    .venv/bin/python -m bench.bench_real [--footage ../shared/samples/real_lab_4cam] [--work bench/out/real]
+    .venv/bin/python -m bench.bench_real [--footage tests/data/real_lab_4cam] [--work bench/out/real]
         [--database DB] [--out bench/out/real.md]
 
 Needs the person segmenter (`make person-segmenter`) and a database (`make database`). Without truth, it measures
@@ -73,7 +73,7 @@ def on_the_person(capture_path: Path, result_path: Path, tolerance: float = 0.02
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--footage", type=Path, default=ROOT.parent / "shared" / "samples" / "real_lab_4cam")
+    parser.add_argument("--footage", type=Path, default=ROOT / "tests" / "data" / "real_lab_4cam")  # a copy of ../shared/samples/real_lab_4cam
     parser.add_argument("--work", type=Path, default=ROOT / "bench" / "out" / "real")
     parser.add_argument("--database", type=Path)
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "real.md")

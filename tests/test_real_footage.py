@@ -1,7 +1,7 @@
-"""Real footage as a user has it: ../shared/samples/real_lab_4cam (four calibrated portrait 60 fps lab videos, a
-Qualisys file, one person 900-1500 px tall in a cluttered room with other people). Present beside CI's checkout, not
-beside a user's: skipped without it. No truth: the checks are what a user sees (one player, no unknown pixels on
-him, the fitted joints on his silhouette in every camera)."""
+"""Real footage as a user has it: tests/data/real_lab_4cam, Pose2Sim's single-person demo recording (four calibrated
+portrait 60 fps lab videos, a Qualisys file, one person 700-1500 px tall in a cluttered room with other people;
+BSD-3-Clause, tests/data/real_lab_4cam/LICENSE). No truth: the checks are what a user sees (one player, no unknown
+pixels on him, the fitted joints on his silhouette in every camera)."""
 import json
 import subprocess
 import sys
@@ -10,12 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from conftest import DATA, ROOT
 
-LAB = ROOT.parent / "shared" / "samples" / "real_lab_4cam"
+LAB = DATA / "real_lab_4cam"
 FRAMES = 12
-
-pytestmark = pytest.mark.skipif(not (LAB / "videos").is_dir(), reason="../shared/samples/real_lab_4cam is not here")
 
 
 def _cli(*args):
