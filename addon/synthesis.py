@@ -340,9 +340,7 @@ def pinhole_canvas(camera: Camera, margin_px: int = 2) -> tuple[Camera, np.ndarr
     gy, gx = (np.arange(0, (n - 1) // step * step + 2 * step, step, dtype=np.float64)
               for n in (camera.height, camera.width))
     v, u = np.meshgrid(gy, gx, indexing="ij")
-    xy = camera.undistort(camera.pixels_to_normalised(np.stack([u, v], axis=-1)))
-    pinhole = Camera(camera.name, camera.width, camera.height, camera.K, np.zeros(5), camera.R, camera.t)
-    coarse = pinhole.normalised_to_pixels(xy).astype(np.float32)
+    coarse = camera.undistorted_pixels(np.stack([u, v], axis=-1)).astype(np.float32)
     fy, fx = np.mgrid[0:camera.height, 0:camera.width].astype(np.float32) / step
     uv = np.stack([cv2.remap(coarse[..., i], fx, fy, cv2.INTER_LINEAR) for i in range(2)], axis=-1).astype(np.float64)
     x0, y0 = np.floor(uv.reshape(-1, 2).min(axis=0)).astype(int) - margin_px

@@ -185,6 +185,18 @@ class Camera:
             xy = xy - np.stack([step_x, step_y], axis=-1)
         return xy
 
+    def without_distortion(self) -> "Camera":
+        """The same camera with a pinhole lens: it sees at :meth:`undistorted_pixels` what this one shows."""
+        if not self.has_distortion:
+            return self
+        return Camera(self.name, self.width, self.height, self.K, np.zeros(5), self.R, self.t)
+
+    def undistorted_pixels(self, uv: np.ndarray) -> np.ndarray:
+        """Pixels (..., 2) where :meth:`without_distortion` sees what this camera shows at ``uv``."""
+        if not self.has_distortion:
+            return np.asarray(uv, dtype=np.float64)
+        return self.normalised_to_pixels(self.undistort(self.pixels_to_normalised(uv)))
+
     def rays(self, uv: np.ndarray, shift: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """World rays (origin (3,), unit directions (..., 3)) through pixels (..., 2).
 

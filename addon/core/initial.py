@@ -22,7 +22,7 @@ frame; a frame seen by fewer than two cameras is not fitted.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -133,8 +133,6 @@ def perspective_offsets(db: PoseDatabase, entries: np.ndarray, distance: np.ndar
     """(..., 15, 2) grid-cell corrections of database entries' 2D joints (``entries`` (...), -1 for none) seen from
     ``distance`` metres (...) instead of the database's view distance: the entry's own 3D pose projected from its
     view direction at both distances, each relative to the body's box."""
-    from .skeleton import AnglePose
-
     far = float(db.header.get("view_camera", {}).get("distance_m", db.header.get("distance_m", 50.0)))
     entries = np.asarray(entries)
     out = np.zeros(entries.shape + (len(FIT_JOINTS), 2))
@@ -142,10 +140,8 @@ def perspective_offsets(db: PoseDatabase, entries: np.ndarray, distance: np.ndar
     if not use.any():
         return out
     e = entries[use]
-    pose, view = e // db.n_views, e % db.n_views
-    joints = FIT_SKELETON.forward(AnglePose(np.asarray(db.pose_root_position)[pose],
-                                            np.asarray(db.pose_root_rotation)[pose], np.asarray(db.pose_swing)[pose],
-                                            np.asarray(db.pose_lengths)[pose]))
+    view = db.view_of(e)
+    joints = FIT_SKELETON.forward(db.angle_poses(db.pose_of(e)))
     head, thorax = joints[:, FIT_JOINTS.index("head")], joints[:, FIT_JOINTS.index("thorax")]
     up = (head - thorax) / np.maximum(np.linalg.norm(head - thorax, axis=-1, keepdims=True), 1e-9)
     soles = joints[:, [FIT_JOINTS.index("l_ankle"), FIT_JOINTS.index("r_ankle")]] - np.array([0.0, 0.0, _SOLE_M])
@@ -228,24 +224,12 @@ def _translation_jacobian(camera: Camera, point: np.ndarray, eps: float = 1e-3) 
     return np.stack([(camera.project(point + eps * np.eye(3)[k]) - base) / eps for k in range(3)], axis=-1)
 
 
-def pinhole(camera: Camera) -> Camera:
-    """The camera without its lens distortion (for points given in :func:`undistorted_pixels`)."""
-    if not camera.has_distortion:
-        return camera
-    return Camera(camera.name, camera.width, camera.height, camera.K, np.zeros(5), camera.R, camera.t)
-
-
-def undistorted_pixels(camera: Camera, uv: np.ndarray) -> np.ndarray:
-    """Pixels (..., 2) where the pinhole camera (:func:`pinhole`) sees what ``camera`` shows at ``uv``."""
-    if not camera.has_distortion:
-        return np.asarray(uv, dtype=np.float64)
-    return camera.normalised_to_pixels(camera.undistort(camera.pixels_to_normalised(uv)))
-
-
 def lift(cameras: list[Camera], uv: np.ndarray, heights: np.ndarray, settings: InitialSettings):
     """Triangulate joints seen in C cameras with camera shifts, for N combinations at once.
 
-    ``uv`` (C, 15, 2) or (N, C, 15, 2); ``heights`` (C,) the silhouette heights in pixels.
+    ``uv`` (C, 15, 2) or (N, C, 15, 2); ``heights`` (C,) the silhouette heights in pixels. Cameras with lens
+    distortion work, at the cost of undistorting every ray; :func:`lift_frame` passes pinhole cameras and
+    undistorted pixels instead.
     Returns (points (..., 15, 3), shifts (..., C, 2), E_t (...)).
     """
     uv = np.asarray(uv, dtype=np.float64)
@@ -253,9 +237,6 @@ def lift(cameras: list[Camera], uv: np.ndarray, heights: np.ndarray, settings: I
     if single:
         uv = uv[None]
     N, C = uv.shape[:2]
-    if any(cam.has_distortion for cam in cameras):  # the rays and projections below then skip the lens model
-        uv = np.stack([undistorted_pixels(cam, uv[:, c]) for c, cam in enumerate(cameras)], axis=1)
-        cameras = [pinhole(cam) for cam in cameras]
     origins = np.array([cam.centre for cam in cameras])
     shifts = np.zeros((N, C, 2))
 
@@ -331,8 +312,6 @@ def _beam_combinations(cams: list[Camera], per_option: list[np.ndarray], heights
         return _combinations(sizes)
     C = len(cams)
     combos = _combinations(sizes[:2])
-    from dataclasses import replace
-
     rough = replace(settings, shift_iterations=min(settings.shift_iterations, 1))  # a ranking, not the final lift
     for c in range(2, C):
         if len(combos) > BEAM_WIDTH:
@@ -357,8 +336,8 @@ def lift_frame(cams: list[Camera], options: list[list[tuple]], heights: np.ndarr
     C = len(cams)
     # lens distortion removed once per option, not once per combination and shift iteration: the lifting then
     # works on pinhole cameras (identical where a camera has no distortion; the shifts act on undistorted pixels)
-    per_option = [undistorted_pixels(cam, np.stack([o[3] for o in options[c]])) for c, cam in enumerate(cams)]
-    cams = [pinhole(cam) for cam in cams]
+    per_option = [cam.undistorted_pixels(np.stack([o[3] for o in options[c]])) for c, cam in enumerate(cams)]
+    cams = [cam.without_distortion() for cam in cams]
     combos = _beam_combinations(cams, per_option, heights, settings)
     uv = np.stack([per_option[c][combos[:, c]] for c in range(C)], axis=1)  # (N, C, 15, 2)
     labels = np.stack([np.array([options[c][k][2] for k in range(len(options[c]))], bool)[combos[:, c]]

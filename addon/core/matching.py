@@ -37,11 +37,10 @@ def window_offsets(window: int, frame_ratio: float = 1.0) -> np.ndarray:
     for 29.97): neighbour i lies i / database_fps seconds on, which is i * frame_ratio capture frames. Rounded half
     away from zero, so the window stays symmetric. A single-frame window never looks at the rate.
     """
-    half = window // 2
-    i = np.arange(-half, half + 1, dtype=np.float64)
     if window <= 1:
         return np.zeros(1, np.int64)
-    x = i * float(frame_ratio)
+    half = window // 2
+    x = np.arange(-half, half + 1, dtype=np.float64) * float(frame_ratio)
     return (np.sign(x) * np.floor(np.abs(x) + 0.5)).astype(np.int64)
 
 

@@ -98,17 +98,18 @@ def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = Non
             report(1, f"{who}: consistency done")
         if "optimise" in stages:
             start = out[str(pid)].get("consistency", init)
-            steps = {"n": 0}
+            ran = 0
 
             def on_iteration(i: int) -> None:
-                steps["n"] += 1
+                nonlocal ran
+                ran = i
                 report(1, f"{who}: optimisation iteration {i} of {iterations}")
 
             out[str(pid)]["optimise"] = run_optimise(capture, db, pid, init, start.positions, optimise_settings,
                                                      shifts=chosen_shifts(init, start), errors=chosen_errors(init, start),
                                                      on_iteration=on_iteration)
-            if steps["n"] < iterations:  # a converged optimisation stops early: the rest of its units at once
-                report(iterations - steps["n"], f"{who}: optimised after {steps['n']} iterations")
+            if ran < iterations:  # a converged optimisation stops early: the rest of its units at once
+                report(iterations - ran, f"{who}: optimised after {ran} iterations")
     return out
 
 

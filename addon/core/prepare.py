@@ -377,12 +377,10 @@ def _paint(labels: np.ndarray, d, value: int, overlap: int | None = None) -> Non
     ``overlap`` (the masks of two people that overlap: the pixel is either's)."""
     region = labels[d.y0:d.y0 + d.height, d.x0:d.x0 + d.width]
     mask = d.mask
-    if overlap is not None:
-        clash = mask & (region != 0) & (region != value)
-        region[mask] = value
+    clash = mask & (region != 0) & (region != value) if overlap is not None else None
+    region[mask] = value
+    if clash is not None:
         region[clash] = overlap
-    else:
-        region[mask] = value
 
 
 def mask_agreement(truth, prepared) -> dict:
