@@ -37,7 +37,7 @@ EXIT_INTERRUPTED = 130
 
 
 def cmd_check(args) -> int:
-    from .core.capture import Capture
+    from .core.capture.format import Capture
 
     capture = Capture.open(args.capture)
     print(f"{capture.root}: {len(capture.cameras)} cameras ({', '.join(capture.camera_names)}), "
@@ -54,8 +54,8 @@ def cmd_check(args) -> int:
 
 
 def cmd_score(args) -> int:
-    from .core.joints import read_joints
-    from .core.metrics import score
+    from .core.results.joints import read_joints
+    from .core.results.metrics import score
 
     scores = score(read_joints(args.gt), read_joints(args.result))
     if args.json:
@@ -70,7 +70,7 @@ def cmd_score(args) -> int:
 
 
 def cmd_calibration(args) -> int:
-    from .core.calibration_io import read_calibration, write_calibration
+    from .core.capture.calibration import read_calibration, write_calibration
 
     from .core.atomic import check_output
 
@@ -118,8 +118,8 @@ def parse_frame_list(text: str | None, capture) -> list[int] | None:
 
 
 def cmd_prepare(args) -> int:
-    from .core.calibration_io import read_calibration
-    from .core.prepare import PrepareSettings, prepare
+    from .core.capture.calibration import read_calibration
+    from .core.capture.prepare import PrepareSettings, prepare
 
     if not (math.isfinite(args.units_to_metres) and 1e-6 <= args.units_to_metres <= 1e6):
         raise SpacetimeError(f"--units-to-metres must be a positive scale such as 0.001 (millimetres), "
@@ -148,8 +148,8 @@ def cmd_prepare(args) -> int:
 
 
 def cmd_relabel(args) -> int:
-    from .core.capture import Capture
-    from .core.relabel import relabel
+    from .core.capture.format import Capture
+    from .core.capture.relabel import relabel
 
     capture = Capture.open(args.capture)
     cameras = [c.strip() for c in args.camera.split(",")] if args.camera else None
@@ -164,9 +164,9 @@ def cmd_relabel(args) -> int:
 
 def cmd_overlay(args) -> int:
     from .core.atomic import check_output
-    from .core.capture import Capture
-    from .core.joints import read_joints
-    from .core.overlay import write_overlays
+    from .core.capture.format import Capture
+    from .core.results.joints import read_joints
+    from .core.results.overlay import write_overlays
 
     capture = Capture.open(args.capture)
     result = read_joints(args.result)
@@ -199,9 +199,9 @@ def check_jobs(jobs: int) -> None:
 
 def cmd_estimate(args) -> int:
     from .core.atomic import check_output
-    from .core.database import DEFAULT_DATABASE
-    from .core.initial import InitialSettings
-    from .core.pipeline import run
+    from .core.database.format import DEFAULT_DATABASE
+    from .core.estimate.initial import InitialSettings
+    from .core.estimate.pipeline import run
 
     database = Path(args.database) if args.database else DEFAULT_DATABASE
     if not (database / "header.json").is_file():
@@ -214,9 +214,9 @@ def cmd_estimate(args) -> int:
     check_output(args.out, "--out", protect=args.capture if Path(args.capture).is_dir() else None)
     if args.blend:
         check_output(args.blend, "--blend", protect=args.capture if Path(args.capture).is_dir() else None)
-    from .core.optimise import OptimiseSettings, paper_settings
+    from .core.estimate.optimise import OptimiseSettings, paper_settings
 
-    from .core.tuning import load_weights
+    from .core.estimate.tuning import load_weights
 
     if args.window < 1 or args.window > 31 or args.window % 2 == 0:
         raise SpacetimeError(f"--window must be an odd number of frames from 1 to 31, not {args.window}")
@@ -232,7 +232,7 @@ def cmd_estimate(args) -> int:
     if args.scheduler:
         return _estimate_on_dask(args, database, players, stages, settings, optimise_settings, weights)
     if args.resume:
-        from .core.result_edits import resume
+        from .core.results.edits import resume
 
         joints = resume(Path(args.capture), Path(args.resume), Path(args.out), database, players,
                         [s for s in stages if s != "initial"], optimise_settings=optimise_settings, evidence=args.evidence,
@@ -254,7 +254,7 @@ def cmd_estimate(args) -> int:
 
 def _estimate_on_dask(args, database, players, stages, settings, optimise_settings, weights) -> int:
     """estimate --scheduler: the match in tasks (one player x one window) on a Dask cluster, resumable."""
-    from .core.chunked import local_client, run_chunked
+    from .core.estimate.chunked import local_client, run_chunked
 
     if args.resume or args.blend or stages != ["initial", "consistency", "optimise"]:
         raise SpacetimeError("--scheduler runs all three stages and writes result.json; without --resume, --blend "
@@ -319,11 +319,11 @@ def write_blend(capture: Path, result: Path, blend: Path) -> Path:
 
 
 def cmd_export(args) -> int:
-    from .core.bvh_export import write_bvh
-    from .core.joints import read_joints
+    from .core.results.bvh_export import write_bvh
+    from .core.results.joints import read_joints
 
     from .core.atomic import check_output
-    from .core.joints import result_fps
+    from .core.results.joints import result_fps
 
     out = check_output(args.out, "--out", folder=True)
     if not (math.isfinite(args.fps) and 1 <= args.fps <= 1000):
@@ -332,7 +332,7 @@ def cmd_export(args) -> int:
     if not any(len(t.frames) for t in result.players.values()):
         raise SpacetimeError(f"{args.result} has no fitted frame of any player: nothing to export")
     fps = result_fps(result, args.fps, where=str(args.result))
-    from .core.bvh_export import check_span
+    from .core.results.bvh_export import check_span
 
     for pid, track in result.players.items():
         check_span(track.frames, f"{args.result}: player {pid}")
@@ -367,9 +367,9 @@ def cmd_retarget(args) -> int:
     """retarget: a fitted player's motion onto the armature of a user's .blend, saved as a new .blend (+ FBX/glTF)."""
     import os
 
-    from .core import retarget as rt
+    from .core.results import retarget as rt
     from .core.atomic import atomic_path, check_output
-    from .core.joints import read_joints, result_fps
+    from .core.results.joints import read_joints, result_fps
 
     result = read_joints(args.result)
     if args.player not in result.players:
@@ -438,11 +438,11 @@ def cmd_retarget(args) -> int:
 
 
 def cmd_billboards(args) -> int:
-    from .core.billboards import export
-    from .core.capture import Capture
-    from .core.database import DEFAULT_DATABASE, PoseDatabase
-    from .core.joints import read_joints
-    from .core.template import template_from_database
+    from .core.results.billboards import export
+    from .core.capture.format import Capture
+    from .core.database.format import DEFAULT_DATABASE, PoseDatabase
+    from .core.results.joints import read_joints
+    from .core.database.template import template_from_database
 
     database = Path(args.database) if args.database else DEFAULT_DATABASE
     if not (database / "header.json").is_file():
@@ -459,7 +459,7 @@ def cmd_billboards(args) -> int:
 
 
 def cmd_flip(args) -> int:
-    from .core.result_edits import flip_in_result
+    from .core.results.edits import flip_in_result
 
     backup = flip_in_result(Path(args.result), args.player, args.frame, args.arms, args.legs)
     print(f"flipped {'arms' if args.arms else ''}{' and ' if args.arms and args.legs else ''}{'legs' if args.legs else ''} "
@@ -468,8 +468,8 @@ def cmd_flip(args) -> int:
 
 
 def cmd_tune(args) -> int:
-    from .core.database import DEFAULT_DATABASE, PoseDatabase
-    from .core.tuning import load_weights, save_weights, tune
+    from .core.database.format import DEFAULT_DATABASE, PoseDatabase
+    from .core.estimate.tuning import load_weights, save_weights, tune
 
     database = Path(args.database) if args.database else DEFAULT_DATABASE
     if not (database / "header.json").is_file():
@@ -533,7 +533,7 @@ exit codes:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .core.database import DEFAULT_DATABASE
+    from .core.database.format import DEFAULT_DATABASE
 
     database_help = f"pose database folder (default: {DEFAULT_DATABASE}; `make database` or the Database panel builds it)"
     parser = OneLineParser(prog="spacetime-pose", description="Space-Time Pose headless tools: fit football players' "

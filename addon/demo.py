@@ -20,8 +20,8 @@ import os
 import time
 from pathlib import Path
 
-from .core.calibration_io import write_calibration
-from .core.capture import Capture
+from .core.capture.calibration import write_calibration
+from .core.capture.format import Capture
 
 REPO = Path(__file__).resolve().parent.parent
 SHARED_SAMPLE = REPO.parent / "shared" / "samples" / "s02_walk_3cam"  # the independent sample, beside a CI checkout
@@ -93,7 +93,7 @@ def run_demo(out: Path, capture_path: Path | None = None) -> int:
     atomic.write_text(out / "report.md", "\n".join(["# Space-Time Pose demo", ""] + lines))
     print(f"wrote {out / 'result.json'} and {out / 'report.md'}")
     from .cli import write_blend
-    from .core.joints import read_joints
+    from .core.results.joints import read_joints
 
     blend = write_blend(capture_path, out / "result.json", (out / "demo.blend").resolve())
     print(f"wrote {blend} ({len(capture.cameras)} cameras with footage and masks, "
@@ -108,7 +108,7 @@ def _prepare_from_footage(capture: Capture, out: Path) -> list[str]:
     with the masks the capture was rendered with. Report lines."""
     import shutil
 
-    from .core.prepare import PrepareSettings, mask_agreement, prepare
+    from .core.capture.prepare import PrepareSettings, mask_agreement, prepare
     from .core.progress import TextProgress
 
     videos = {c: capture.root / "footage" / f"{c}.mp4" for c in capture.camera_names}
@@ -135,8 +135,8 @@ def _overlays(capture: Capture, out: Path) -> None:
     import cv2
 
     from .core import atomic
-    from .core.joints import read_joints
-    from .core.overlay import crop_around, draw_skeleton
+    from .core.results.joints import read_joints
+    from .core.results.overlay import crop_around, draw_skeleton
 
     result = read_joints(out / "result.json")
     for pid, track in result.players.items():
@@ -159,12 +159,12 @@ def _estimate_and_report(capture_path: Path, out: Path, db_path: Path, result_na
     import time
 
     from .core import atomic
-    from .core.initial import InitialSettings
-    from .core.joints import read_joints
-    from .core.metrics import score
-    from .core.pipeline import run
+    from .core.estimate.initial import InitialSettings
+    from .core.results.joints import read_joints
+    from .core.results.metrics import score
+    from .core.estimate.pipeline import run
 
-    from .core.joints import JointsFile, PlayerTrack
+    from .core.results.joints import JointsFile, PlayerTrack
 
     rows = []
     gt = read_joints(capture_path / "gt.json")

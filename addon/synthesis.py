@@ -37,12 +37,12 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .core.bvh import load_clip
-from .core.camera import Camera, look_at
-from .core.capture import UNKNOWN_LABEL, Capture, Player
-from .core.joints import JointsFile, PlayerTrack, write_joints
+from .core.database.bvh import load_clip
+from .core.capture.camera import Camera, look_at
+from .core.capture.format import UNKNOWN_LABEL, Capture, Player
+from .core.results.joints import JointsFile, PlayerTrack, write_joints
 from .core.skeleton import CMU_SKELETON
-from .core.template import Template, load_template
+from .core.database.template import Template, load_template
 
 # clip paths in a spec may be relative to the add-on's root (the repository, or the installed extension)
 ROOT = Path(__file__).resolve().parent.parent
@@ -116,7 +116,7 @@ def player_body(spec: CaptureSpec, player: PlayerSpec, rng: np.random.Generator)
 
 def subject_clip(clip, body: dict):
     """The clip on the player's skeleton: its own segment lengths times the body's factors and scale."""
-    from .core.bvh import reproportioned, segment_lengths
+    from .core.database.bvh import reproportioned, segment_lengths
     from .core.skeleton import FIT_JOINTS
 
     lengths = segment_lengths(clip.rest_offsets) * body["scale"]
@@ -466,7 +466,7 @@ def generate_capture(spec: CaptureSpec, out: str | os.PathLike, progress=None) -
     from .blender.engine import Engine, SceneRenderer, opencv_to_gl_projection
 
     from .core.skeleton import cmu_to_fit
-    from .core.template import bind_to_skeleton, inflated, skin_bound
+    from .core.database.template import bind_to_skeleton, inflated, skin_bound
 
     out = Path(out)
     rng = np.random.default_rng(spec.seed)

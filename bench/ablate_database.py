@@ -64,7 +64,7 @@ def main(argv=None) -> int:
     for name in args.variants.split(","):
         db, seconds = build(name, args.out, args.jobs)
         results = run_dev(db, captures, floors=False, log=lambda line: print(f"{name}: {line}", file=sys.stderr))
-        from addon.core.joints import read_joints
+        from addon.core.results.joints import read_joints
         import numpy as np
 
         floors = {}

@@ -1,4 +1,4 @@
-"""Benchmark: a match in chunks on Dask (addon/core/chunked.py), on 1 and 2 local workers.
+"""Benchmark: a match in chunks on Dask (addon/core/estimate/chunked.py), on 1 and 2 local workers.
 
     .venv/bin/python -m bench.bench_chunked --database DB [--players 4] [--frames 300] [--chunk-frames 100]
 
@@ -43,7 +43,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     from distributed import Client, LocalCluster
 
-    from addon.core.chunked import quiet_workers, run_chunked
+    from addon.core.estimate.chunked import quiet_workers, run_chunked
     from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
 
     if not (args.database / "header.json").is_file():
@@ -61,7 +61,7 @@ def main(argv=None) -> int:
         parts.mkdir(parents=True)
         with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
                 Client(cluster) as client:
-            client.run(lambda: __import__("addon.core.pipeline"))  # workers warm, as on a cluster that keeps running
+            client.run(lambda: __import__("addon.core.estimate.pipeline"))  # workers warm, as on a cluster that keeps running
             started = time.perf_counter()
             summary = run_chunked(capture, parts / "result.json", args.database, client, chunk_frames=args.chunk_frames)
             seconds = time.perf_counter() - started

@@ -20,10 +20,10 @@ os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="spaceti
 
 
 def main():
-    from addon.core.camera import look_at
-    from addon.core.consistency import posed_vertices, splat_labels, vertex_parts
-    from addon.core.database import DEFAULT_DATABASE, PoseDatabase
-    from addon.core.template import template_from_database
+    from addon.core.capture.camera import look_at
+    from addon.core.estimate.consistency import posed_vertices, splat_labels, vertex_parts
+    from addon.core.database.format import DEFAULT_DATABASE, PoseDatabase
+    from addon.core.database.template import template_from_database
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--database", type=Path, default=DEFAULT_DATABASE)

@@ -27,7 +27,7 @@ SECONDS = 1.6
 
 
 def _database(path: Path | None, work: Path):
-    from addon.core.database import PoseDatabase
+    from addon.core.database.format import PoseDatabase
 
     if path:
         return PoseDatabase.load(path)
@@ -53,11 +53,11 @@ def _capture(fps: float, work: Path) -> Path:
 
 
 def _fit(capture_path: Path, db) -> dict:
-    from addon.core.capture import Capture
-    from addon.core.initial import InitialSettings
-    from addon.core.joints import JointsFile, PlayerTrack, read_joints
-    from addon.core.metrics import score
-    from addon.core.pipeline import estimate
+    from addon.core.capture.format import Capture
+    from addon.core.estimate.initial import InitialSettings
+    from addon.core.results.joints import JointsFile, PlayerTrack, read_joints
+    from addon.core.results.metrics import score
+    from addon.core.estimate.pipeline import estimate
 
     capture = Capture.open(capture_path)
     ids = [p.id for p in capture.players]

@@ -22,10 +22,10 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from addon.core.database import PoseDatabase, save_database  # noqa: E402
-from addon.core.index import INDEX_ARRAYS, build_index  # noqa: E402
-from addon.core.matching import Matcher, Query  # noqa: E402
-from addon.core.silhouette import unpack  # noqa: E402
+from addon.core.database.format import PoseDatabase, save_database  # noqa: E402
+from addon.core.database.index import INDEX_ARRAYS, build_index  # noqa: E402
+from addon.core.estimate.matching import Matcher, Query  # noqa: E402
+from addon.core.database.silhouette import unpack  # noqa: E402
 
 PER_POSE = ("pose_root_position", "pose_root_rotation", "pose_swing", "pose_lengths", "fit_positions", "clip_of_pose",
             "frame_of_pose", "source_frame_of_pose")
@@ -59,8 +59,8 @@ def cut(db: PoseDatabase, entries: int, path: Path) -> PoseDatabase:
 def queries(db: PoseDatabase, frames: int) -> list[Query]:
     try:
         from bench.devset import available
-        from addon.core.capture import Capture
-        from addon.core.initial import observe
+        from addon.core.capture.format import Capture
+        from addon.core.estimate.initial import observe
 
         out = []
         for path in available():

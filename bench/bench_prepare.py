@@ -27,11 +27,11 @@ if str(REPO) not in sys.path:
 
 import numpy as np  # noqa: E402
 
-from addon.core.capture import Capture  # noqa: E402
+from addon.core.capture.format import Capture  # noqa: E402
 
 
 def main(argv=None) -> int:
-    from addon.core.prepare import PrepareSettings, mask_agreement, prepare
+    from addon.core.capture.prepare import PrepareSettings, mask_agreement, prepare
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("captures", nargs="+", type=Path, help="capture folders with footage/ and true masks")
@@ -107,10 +107,10 @@ def perturbed_copy(truth, target: Path, how: str) -> dict:
 
 def compare_estimates(truth, prepared, database: Path, match: dict) -> dict:
     """Pelvis-relative distance between the estimates on the two mask sets, and each one's error against gt."""
-    from addon.core.database import PoseDatabase
-    from addon.core.joints import read_joints
-    from addon.core.metrics import score
-    from addon.core.pipeline import estimate
+    from addon.core.database.format import PoseDatabase
+    from addon.core.results.joints import read_joints
+    from addon.core.results.metrics import score
+    from addon.core.estimate.pipeline import estimate
 
     db = PoseDatabase.load(database)
     out = {}
@@ -133,7 +133,7 @@ def compare_estimates(truth, prepared, database: Path, match: dict) -> dict:
         diffs.append(np.linalg.norm(pa - pb, axis=-1).mean() * 1000)
     out["rr_between_mm"] = round(float(np.mean(diffs)), 1) if diffs else None
     if gt is not None:
-        from addon.core.joints import JointsFile, PlayerTrack
+        from addon.core.results.joints import JointsFile, PlayerTrack
 
         for name in fits:
             ids = {int(t): o for t, o in match.items()} if name == "prepared" else {int(t): int(t) for t in match}

@@ -36,8 +36,8 @@ def on_the_person(capture_path: Path, result_path: Path, tolerance: float = 0.02
     silhouette's height), over every fitted frame."""
     import cv2
 
-    from addon.core.capture import Capture
-    from addon.core.joints import read_joints
+    from addon.core.capture.format import Capture
+    from addon.core.results.joints import read_joints
     from addon.core.skeleton import FIT_SKELETON
 
     capture = Capture.open(capture_path)
@@ -92,7 +92,7 @@ def main(argv=None) -> int:
                                "--fit-footage", "pad"])
     doc = json.loads((capture / "capture.json").read_text())
     players = [p["id"] for p in doc["players"]]
-    from addon.core.capture import Capture
+    from addon.core.capture.format import Capture
 
     cap = Capture.open(capture)
     unknown = {}

@@ -85,10 +85,10 @@ def coverage_floor(db, truth: np.ndarray, block: int = 20000) -> tuple[float, fl
 def calibration_floor(capture_path: Path) -> float | None:
     """World MPJPE (mm) of the truth's own 2D joints (projected by the true cameras) triangulated with the capture's
     cameras: what the calibration alone costs, whatever the estimator (None without truth_cameras.json)."""
-    from addon.core.camera import Camera
-    from addon.core.capture import Capture
-    from addon.core.initial import triangulate
-    from addon.core.joints import read_joints
+    from addon.core.capture.camera import Camera
+    from addon.core.capture.format import Capture
+    from addon.core.estimate.initial import triangulate
+    from addon.core.results.joints import read_joints
 
     truth_path = capture_path / "truth_cameras.json"
     if not truth_path.is_file():
@@ -109,9 +109,9 @@ def calibration_floor(capture_path: Path) -> float | None:
 def energies(capture, db, player: int, result: dict) -> dict:
     """Eq. 4 per frame of the final fit and of the truth, on the same views and camera shifts: if the truth's is
     lower, the search is at fault, else the energy."""
-    from addon.core.joints import read_joints
-    from addon.core.optimise import prepare_views, sequence_energy
-    from addon.core.pipeline import chosen_shifts
+    from addon.core.results.joints import read_joints
+    from addon.core.estimate.optimise import prepare_views, sequence_energy
+    from addon.core.estimate.pipeline import chosen_shifts
 
     init, final = result["initial"], result.get("optimise")
     if final is None or not len(init.frames):
@@ -133,12 +133,12 @@ def run_dev(db, captures: list[Path], window: int = 5, stages=("initial", "consi
     """Per capture: scores of every stage (and the single-frame lookup), naive reference, coverage floors, timings."""
     from dataclasses import replace
 
-    from addon.core.capture import Capture
-    from addon.core.initial import InitialSettings
-    from addon.core.joints import JointsFile, PlayerTrack, read_joints
-    from addon.core.metrics import score
-    from addon.core.matching import Matcher
-    from addon.core.pipeline import STORED_AS, estimate
+    from addon.core.capture.format import Capture
+    from addon.core.estimate.initial import InitialSettings
+    from addon.core.results.joints import JointsFile, PlayerTrack, read_joints
+    from addon.core.results.metrics import score
+    from addon.core.estimate.matching import Matcher
+    from addon.core.estimate.pipeline import STORED_AS, estimate
 
     estimate_kwargs.setdefault("matcher", Matcher(db))  # the index loads once for every capture
     results = {}
@@ -204,7 +204,7 @@ def main(argv=None) -> int:
     parser.add_argument("--no-floors", action="store_true")
     parser.add_argument("--json", type=Path, default=None, help="also write the scores here")
     args = parser.parse_args(argv)
-    from addon.core.database import PoseDatabase
+    from addon.core.database.format import PoseDatabase
 
     captures = available(args.captures.split(","))
     if not captures:

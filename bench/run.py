@@ -101,11 +101,11 @@ def make_capture(out_dir: Path, entry, seed: int) -> Path:
 
 
 def run_capture(path: Path, db) -> dict:
-    from addon.core.capture import Capture
-    from addon.core.initial import InitialSettings
-    from addon.core.joints import JointsFile, PlayerTrack, read_joints
-    from addon.core.metrics import score
-    from addon.core.pipeline import estimate
+    from addon.core.capture.format import Capture
+    from addon.core.estimate.initial import InitialSettings
+    from addon.core.results.joints import JointsFile, PlayerTrack, read_joints
+    from addon.core.results.metrics import score
+    from addon.core.estimate.pipeline import estimate
 
     capture = Capture.open(path)
     gt = read_joints(path / "gt.json")
@@ -237,8 +237,8 @@ def report(results: dict, out_dir: Path, db, seconds: float, peak_mb: float, plo
 
 def ablation_settings() -> dict:
     """The four pieces of the generalisation work, each switched off in turn (issue 13)."""
-    from addon.core.initial import InitialSettings
-    from addon.core.optimise import OptimiseSettings
+    from addon.core.estimate.initial import InitialSettings
+    from addon.core.estimate.optimise import OptimiseSettings
 
     return {
         "all on": {},

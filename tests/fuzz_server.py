@@ -31,7 +31,10 @@ def _warm_imports():
     import scipy.optimize  # noqa: F401
 
     from addon import cli  # noqa: F401
-    from addon.core import capture, consistency, database, initial, joints, matching, optimise, pipeline  # noqa: F401
+    from addon.core.capture import format as capture
+    from addon.core.estimate import consistency, initial, matching, optimise, pipeline
+    from addon.core.database import format as database
+    from addon.core.results import joints  # noqa: F401
 
 
 def _child(case: dict) -> None:

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from addon.core.joints import read_joints
+from addon.core.results.joints import read_joints
 from addon.core.skeleton import FIT_JOINTS
 
 EXPORTS = ["bvh", "fbx", "glb"]
@@ -63,8 +63,8 @@ def test_exports_reimport_with_the_same_joints(keyed, tmp_path, fmt):
 
 
 def test_core_bvh_reads_back_with_the_core_reader(tmp_path, sample_path):
-    from addon.core.bvh import parse_bvh
-    from addon.core.bvh_export import write_bvh
+    from addon.core.database.bvh import parse_bvh
+    from addon.core.results.bvh_export import write_bvh
     from addon.core.skeleton import BVH_TO_WORLD
 
     track = read_joints(sample_path / "gt.json").players["1"]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from addon.core.billboards import PARTS, read_index
+from addon.core.results.billboards import PARTS, read_index
 
 
 @pytest.fixture(scope="module")
@@ -71,11 +71,11 @@ def test_an_existing_export_is_kept_not_half_overwritten(exported, walks_db):
 def test_a_novel_view_through_the_billboards_beats_one_flat_billboard(tmp_path, walks_db):
     """A camera between two capture cameras, not in the capture: its true silhouette against the billboards'."""
     from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
-    from addon.core.billboards import export, render_novel_view
-    from addon.core.camera import Camera
-    from addon.core.capture import Capture
-    from addon.core.joints import read_joints
-    from addon.core.template import template_from_database
+    from addon.core.results.billboards import export, render_novel_view
+    from addon.core.capture.camera import Camera
+    from addon.core.capture.format import Capture
+    from addon.core.results.joints import read_joints
+    from addon.core.database.template import template_from_database
 
     # the clip's own skeleton, unvaried: on bodies of varied proportions and builds the comparison swings both ways
     # (articulated 0.56-0.60 against flat 0.58-0.65 over seeds 8-10; see the notes)
@@ -89,7 +89,7 @@ def test_a_novel_view_through_the_billboards_beats_one_flat_billboard(tmp_path, 
     (full / "capture.json").write_text(json.dumps(meta))
     gt = read_joints(full / "gt.json")
     out = export(Capture.open(full), gt, template_from_database(walks_db), tmp_path / "boards")
-    from addon.core.capture import read_label_png
+    from addon.core.capture.format import read_label_png
 
     true_mask = read_label_png(full / "masks" / "cam_centre" / "000002.png") == 1
     iou = {}
@@ -105,8 +105,8 @@ def test_blender_billboard_preview_renders_a_novel_view(blender, tmp_path):
     from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
     from addon.blender import billboard_preview, scene_io
     from addon.blender.estimate_ops import load_result
-    from addon.core.camera import Camera
-    from addon.core.capture import read_label_png
+    from addon.core.capture.camera import Camera
+    from addon.core.capture.format import read_label_png
 
     full = generate_capture(CaptureSpec([PlayerSpec(1, "data/mocap/cmu_mb/02_01.bvh", heading_deg=40.0)], n_frames=3,
                                         n_cameras=3, seed=8, footage="video"), tmp_path / "cap")

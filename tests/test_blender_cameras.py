@@ -4,8 +4,8 @@ import mathutils
 import numpy as np
 import pytest
 
-from addon.core.camera import Camera, look_at
-from addon.core.capture import Capture
+from addon.core.capture.camera import Camera, look_at
+from addon.core.capture.format import Capture
 
 CASES = [  # width, height, fx, fy, cx, cy
     (1920, 1080, 2400.0, 2400.0, 959.5, 539.5),
@@ -93,7 +93,7 @@ def test_import_and_export_capture_through_the_operators(blender, sample_path, t
 
 def test_import_calibration_onto_scene_cameras(blender, sample_path, tmp_path):
     from addon.blender.scene_io import camera_from_object, scene_cameras
-    from addon.core.calibration_io import write_calibration
+    from addon.core.capture.calibration import write_calibration
 
     cap = Capture.open(sample_path)
     write_calibration(tmp_path / "cal.toml", cap.cameras)

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from addon.core.calibration_io import read_calibration, read_opencv, read_toml, write_calibration
-from addon.core.capture import Capture
+from addon.core.capture.calibration import read_calibration, read_opencv, read_toml, write_calibration
+from addon.core.capture.format import Capture
 from addon.core.errors import CaptureError
 
 POSE2SIM_TOML = """

@@ -4,10 +4,10 @@ import cv2
 import numpy as np
 import pytest
 
-from addon.core.camera import Camera, look_at
-from addon.core.capture import Capture
+from addon.core.capture.camera import Camera, look_at
+from addon.core.capture.format import Capture
 from addon.core.errors import CaptureError
-from addon.core.joints import read_joints
+from addon.core.results.joints import read_joints
 
 
 def distorted_camera():

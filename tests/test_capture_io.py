@@ -5,8 +5,8 @@ import cv2
 import numpy as np
 import pytest
 
-from addon.core.camera import look_at
-from addon.core.capture import UNKNOWN_LABEL, Capture, Player, player_silhouette
+from addon.core.capture.camera import look_at
+from addon.core.capture.format import UNKNOWN_LABEL, Capture, Player, player_silhouette
 from addon.core.errors import CaptureError
 
 

@@ -1,4 +1,4 @@
-"""A match in chunks on Dask (addon/core/chunked.py): a LocalCluster of two workers against one process.
+"""A match in chunks on Dask (addon/core/estimate/chunked.py): a LocalCluster of two workers against one process.
 
 A generated capture with 4 players over 300 frames. The chunked run must equal the single-process run in the
 initial and consistency stages, and be as accurate in the final one; a worker killed mid-run changes nothing; a
@@ -31,15 +31,15 @@ def match(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def settings():
-    from addon.core.initial import InitialSettings
-    from addon.core.optimise import OptimiseSettings
+    from addon.core.estimate.initial import InitialSettings
+    from addon.core.estimate.optimise import OptimiseSettings
 
     return InitialSettings(), OptimiseSettings(iterations=3)  # fewer iterations: the comparison, not the accuracy
 
 
 @pytest.fixture(scope="module")
 def single(match, walks_db, settings, tmp_path_factory):
-    from addon.core.pipeline import run
+    from addon.core.estimate.pipeline import run
 
     out = tmp_path_factory.mktemp("single") / "result.json"
     return run(match, out, walks_db.path, stages=("initial", "consistency", "optimise"), settings=settings[0],
@@ -50,7 +50,7 @@ def single(match, walks_db, settings, tmp_path_factory):
 def cluster():
     from distributed import Client, LocalCluster
 
-    from addon.core.chunked import quiet_workers
+    from addon.core.estimate.chunked import quiet_workers
 
     quiet_workers()
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as lc, Client(lc) as client:
@@ -58,7 +58,7 @@ def cluster():
 
 
 def _run(client, match, walks_db, settings, out, progress=None):
-    from addon.core.chunked import run_chunked
+    from addon.core.estimate.chunked import run_chunked
 
     return run_chunked(match, out, walks_db.path, client, settings=settings[0], optimise_settings=settings[1],
                        chunk_frames=CHUNK, overlap=20, progress=progress)
@@ -99,7 +99,7 @@ def test_chunked_run_matches_one_process_survives_a_killed_worker_and_resumes(ma
     # The final stage: windows of eq. 4 do not reach the one-process optimum frame for frame (the whole
     # sequence's Levenberg-Marquardt takes other steps: measured 11-27 mm apart per frame, at and away from the
     # seams alike), but they are as accurate: per player, against the truth, within 5 mm of one process.
-    from addon.core.joints import read_joints
+    from addon.core.results.joints import read_joints
 
     truth = read_joints(match / "gt.json")
     seams = [CHUNK * k + 1 for k in range(1, FRAMES // CHUNK)]

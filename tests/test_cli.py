@@ -50,7 +50,7 @@ def test_estimate_writes_a_blend_and_export_writes_bvh(walks_db, tmp_path):
     assert (tmp_path / "fit.blend").stat().st_size > 10000
     out = cli("export", tmp_path / "r.json", "--format", "bvh", "--out", tmp_path / "bvh")
     assert out.returncode == 0, out.stderr
-    from addon.core.bvh import parse_bvh
+    from addon.core.database.bvh import parse_bvh
 
     bvh = parse_bvh(tmp_path / "bvh" / "player_1.bvh")
     assert bvh.n_frames == 8 and abs(bvh.fps - 25.0) < 1e-3
@@ -58,7 +58,7 @@ def test_estimate_writes_a_blend_and_export_writes_bvh(walks_db, tmp_path):
 
 def test_players_fit_in_parallel_processes_with_the_same_result(walks_db, tmp_path):
     from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
-    from addon.core.joints import read_joints
+    from addon.core.results.joints import read_joints
     import numpy as np
 
     players = [PlayerSpec(1, "data/mocap/cmu_mb/02_01.bvh"),

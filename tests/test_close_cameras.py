@@ -7,11 +7,11 @@ out (measured on the lab-like capture of bench.bench_lab: the initial world erro
 import numpy as np
 import pytest
 
-from addon.core import initial
-from addon.core.capture import Capture
-from addon.core.initial import InitialSettings, estimate_initial, perspective_offsets
-from addon.core.joints import JointsFile, PlayerTrack, read_joints
-from addon.core.metrics import score
+from addon.core.estimate import initial
+from addon.core.capture.format import Capture
+from addon.core.estimate.initial import InitialSettings, estimate_initial, perspective_offsets
+from addon.core.results.joints import JointsFile, PlayerTrack, read_joints
+from addon.core.results.metrics import score
 from addon.core.skeleton import FIT_JOINTS
 
 

@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from addon.core.camera import Camera
-from addon.core.capture import Capture
-from addon.core.consistency import (PosePrior, flip_from, make_consistent, posed_vertices, splat_labels,
+from addon.core.capture.camera import Camera
+from addon.core.capture.format import Capture
+from addon.core.estimate.consistency import (PosePrior, flip_from, make_consistent, posed_vertices, splat_labels,
                                     vertex_parts)
-from addon.core.joints import JointsFile, PlayerTrack, read_joints
-from addon.core.metrics import score
+from addon.core.results.joints import JointsFile, PlayerTrack, read_joints
+from addon.core.results.metrics import score
 from addon.core.skeleton import FIT_SKELETON
-from addon.core.template import template_from_database
+from addon.core.database.template import template_from_database
 
 
 @pytest.fixture(scope="module")

@@ -7,11 +7,11 @@ import pytest
 from scipy.ndimage import binary_dilation
 
 from conftest import ROOT
-from addon.core.bvh import load_clip, parse_bvh
-from addon.core.database import PoseDatabase
+from addon.core.database.bvh import load_clip, parse_bvh
+from addon.core.database.format import PoseDatabase
 from addon.core.errors import DatabaseError
-from addon.core.joints import read_joints
-from addon.core.silhouette import unpack
+from addon.core.results.joints import read_joints
+from addon.core.database.silhouette import unpack
 from addon.core.skeleton import BVH_TO_WORLD, CMU_SKELETON, CMU_UNIT_METRES, FIT_JOINTS, cmu_to_fit
 
 CLIPS = [ROOT / "data" / "mocap" / "cmu_mb" / "09_03.bvh", ROOT / "data" / "mocap" / "cmu_daz" / "10_03.bvh"]
@@ -74,7 +74,7 @@ def test_daz_clips_read_through_the_name_map():
 def test_blender_skinning_equals_core_skinning():
     import bpy
 
-    from addon.core.template import load_template, pose_template, rest_alignment, skin
+    from addon.core.database.template import load_template, pose_template, rest_alignment, skin
     from addon.blender.engine import apply_pose, build_template_objects, evaluated_vertices, pose_basis, rest_matrices
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -198,7 +198,7 @@ def test_building_leaves_the_users_scene_alone(tmp_path):
 def test_fitted_poses_are_added_as_new_clips(small_db, tmp_path, sample_path):
     """"Add poses to database": a result's players become clips, rendered with the database's own views."""
     from addon.blender.database_build import append_result
-    from addon.core.template import load_template, pose_from_fit
+    from addon.core.database.template import load_template, pose_from_fit
 
     db, _ = small_db
     copy = tmp_path / "grown.stpdb"
@@ -246,7 +246,7 @@ def test_operators_build_a_database_and_add_poses(blender, tmp_path, sample_path
 
 def test_an_interrupted_build_continues_from_its_finished_clips(tmp_path):
     from addon.blender.database_build import BuildConfig, build_database, build_steps
-    from addon.core.bvh import resampled_frame_count
+    from addon.core.database.bvh import resampled_frame_count
 
     config = BuildConfig(clips=[str(c) for c in CLIPS], azimuths=2, elevations=(15.0,), prune_mm=0.0)
     first_clip = resampled_frame_count(CLIPS[0], 25.0)

@@ -22,7 +22,7 @@ site = os.path.join(os.environ["BLENDER_USER_RESOURCES"], "extensions", ".local"
 report["wheels_installed"] = sorted(n for n in os.listdir(site) if n in ("scipy", "cv2")) if os.path.isdir(site) else []
 import importlib
 pkg = "bl_ext.user_default.spacetime_pose"
-database = importlib.import_module(pkg + ".addon.core.database")
+database = importlib.import_module(pkg + ".addon.core.database.format")
 demo = importlib.import_module(pkg + ".addon.demo")  # the demo and its synthesiser ship inside the package
 builder = importlib.import_module(pkg + ".addon.blender.database_build")
 installed = os.path.dirname(importlib.import_module(pkg).__file__)
@@ -50,7 +50,7 @@ def test_extension_builds_installs_runs_and_uninstalls(tmp_path, sample_path):
     with zipfile.ZipFile(zip_path) as z:
         names = z.namelist()
         manifest = z.read("blender_manifest.toml").decode()
-    assert "__init__.py" in names and "addon/core/camera.py" in names
+    assert "__init__.py" in names and "addon/core/capture/camera.py" in names
     assert not any(n.startswith(("tests/", "database_builder/", "packaging/")) for n in names)
     assert any(n.startswith("wheels/scipy-") for n in names) and any(n.startswith("wheels/opencv_python_headless-") for n in names)
     assert not any("numpy" in n for n in names)  # Blender has numpy

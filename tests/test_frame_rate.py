@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from addon.core.joints import read_joints
-from addon.core.metrics import score
-from addon.core.optimise import temporal_terms, time_scale
+from addon.core.results.joints import read_joints
+from addon.core.results.metrics import score
+from addon.core.estimate.optimise import temporal_terms, time_scale
 
 RATES = (25.0, 29.97, 50.0, 60.0)
 SECONDS = 1.0

@@ -38,8 +38,8 @@ def _snapshot(root: Path) -> dict[str, tuple]:
 @pytest.fixture(scope="module")
 def sandbox(tmp_path_factory, sample_path, walks_db):
     """The base capture (the sample's first frames, no footage), a result fitted on it, and the walks database."""
-    from addon.core.joints import read_joints, write_joints
-    from addon.core.pipeline import run
+    from addon.core.results.joints import read_joints, write_joints
+    from addon.core.estimate.pipeline import run
 
     root = tmp_path_factory.mktemp("fuzz")
     base = root / "base"
@@ -62,7 +62,7 @@ def sandbox(tmp_path_factory, sample_path, walks_db):
 
 
 def test_fuzz_suite(sandbox, tmp_path):
-    from addon.core.joints import read_joints
+    from addon.core.results.joints import read_joints
 
     cases = all_cases(sandbox)
     assert len(cases) >= 300, len(cases)

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from addon.core.bvh import load_clip, reproportioned, segment_lengths
+from addon.core.database.bvh import load_clip, reproportioned, segment_lengths
 from addon.core.errors import SpacetimeError
 from addon.core.skeleton import CMU_SKELETON, FIT_JOINTS, FIT_SKELETON, cmu_to_fit
-from addon.core.template import bind_to_fit, bind_to_skeleton, load_template, skin_bound
+from addon.core.database.template import bind_to_fit, bind_to_skeleton, load_template, skin_bound
 
 WALK = ROOT / "data" / "mocap" / "cmu_mb" / "07_01.bvh"
 DAZ = ROOT / "data" / "mocap" / "cmu_daz" / "13_11.bvh"
@@ -77,7 +77,7 @@ def test_mirrored_views_and_pruning():
 
 def test_a_capture_at_another_frame_rate_matches_in_time():
     """Eq. 1's window term i compares the database neighbour i frames on with the capture frame nearest its time."""
-    from addon.core.matching import frame_ratio, window_offsets
+    from addon.core.estimate.matching import frame_ratio, window_offsets
 
     assert window_offsets(5, 1.0).tolist() == [-2, -1, 0, 1, 2]
     assert window_offsets(5, 50 / 25).tolist() == [-4, -2, 0, 2, 4]
@@ -92,7 +92,7 @@ def test_a_capture_at_another_frame_rate_matches_in_time():
 
 def test_an_empty_database_neighbour_is_a_missing_term(walks_db):
     """Eq. 1's window: a neighbour whose silhouette is empty must not count as a perfect match."""
-    from addon.core.matching import Matcher, Query
+    from addon.core.estimate.matching import Matcher, Query
 
     matcher = Matcher(walks_db, exhaustive=True)
     V = walks_db.n_views
@@ -111,7 +111,7 @@ def test_an_empty_database_neighbour_is_a_missing_term(walks_db):
 def test_front_and_back_are_told_apart_by_the_database_prior(walks_db):
     """The whole-body mirror of a pose (shoulders, hips and limbs relabelled) is the same points facing back; with
     knees bent, only the labelling that bends them forward is a database pose."""
-    from addon.core.consistency import ConsistencyWeights, PosePrior, choose_sequence, relabel
+    from addon.core.estimate.consistency import ConsistencyWeights, PosePrior, choose_sequence, relabel
 
     prior = PosePrior.from_database(walks_db)
     fit = cmu_to_fit(load_clip(ROOT / "data" / "mocap" / "cmu_mb" / "09_02.bvh", 25.0).positions)[:20]
@@ -123,7 +123,7 @@ def test_front_and_back_are_told_apart_by_the_database_prior(walks_db):
 
 
 def test_weight_sets_round_trip_and_refuse_bad_values(tmp_path):
-    from addon.core.tuning import default_weights, load_weights, paper_weights, save_weights
+    from addon.core.estimate.tuning import default_weights, load_weights, paper_weights, save_weights
 
     w = default_weights()
     w.optimise["w_rot"] = 3.5
@@ -142,7 +142,7 @@ def test_weight_sets_round_trip_and_refuse_bad_values(tmp_path):
 
 
 def test_annotated_2d_joints_are_read_and_checked(tmp_path):
-    from addon.core.tuning import read_annotations
+    from addon.core.estimate.tuning import read_annotations
 
     points = [[[float(10 + j), 20.0] for j in range(15)], [None] * 15]
     doc = {"format": "spacetime-joints2d/1", "joints": list(FIT_JOINTS),
@@ -184,7 +184,7 @@ def test_tune_lowers_the_2d_error_and_writes_weights_that_estimate_reads(walks_d
 
 
 def test_weights_load_and_save_in_blender(blender, tmp_path):
-    from addon.core.tuning import default_weights, save_weights
+    from addon.core.estimate.tuning import default_weights, save_weights
 
     props = blender.context.scene.spacetime
     assert props.w_rot == default_weights().optimise["w_rot"]  # the panel shows the shipped weights

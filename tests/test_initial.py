@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from addon.core.camera import Camera
-from addon.core.capture import UNKNOWN_LABEL, Capture
-from addon.core.database import PoseDatabase
-from addon.core.initial import InitialSettings, _translation_jacobian, estimate_initial, observe
-from addon.core.joints import JointsFile, PlayerTrack, read_joints
-from addon.core.matching import Matcher
-from addon.core.metrics import score
+from addon.core.capture.camera import Camera
+from addon.core.capture.format import UNKNOWN_LABEL, Capture
+from addon.core.database.format import PoseDatabase
+from addon.core.estimate.initial import InitialSettings, _translation_jacobian, estimate_initial, observe
+from addon.core.results.joints import JointsFile, PlayerTrack, read_joints
+from addon.core.estimate.matching import Matcher
+from addon.core.results.metrics import score
 from addon.core.skeleton import FIT_SKELETON
 
 @pytest.fixture(scope="module")

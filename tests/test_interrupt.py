@@ -51,7 +51,7 @@ def two_players(tmp_path_factory, sample_path):
     """The sample capture with a second player: player 1's silhouette shifted 200 px right, labelled 2."""
     import cv2
 
-    from addon.core.capture import Capture, encode_label_png
+    from addon.core.capture.format import Capture, encode_label_png
 
     root = tmp_path_factory.mktemp("two-players") / "capture"
     shutil.copytree(sample_path, root, ignore=shutil.ignore_patterns("footage", "gt.json"))

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from addon.core.errors import CaptureError
-from addon.core.joints import JointsFile, PlayerTrack, read_joints, write_joints
-from addon.core.metrics import score
+from addon.core.results.joints import JointsFile, PlayerTrack, read_joints, write_joints
+from addon.core.results.metrics import score
 from addon.core.skeleton import FIT_JOINTS
 
 

@@ -8,19 +8,19 @@ import numpy as np
 import pytest
 
 from conftest import ROOT
-from addon.core.camera import look_at
-from addon.core.capture import Capture
-from addon.core.joints import JointsFile, PlayerTrack, read_joints
-from addon.core.metrics import score
-from addon.core.optimise import OptimiseSettings, Problem, View, optimise, prepare_views
-from addon.core.pipeline import estimate
+from addon.core.capture.camera import look_at
+from addon.core.capture.format import Capture
+from addon.core.results.joints import JointsFile, PlayerTrack, read_joints
+from addon.core.results.metrics import score
+from addon.core.estimate.optimise import OptimiseSettings, Problem, View, optimise, prepare_views
+from addon.core.estimate.pipeline import estimate
 from addon.core.skeleton import FIT_JOINTS, FIT_SKELETON
 
 CAM = look_at("c", (0.0, -40.0, 1.0), (0.0, 0.0, 1.0), 400, 300, 1000.0)
 
 
 def view_of(mask: np.ndarray, cells: np.ndarray) -> View:
-    from addon.core.optimise import _ray_directions
+    from addon.core.estimate.optimise import _ray_directions
 
     dt = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float32)
     ys, xs = np.nonzero(mask)
@@ -71,7 +71,7 @@ def test_filling_drops_when_a_limb_joint_moves_into_an_empty_limb(filling):
 
 def test_the_energy_prefers_the_truth_to_a_distorted_pose_on_exact_cameras(walk, walks_db):
     """Eq. 4 must rank the truth above a clearly wrong pose before any search can find it."""
-    from addon.core.optimise import sequence_energy
+    from addon.core.estimate.optimise import sequence_energy
 
     cap, stages, gt = walk
     init = stages["initial"]

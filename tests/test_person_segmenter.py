@@ -8,8 +8,8 @@ import pytest
 pytest.importorskip("mediapipe", reason="the person segmenter's MediaPipe is not installed: make person-segmenter")
 
 from addon import cli  # noqa: E402
-from addon.core.capture import UNKNOWN_LABEL, Capture  # noqa: E402
-from addon.core.prepare import mask_agreement  # noqa: E402
+from addon.core.capture.format import UNKNOWN_LABEL, Capture  # noqa: E402
+from addon.core.capture.prepare import mask_agreement  # noqa: E402
 
 
 @pytest.fixture(scope="module")

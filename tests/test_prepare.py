@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from addon import cli
-from addon.core.capture import Capture
-from addon.core.prepare import mask_agreement as score_masks
+from addon.core.capture.format import Capture
+from addon.core.capture.prepare import mask_agreement as score_masks
 
 
 def run_cli(capsys, *argv):
@@ -180,7 +180,7 @@ def test_overlay_draws_every_camera(tmp_path, capsys, prepared_sample, sample_pa
     code, out, err = run_cli(capsys, "overlay", prepared_sample, result, "--out", tmp_path / "ov", "--frames", "1,30-31")
     assert code == 0, err
     capture = Capture.open(prepared_sample)
-    from addon.core.joints import read_joints
+    from addon.core.results.joints import read_joints
 
     joints = read_joints(result)
     for cam in capture.cameras:
@@ -202,8 +202,8 @@ def test_overlay_draws_every_camera(tmp_path, capsys, prepared_sample, sample_pa
 
 
 def test_qualisys_calibration(tmp_path):
-    from addon.core.calibration_io import read_calibration
-    from addon.core.camera import look_at
+    from addon.core.capture.calibration import read_calibration
+    from addon.core.capture.camera import look_at
     from addon.core.errors import CaptureError
 
     cam = look_at("12345", [-30.0, -60.0, 12.0], [0.0, 0.0, 1.0], 1088, 1920, 3000.0)  # a portrait video camera
@@ -240,7 +240,7 @@ def test_qualisys_calibration(tmp_path):
 
 def test_relabel_reassigns_and_merges_with_backups(sample_copy, capsys):
     from addon.core.errors import SpacetimeError
-    from addon.core.relabel import relabel
+    from addon.core.capture.relabel import relabel
 
     capture = Capture.open(sample_copy)
     before = {f: capture.read_mask("cam_left", f).copy() for f in (9, 10, 20, 21)}
@@ -267,9 +267,9 @@ def test_relabel_reassigns_and_merges_with_backups(sample_copy, capsys):
 def test_relabel_gives_unknown_foreground_to_a_player(sample_copy, capsys):
     """Merged silhouettes (255) given to a player by hand: ``--from 255``; the unknown label is no player, so the
     player list only gains the target."""
-    from addon.core.capture import UNKNOWN_LABEL
+    from addon.core.capture.format import UNKNOWN_LABEL
     from addon.core.errors import SpacetimeError
-    from addon.core.relabel import relabel
+    from addon.core.capture.relabel import relabel
 
     capture = Capture.open(sample_copy)
     frames = list(capture.frames)[:3]
@@ -331,7 +331,7 @@ def test_blender_capture_from_footage_relabel_and_overlay(blender, tmp_path, sam
     # projection of that camera), the skeleton is drawn at the joints' pixels plus the fit's shift for the camera
     from types import SimpleNamespace
 
-    from addon.core.joints import JointsFile, PlayerTrack, read_joints, write_joints
+    from addon.core.results.joints import JointsFile, PlayerTrack, read_joints, write_joints
 
     truth = read_joints(sample_path / "gt.json").players["1"]
     names = Capture.open(out).camera_names
@@ -362,7 +362,7 @@ def test_blender_capture_from_footage_relabel_and_overlay(blender, tmp_path, sam
     import gpu
     import mathutils
 
-    from addon.core.joints import read_joints
+    from addon.core.results.joints import read_joints
 
     cam = Capture.open(out).camera("cam_left")
     pose = read_joints(naive).players["1"]
@@ -399,7 +399,7 @@ def test_blender_relabel_reestimates_the_changed_players(blender, sample_copy, w
     result, whose other players stay, and the result before is kept."""
     bpy = blender
     from addon.blender import scene_io
-    from addon.core.joints import JointsFile, PlayerTrack, read_joints, write_joints
+    from addon.core.results.joints import JointsFile, PlayerTrack, read_joints, write_joints
 
     scene = bpy.context.scene
     scene_io.import_capture(scene, sample_copy)
@@ -423,8 +423,8 @@ def test_blender_relabel_reestimates_the_changed_players(blender, sample_copy, w
 
 def test_import_calibration_sets_the_cameras_resolution(blender, tmp_path):
     bpy = blender
-    from addon.core.calibration_io import write_toml
-    from addon.core.camera import look_at
+    from addon.core.capture.calibration import write_toml
+    from addon.core.capture.camera import look_at
 
     portrait = look_at("phone", [0.0, -20.0, 1.5], [0.0, 0.0, 1.0], 1080, 1920, 1500.0)
     wide = look_at("broadcast", [10.0, -40.0, 8.0], [0.0, 0.0, 1.0], 1920, 1080, 3000.0)
@@ -445,8 +445,8 @@ def test_import_calibration_sets_the_cameras_resolution(blender, tmp_path):
 def test_overlay_segments_follow_the_camera_shift(sample_path):
     """What the camera-view overlay draws: each bone's ends at the joints' pixels plus the fit's shift for that
     camera, mapped onto the viewport's camera frame."""
-    from addon.core.joints import JointsFile, PlayerTrack, read_joints
-    from addon.core.overlay import image_to_frame, skeleton_segments_2d
+    from addon.core.results.joints import JointsFile, PlayerTrack, read_joints
+    from addon.core.results.overlay import image_to_frame, skeleton_segments_2d
 
     capture = Capture.open(sample_path)
     gt = read_joints(sample_path / "gt.json").players["1"]
@@ -473,7 +473,7 @@ def test_overlay_segments_follow_the_camera_shift(sample_path):
 def test_prepare_ignores_a_crowd_and_a_scoreboard(tmp_path, sample_path):
     """The sample's footage with a crowd that moves in every frame along the top and a scoreboard whose clock runs:
     still one player with the same silhouettes, and neither the crowd nor the board is ever a player."""
-    from addon.core.prepare import prepare
+    from addon.core.capture.prepare import prepare
 
     rng = np.random.default_rng(1)
     videos = {}

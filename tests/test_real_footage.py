@@ -33,7 +33,7 @@ def prepared(tmp_path_factory):
 
 
 def test_one_player_and_no_unknown_pixels(prepared):
-    from addon.core.capture import Capture
+    from addon.core.capture.format import Capture
 
     doc = json.loads((prepared / "capture.json").read_text())
     assert [p["id"] for p in doc["players"]] == [1], doc["players"]

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from addon.core import retarget as rt
-from addon.core.bvh import load_clip
-from addon.core.joints import JointsFile, PlayerTrack, write_joints
+from addon.core.results import retarget as rt
+from addon.core.database.bvh import load_clip
+from addon.core.results.joints import JointsFile, PlayerTrack, write_joints
 from addon.core.skeleton import FIT_JOINTS, cmu_to_fit
 
 ROOT = Path(__file__).resolve().parent.parent

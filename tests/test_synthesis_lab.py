@@ -3,7 +3,7 @@
 Portrait cameras with the lab's lens distortion, 60 fps, a platform under the person, clutter in the footage and not
 in the masks, a second person with an id of their own, one camera cutting the feet. The truth must land on the
 silhouettes through the capture's own (distorted) cameras, and the warp into the lens must agree with OpenCV's
-distortion model (an implementation independent of ``addon.core.camera``).
+distortion model (an implementation independent of ``addon.core.capture.camera``).
 """
 import json
 
@@ -11,9 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
-from addon.core.camera import Camera
-from addon.core.capture import Capture
-from addon.core.joints import read_joints
+from addon.core.capture.camera import Camera
+from addon.core.capture.format import Capture
+from addon.core.results.joints import read_joints
 from addon.core.skeleton import FIT_JOINTS
 
 N_FRAMES = 6
@@ -171,7 +171,7 @@ def test_the_lens_warp_agrees_with_opencv(tmp_path):
 
 def test_pinhole_canvas_maps_points_where_the_distorted_camera_projects_them():
     from addon.synthesis import LAB_DISTORTION, pinhole_canvas
-    from addon.core.camera import look_at
+    from addon.core.capture.camera import look_at
 
     cam = look_at("c", [2.8, -1.0, 1.9], [0.0, 0.0, 1.0], 1088, 1920, 1680.0)
     cam.dist = np.array(LAB_DISTORTION)

@@ -238,7 +238,7 @@ def players_from_result(scene, joints, stage: str | None = None) -> list:
     Poses come from the top-level players (the latest stage). The bone lengths
     are each player's mean; a rerun keys a new action on the existing armature.
     """
-    from ..core.bvh_export import check_span
+    from ..core.results.bvh_export import check_span
 
     for pid, track in joints.players.items():  # every track checked before any object is made
         check_span(track.frames, f"player {pid}")
@@ -269,7 +269,7 @@ def export_armature(obj, path, fmt: str, frame_start: int | None = None, frame_e
                     naming: str = "cmu") -> None:
     """Export one player's armature as BVH (Y up, like the CMU files), FBX or glTF (.glb/.gltf).
 
-    BVH is written by the core (:mod:`addon.core.bvh_export`, Y up like the
+    BVH is written by the core (:mod:`addon.core.results.bvh_export`, Y up like the
     CMU files): Blender's own exporter writes the armature's Z-up space as it
     is, which BVH readers, Blender's importer included, show lying down.
     """
@@ -291,7 +291,7 @@ def export_armature(obj, path, fmt: str, frame_start: int | None = None, frame_e
     try:
         with atomic_path(Path(path)) as tmp, interrupts_deferred():
             if fmt == "bvh":
-                from ..core.bvh_export import write_bvh
+                from ..core.results.bvh_export import write_bvh
 
                 frames = np.arange(start, end + 1)
                 write_bvh(tmp, frames, armature_joints(obj, frames), scene.render.fps / scene.render.fps_base, naming)

@@ -78,7 +78,7 @@ def _material(name: str, footage, mask, player: int):
 
 def build_preview(scene, capture) -> list:
     """Billboard planes for every player armature and capture camera. Returns the created objects."""
-    from ..core.capture import frame_name
+    from ..core.capture.format import frame_name
     from .scene_io import collection, scene_cameras
 
     coll = collection(scene, COLLECTION)

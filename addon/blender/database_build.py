@@ -23,16 +23,16 @@ from typing import Callable
 import numpy as np
 
 from ..core import atomic
-from ..core.bvh import file_checksum, load_clip
-from ..core.camera import Camera, look_at
-from ..core.database import DEFAULT_DATABASE, PoseDatabase, save_database
+from ..core.database.bvh import file_checksum, load_clip
+from ..core.capture.camera import Camera, look_at
+from ..core.database.format import DEFAULT_DATABASE, PoseDatabase, save_database
 from ..core.errors import DatabaseError
-from ..core.index import INDEX_ARRAYS, INDEX_MIN_ENTRIES, build_index
-from ..core.joints import frame_runs
-from ..core.silhouette import fit_to_grid, pack, unpack
+from ..core.database.index import INDEX_ARRAYS, INDEX_MIN_ENTRIES, build_index
+from ..core.results.joints import frame_runs
+from ..core.database.silhouette import fit_to_grid, pack, unpack
 from ..core.skeleton import FIT_JOINTS, FIT_SKELETON
-from ..core.template import DATA as TEMPLATE_DIR
-from ..core.template import load_template, pose_template, rest_alignment, template_joints
+from ..core.database.template import DATA as TEMPLATE_DIR
+from ..core.database.template import load_template, pose_template, rest_alignment, template_joints
 
 ROOT = Path(__file__).resolve().parent.parent.parent  # the extension's (and repository's) root
 # 2: CMU-convention pelvis and thorax; 3: the Hips bone leans like CMU's lower back; 4: the template bound to each
@@ -47,7 +47,7 @@ WINDOW_HALO = 2  # frames kept on both sides of every kept pose, so that eq. 1's
 
 
 def default_database_path() -> Path:
-    """Where the default database lives (:data:`addon.core.database.DEFAULT_DATABASE`): the repository's .cache in a
+    """Where the default database lives (:data:`addon.core.database.format.DEFAULT_DATABASE`): the repository's .cache in a
     checkout, else a user data folder outside Blender's extension folders, so that uninstalling or updating the
     extension does not delete a database that takes minutes to build."""
     return DEFAULT_DATABASE
@@ -138,7 +138,7 @@ def donor_lengths(config: BuildConfig, clips: list[Path]) -> list[tuple[str, np.
     proportions from this list in turn. Only subjects the build contains are used, so a database that holds a
     subject out holds out its proportions too.
     """
-    from ..core.bvh import segment_lengths
+    from ..core.database.bvh import segment_lengths
 
     donors = {}
     for path in clips:
@@ -151,9 +151,9 @@ def donor_lengths(config: BuildConfig, clips: list[Path]) -> list[tuple[str, np.
 
 def load_motion(config: BuildConfig, path: Path, build: str, template, donor=None) -> Motion:
     """A clip bound to the template (the binding uses the bones only, so any build's template will do)."""
-    from ..core.bvh import reproportioned
+    from ..core.database.bvh import reproportioned
     from ..core.skeleton import cmu_to_fit
-    from ..core.template import bind_to_skeleton
+    from ..core.database.template import bind_to_skeleton
 
     clip = load_clip(path, config.fps)
     if config.binding == "template":
@@ -305,7 +305,7 @@ class Engines:
         self._engines = {}
 
     def get(self, build: str):
-        from ..core.template import inflated
+        from ..core.database.template import inflated
         from .engine import Engine
 
         if build not in self._engines:
@@ -733,11 +733,11 @@ def append_steps(db_path: Path, sequences: list[tuple[str, np.ndarray]], source_
                  progress: Callable[[int, int], None] | None = None, log: Callable[[str], None] = print):
     """Add fitted pose sequences (name, (F, 15, 3) capture-format joints) to a database, as new clips.
 
-    The template is posed from each fit (:func:`~addon.core.template.pose_from_fit`) on the database's
+    The template is posed from each fit (:func:`~addon.core.database.template.pose_from_fit`) on the database's
     average build and rendered with the database's own views. The database keeps its ``config_hash``, so
     rebuilding it from the same clips does not lose what was added.
     """
-    from ..core.template import pose_from_fit
+    from ..core.database.template import pose_from_fit
 
     db = PoseDatabase.load(db_path)
     config = config_from_header(db.header)
@@ -802,7 +802,7 @@ def append_steps(db_path: Path, sequences: list[tuple[str, np.ndarray]], source_
 
 def result_sequences(result_path: Path, players: list[str] | None = None) -> list[tuple[str, np.ndarray]]:
     """The fitted pose sequences of a result.json: one per player and run of consecutive frames."""
-    from ..core.joints import read_joints
+    from ..core.results.joints import read_joints
 
     result = read_joints(result_path)
     sequences = []

@@ -14,7 +14,7 @@ from pathlib import Path
 import bpy
 from bpy.props import CollectionProperty, StringProperty
 
-from ..core.database import PoseDatabase
+from ..core.database.format import PoseDatabase
 from ..core.errors import SpacetimeError
 from . import database_build
 
@@ -138,7 +138,7 @@ class SPACETIME_OT_add_poses(_SteppedOperator, bpy.types.Operator):
         return self.execute(context)
 
     def make_steps(self, context):
-        from ..core.bvh import file_checksum
+        from ..core.database.bvh import file_checksum
 
         result_path = Path(bpy.path.abspath(self.filepath))
         players = [p.strip() for p in self.players.split(",") if p.strip()] or None

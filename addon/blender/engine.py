@@ -18,7 +18,7 @@ import numpy as np
 
 from ..core.errors import SpacetimeError
 from ..core.skeleton import CMU_SKELETON
-from ..core.template import Template
+from ..core.database.template import Template
 
 ARMATURE_NAME = "SpacetimeTemplateRig"
 MESH_NAME = "SpacetimeTemplateBody"

@@ -13,7 +13,7 @@ from . import armature
 
 def load_result(scene, path: Path) -> list:
     """Armatures of every player of a result.json (new actions on existing armatures)."""
-    from ..core.joints import read_joints
+    from ..core.results.joints import read_joints
 
     objs = armature.players_from_result(scene, read_joints(path))
     scene.spacetime.result_path = str(path)
@@ -50,7 +50,7 @@ _PROP_OF = {("consistency", "t"): "c_t", ("consistency", "db"): "c_db", ("consis
 
 def weights_of(props):
     """The weight set the Estimate panel shows."""
-    from ..core.tuning import default_weights
+    from ..core.estimate.tuning import default_weights
 
     weights = default_weights()
     for (part, key), name in _PROP_OF.items():
@@ -86,7 +86,7 @@ class SPACETIME_OT_load_weights(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def execute(self, context):
-        from ..core.tuning import load_weights
+        from ..core.estimate.tuning import load_weights
 
         if self.preset == "FILE" and not self.filepath:
             self.report({"ERROR"}, "choose a weights.json (Estimate panel > Load Weights)")
@@ -114,7 +114,7 @@ class SPACETIME_OT_save_weights(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def execute(self, context):
-        from ..core.tuning import save_weights
+        from ..core.estimate.tuning import save_weights
 
         if not self.filepath:
             self.report({"ERROR"}, "choose where to write the weights (Estimate panel > Save Weights)")
@@ -144,8 +144,8 @@ class SPACETIME_OT_estimate(bpy.types.Operator):
                                                ("CONSISTENT", "Initial and consistency", "")], default="ALL")
 
     def _setup(self, context):
-        from ..core.capture import Capture
-        from ..core.database import PoseDatabase
+        from ..core.capture.format import Capture
+        from ..core.database.format import PoseDatabase
         from .database_ops import database_path
 
         props = context.scene.spacetime
@@ -165,7 +165,7 @@ class SPACETIME_OT_estimate(bpy.types.Operator):
         self._started = time.perf_counter()
 
     def _settings(self, props):
-        from ..core.initial import InitialSettings
+        from ..core.estimate.initial import InitialSettings
 
         weights = weights_of(props)
         optimise = weights.optimise_settings()
@@ -173,7 +173,7 @@ class SPACETIME_OT_estimate(bpy.types.Operator):
         return InitialSettings(window=props.window, hypotheses=props.hypotheses), optimise, weights.consistency_weights()
 
     def _step(self):
-        from ..core.pipeline import estimate
+        from ..core.estimate.pipeline import estimate
 
         pid = self._pending.pop(0)
         initial, optimise, consistency = self._settings_used
@@ -182,8 +182,8 @@ class SPACETIME_OT_estimate(bpy.types.Operator):
                                       warnings=self._warnings))
 
     def _finish(self, context):
-        from ..core.joints import write_joints
-        from ..core.pipeline import to_joints_file
+        from ..core.results.joints import write_joints
+        from ..core.estimate.pipeline import to_joints_file
 
         for line in self._warnings:
             self.report({"WARNING"}, line)
@@ -276,7 +276,7 @@ class SPACETIME_OT_export_players(bpy.types.Operator):
     def execute(self, context):
         from ..core import atomic
         from ..core.errors import CaptureError
-        from ..core.joints import check_player_id
+        from ..core.results.joints import check_player_id
 
         if not self.directory.strip():  # bpy.path.abspath("") is the working directory: never export there silently
             self.report({"ERROR"}, "Choose a folder to export into: the file browser's folder is empty")
@@ -317,8 +317,8 @@ class SPACETIME_OT_reoptimise_segment(bpy.types.Operator):
     def execute(self, context):
         import shutil
 
-        from ..core.joints import frame_runs, read_joints
-        from ..core.result_edits import resume
+        from ..core.results.joints import frame_runs, read_joints
+        from ..core.results.edits import resume
         from .database_ops import database_path
 
         props = context.scene.spacetime
@@ -358,9 +358,9 @@ class SPACETIME_OT_overlays(bpy.types.Operator):
         import cv2
 
         from ..core import atomic
-        from ..core.capture import Capture
-        from ..core.joints import read_joints
-        from ..core.overlay import draw_skeleton
+        from ..core.capture.format import Capture
+        from ..core.results.joints import read_joints
+        from ..core.results.overlay import draw_skeleton
 
         props = context.scene.spacetime
         frame = context.scene.frame_current
@@ -408,7 +408,7 @@ class SPACETIME_OT_billboard_preview(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     def execute(self, context):
-        from ..core.capture import Capture
+        from ..core.capture.format import Capture
         from . import billboard_preview
 
         scene = context.scene

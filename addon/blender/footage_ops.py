@@ -63,8 +63,8 @@ class SPACETIME_OT_capture_from_footage(bpy.types.Operator):
                                              description="Scale of the calibration's translations (0.001: millimetres)")
 
     def _start(self):
-        from ..core.calibration_io import read_calibration
-        from ..core.prepare import PrepareSettings, prepare_steps
+        from ..core.capture.calibration import read_calibration
+        from ..core.capture.prepare import PrepareSettings, prepare_steps
 
         if not self.calibration or not self.footage_directory or not self.directory:
             raise SpacetimeError("New Capture from Footage needs a footage folder, a calibration file and a capture folder")
@@ -171,8 +171,8 @@ class SPACETIME_OT_relabel_player(bpy.types.Operator):
         return context.window_manager.invoke_props_dialog(self)
 
     def execute(self, context):
-        from ..core.capture import Capture
-        from ..core.relabel import relabel
+        from ..core.capture.format import Capture
+        from ..core.capture.relabel import relabel
 
         props = context.scene.spacetime
         try:
@@ -197,10 +197,10 @@ class SPACETIME_OT_relabel_player(bpy.types.Operator):
         return {"FINISHED"}
 
     def _rerun(self, context, capture, done) -> str:
-        from ..core.pipeline import estimate, to_joints_file
-        from ..core.database import PoseDatabase
-        from ..core.initial import InitialSettings
-        from ..core.relabel import replace_players
+        from ..core.estimate.pipeline import estimate, to_joints_file
+        from ..core.database.format import PoseDatabase
+        from ..core.estimate.initial import InitialSettings
+        from ..core.capture.relabel import replace_players
         from .database_ops import database_path
         from .estimate_ops import load_result
 
@@ -231,7 +231,7 @@ _overlay = {"handle": None, "pixel_handle": None, "path": None, "stamp": None, "
 
 def _result_joints(scene):
     """The scene's result, read again only when the file changes."""
-    from ..core.joints import read_joints
+    from ..core.results.joints import read_joints
 
     path = bpy.path.abspath(scene.spacetime.result_path) if scene.spacetime.result_path else ""
     if not path or not Path(path).is_file():
@@ -271,7 +271,7 @@ def _draw_lines(segments: dict, width: float) -> int:
 def draw_skeletons(scene, width: float = 2.0) -> int:
     """Draw the result's skeletons at the scene's frame in world space with the current GPU matrices; returns the
     lines drawn."""
-    from ..core.overlay import skeleton_segments
+    from ..core.results.overlay import skeleton_segments
 
     joints = _result_joints(scene)
     if joints is None:
@@ -281,7 +281,7 @@ def draw_skeletons(scene, width: float = 2.0) -> int:
 
 def _capture_camera_names(scene) -> list[str] | None:
     """The capture's camera order (the result's camera shifts follow it), read once per capture."""
-    from ..core.capture import Capture
+    from ..core.capture.format import Capture
 
     path = bpy.path.abspath(scene.spacetime.capture_path) if scene.spacetime.capture_path else ""
     if _overlay.get("capture_path") != path:
@@ -307,7 +307,7 @@ def camera_view_segments(scene, region, rv3d) -> dict | None:
     (so they sit on the footage as `overlay` draws them). None when the view is not through such a camera."""
     from bpy_extras.view3d_utils import location_3d_to_region_2d
 
-    from ..core.overlay import image_to_frame, skeleton_segments_2d
+    from ..core.results.overlay import image_to_frame, skeleton_segments_2d
 
     if not through_capture_camera(scene, rv3d):
         return None

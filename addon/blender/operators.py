@@ -5,8 +5,8 @@ import bpy
 from bpy.props import EnumProperty, FloatProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
-from ..core.calibration_io import read_calibration, write_calibration
-from ..core.capture import Capture
+from ..core.capture.calibration import read_calibration, write_calibration
+from ..core.capture.format import Capture
 from ..core.errors import SpacetimeError
 from . import scene_io
 
@@ -217,7 +217,7 @@ class SPACETIME_OT_flip_limbs(bpy.types.Operator):
         return Path(bpy.path.abspath(path)), player
 
     def execute(self, context):
-        from ..core.result_edits import flip_in_result
+        from ..core.results.edits import flip_in_result
 
         frame = context.scene.frame_current if self.frame < 0 else self.frame
         try:
@@ -227,7 +227,7 @@ class SPACETIME_OT_flip_limbs(bpy.types.Operator):
         except SpacetimeError as exc:
             return _fail(self, exc)
         from . import armature
-        from ..core.joints import read_joints
+        from ..core.results.joints import read_joints
 
         if armature.find_armature(player) is not None:  # re-key it: a new action, the old one kept
             fixed = read_joints(path)

@@ -1,8 +1,8 @@
 """Data the add-on keeps on the scene and on cameras (saved with the .blend)."""
 import bpy
 
-from ..core.consistency import ConsistencyWeights
-from ..core.optimise import OptimiseSettings
+from ..core.estimate.consistency import ConsistencyWeights
+from ..core.estimate.optimise import OptimiseSettings
 from bpy.props import (CollectionProperty, FloatProperty, FloatVectorProperty, IntProperty,
                        PointerProperty, StringProperty)
 
@@ -35,7 +35,7 @@ class SpacetimePlayer(bpy.types.PropertyGroup):
 
 class SpacetimeBonePair(bpy.types.PropertyGroup):
     # ``name``: the role's label, shown in the list
-    role: StringProperty(name="Role", description="Fitted segment this bone plays (addon.core.retarget.ROLES)")
+    role: StringProperty(name="Role", description="Fitted segment this bone plays (addon.core.results.retarget.ROLES)")
     bone: StringProperty(name="Bone", description="The target armature's bone for this role (empty: not retargeted)")
 
 

@@ -1,6 +1,6 @@
 """Retarget a fitted player's motion onto a user's armature (Rigify, Mixamo, Unreal-style, CMU, common names).
 
-The math and the bone map are in :mod:`addon.core.retarget`; this layer reads the target's rest pose, applies the
+The math and the bone map are in :mod:`addon.core.results.retarget`; this layer reads the target's rest pose, applies the
 solved world rotations bone by bone with Blender's own evaluation of each bone's parents (constraints and
 Rigify's MCH chains included: ``convert_space`` from pose to local space after the parents are updated), and keys
 them in a new action (``<player> -> <armature>``; the earlier action keeps a fake user). Rigify rigs are keyed on
@@ -16,7 +16,7 @@ from bpy.props import StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 from mathutils import Matrix
 
-from ..core import retarget as rt
+from ..core.results import retarget as rt
 from ..core.errors import SpacetimeError
 
 ACTION_PROP = "spacetime_retarget"

@@ -9,8 +9,8 @@ import bpy
 import mathutils
 import numpy as np
 
-from ..core.camera import BlenderCameraParams, Camera, blender_params, camera_from_blender_params
-from ..core.capture import Capture, Player, frame_name
+from ..core.capture.camera import BlenderCameraParams, Camera, blender_params, camera_from_blender_params
+from ..core.capture.format import Capture, Player, frame_name
 from ..core.errors import CaptureError
 
 CAMERA_COLLECTION = "Space-Time Pose Cameras"

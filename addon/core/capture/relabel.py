@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import atomic
-from .capture import UNKNOWN_LABEL, Capture, Player
-from .errors import SpacetimeError
+from .. import atomic
+from .format import UNKNOWN_LABEL, Capture, Player
+from ..errors import SpacetimeError
 
 
 def relabel(capture: Capture, source: int, target: int, frames=None, cameras=None, progress=None) -> dict:
@@ -101,7 +101,7 @@ def _write_players(capture: Capture, players: list, backup: Path) -> None:
 def replace_players(result_path: Path, fitted, removed: list[int] = ()):
     """Put the players of ``fitted`` (a JointsFile) into the result at ``result_path``, keeping its other players;
     players in ``removed`` leave it. The result before is kept as <name>.before-relabel-<n>.json."""
-    from .joints import JointsFile, read_joints, write_joints
+    from ..results.joints import JointsFile, read_joints, write_joints
 
     result_path = Path(result_path)
     if result_path.is_file():

@@ -156,7 +156,7 @@ INDEX_MIN_ENTRIES = 60000  # below this the exhaustive scan is fast enough (abou
 
 def index_database(path, log=print):
     """Add an index to a database folder that has none (databases the builder makes above INDEX_MIN_ENTRIES have one)."""
-    from .database import PoseDatabase, save_database
+    from .format import PoseDatabase, save_database
 
     db = PoseDatabase.load(path)
     arrays = {k: np.array(v) for k, v in db.arrays.items() if k not in INDEX_ARRAYS}

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .camera import Camera
-from .capture import UNKNOWN_LABEL
+from .format import UNKNOWN_LABEL
 from .segment import PLAYER_HEIGHT_M, Detection, ground_point, point_at_height
 
 UNKNOWN = UNKNOWN_LABEL  # unknown foreground, possibly occluding (255 in an 8-bit mask)

@@ -26,12 +26,12 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .camera import Camera
-from .capture import Capture, player_silhouette
-from .database import PoseDatabase
+from ..capture.camera import Camera
+from ..capture.format import Capture, player_silhouette
+from ..database.format import PoseDatabase
 from .matching import DEFAULT_WINDOW, Matcher, Query, frame_ratio, top_hypotheses
-from .silhouette import GRID_H, GRID_W, fit_to_grid
-from .skeleton import FIT_JOINTS, FIT_SKELETON, AnglePose
+from ..database.silhouette import GRID_H, GRID_W, fit_to_grid
+from ..skeleton import FIT_JOINTS, FIT_SKELETON, AnglePose
 
 MIN_PIXELS = 20  # fewer visible pixels than this: the player counts as absent in that camera
 MAX_SHIFT_PX = 25.0
@@ -159,7 +159,7 @@ def perspective_offsets(db: PoseDatabase, entries: np.ndarray, distance: np.ndar
 def camera_distances(capture: Capture, observations: dict, player: int) -> np.ndarray:
     """(T, C) distance in metres from each camera to the player, from the rays through the centres of the
     silhouettes' boxes (NaN where fewer than two cameras see the player)."""
-    from .tracking import closest_point
+    from ..capture.tracking import closest_point
 
     cams = capture.cameras
     T = len(capture.frames)

@@ -33,9 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import atomic
-from .capture import Capture
-from .errors import SpacetimeError
+from .. import atomic
+from ..capture.format import Capture
+from ..errors import SpacetimeError
 
 PART_FORMAT = "spacetime-part/1"
 
@@ -153,7 +153,7 @@ def initial_task(capture_path: str, database: str, window: Window, settings: dic
 def merged_initial(parts: list[str], player: int):
     """The InitialResult of a whole track from its window parts (in frame order)."""
     from .initial import InitialResult
-    from .skeleton import FIT_SKELETON
+    from ..skeleton import FIT_SKELETON
 
     loaded = [load_part(Path(p)) for p in parts]
     loaded = [x for x in loaded if x is not None and len(x[0].get("frames", []))]
@@ -176,7 +176,7 @@ def sequence_task(capture_path: str, database: str, player: int, initial_parts: 
     from .consistency import ConsistencyWeights
     from .optimise import robust_lengths
     from .pipeline import chosen_errors, chosen_shifts, run_consistency
-    from .template import template_from_database
+    from ..database.template import template_from_database
 
     path = Path(part)
     if load_part(path) is not None:
@@ -261,7 +261,7 @@ _CACHE: dict = {}
 
 
 def _database(path: str):
-    from .database import PoseDatabase
+    from ..database.format import PoseDatabase
 
     key = ("db", str(path))
     if key not in _CACHE:
@@ -369,7 +369,7 @@ def run_chunked(capture_path: Path, out: Path, database: Path, client, players=N
                               "parts": str(parts)}
     if missing:
         joints.extra["missing"] = missing
-    from .joints import write_joints
+    from ..results.joints import write_joints
 
     write_joints(out, joints)
     done = [s for s in summaries if s and not s.get("skipped") and not s.get("error")]
@@ -406,7 +406,7 @@ def _wait(client, futures, progress) -> list:
 
 def merge(capture: Capture, ids, init_parts, seq_parts, opt_parts, overlap, settings, database, errors):
     """result.json's content from the parts: each frame's final pose from the window it lies deepest in."""
-    from .joints import JointsFile, PlayerTrack
+    from ..results.joints import JointsFile, PlayerTrack
 
     players, stages, missing = {}, {"initial": {}, "consistent": {}, "final": {}}, []
     for pid in ids:

@@ -15,9 +15,9 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from . import atomic
+from .. import atomic
 from .camera import Camera
-from .errors import CaptureError
+from ..errors import CaptureError
 
 # FFmpeg would print its own complaints about a damaged video on stderr, beside the one-line error we raise;
 # OpenCV reads this when it first loads its FFmpeg backend, which happens after this import.

@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import SpacetimeError
-from .skeleton import FIT_JOINTS
+from ..errors import SpacetimeError
+from ..skeleton import FIT_JOINTS
 
 MAP_FORMAT = "spacetime-retarget-map/1"
 REACH = 0.995  # a leg solved to a held foot stretches at most to this fraction of its length
@@ -211,7 +211,7 @@ def check_bone_map(bone_map: dict[str, str], bones, where: str) -> dict[str, str
 
 
 def write_map(path, bone_map: dict[str, str]) -> None:
-    from . import atomic
+    from .. import atomic
 
     atomic.write_json(path, {"format": MAP_FORMAT, "map": {r: b for r, b in bone_map.items() if b}})
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import CaptureError
+from ..errors import CaptureError
 
 OPENCV_TO_BLENDER_CAMERA = np.diag([1.0, -1.0, -1.0])  # Blender cameras look down -Z with +Y up
 # What a real camera can have. Values beyond these are typos (millimetres as metres), unit mix-ups or attacks, and

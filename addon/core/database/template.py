@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from .bvh import rest_positions
-from .skeleton import CMU_SKELETON, FIT_SKELETON, forward_kinematics
+from ..skeleton import CMU_SKELETON, FIT_SKELETON, forward_kinematics
 
-DATA = Path(__file__).resolve().parent.parent.parent / "data" / "makehuman"
+DATA = Path(__file__).resolve().parents[3] / "data" / "makehuman"  # addon/core/database/template.py
 BODY_VERTEX_COUNT = 13380  # vertices 0..13379 are the human; the rest are helpers (joint cubes, eyes, hair)
 _OBJ_TO_BLENDER = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]) * 0.1
 
@@ -241,7 +241,7 @@ def template_joints(template: Template, delta: np.ndarray, positions: np.ndarray
     midpoint by CMU's offsets, scaled to the template's hip and shoulder width
     and turned with the pelvis and chest bones.
     """
-    from .skeleton import cmu_to_fit
+    from ..skeleton import cmu_to_fit
 
     joints = cmu_to_fit(positions).copy()
     idx = CMU_SKELETON.index

@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .database import PoseDatabase
-from .silhouette import GRID_CELLS, unpack
+from ..database.format import PoseDatabase
+from ..database.silhouette import GRID_CELLS, unpack
 
 DEFAULT_WINDOW = 5
 
@@ -74,7 +74,7 @@ class Matcher:
 
     def __init__(self, db: PoseDatabase, chunk: int = 1 << 16, cache_limit_bytes: int = 1 << 30,
                  exhaustive: bool = False):
-        from .index import SilhouetteIndex
+        from ..database.index import SilhouetteIndex
 
         self.db = db
         self.chunk = chunk

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import atomic
-from .errors import CaptureError
-from .skeleton import FIT_JOINTS
+from .. import atomic
+from ..errors import CaptureError
+from ..skeleton import FIT_JOINTS
 
 JOINTS_FORMAT = "spacetime-joints/1"
 MAX_FRAME_NUMBER = 10 ** 9  # as a capture's (capture.MAX_FRAME_NUMBER)

@@ -12,11 +12,11 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Callable
 
-from .capture import Capture
-from .database import PoseDatabase
-from .errors import SpacetimeError
+from ..capture.format import Capture
+from ..database.format import PoseDatabase
+from ..errors import SpacetimeError
 from .initial import InitialResult, InitialSettings, estimate_initial, observe
-from .joints import JointsFile, PlayerTrack, write_joints
+from ..results.joints import JointsFile, PlayerTrack, write_joints
 from .matching import Matcher
 
 STAGES = ("initial", "consistency", "optimise")
@@ -76,7 +76,7 @@ def estimate(capture: Capture, db: PoseDatabase, players: list[int] | None = Non
     template = None
     prior = PosePrior.from_database(db)
     if "consistency" in stages:
-        from .template import template_from_database
+        from ..database.template import template_from_database
 
         template = template_from_database(db)
     report(1, f"player {ids[0]}: initial poses")

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .errors import SpacetimeError
-from .skeleton import BVH_NAME_ALIASES, BVH_TO_WORLD, CMU_SKELETON, CMU_UNIT_METRES
+from ..errors import SpacetimeError
+from ..skeleton import BVH_NAME_ALIASES, BVH_TO_WORLD, CMU_SKELETON, CMU_UNIT_METRES
 
 # Daz/Poser conversion names -> CMU MotionBuilder names (shared/data/mocap/cmu_daz/SOURCE.md).
 DAZ_TO_CMU = {
@@ -342,7 +342,7 @@ def rest_positions(rest_offsets: np.ndarray) -> np.ndarray:
 
 def segment_lengths(rest_offsets: np.ndarray) -> np.ndarray:
     """(15,) the capture-format segment lengths of a skeleton (FIT_SKELETON order, 0 for the pelvis)."""
-    from .skeleton import FIT_SKELETON, cmu_to_fit
+    from ..skeleton import FIT_SKELETON, cmu_to_fit
 
     return FIT_SKELETON.segment_lengths(cmu_to_fit(rest_positions(rest_offsets))[None])[0]
 
@@ -354,7 +354,7 @@ def reproportioned(clip: Clip, lengths: np.ndarray, iterations: int = 6) -> Clip
     conversions carry a generic figure's offsets (their SOURCE.md), so the database gives them a real subject's
     proportions this way, and the benchmark's generator varies its bodies' proportions with it.
     """
-    from .skeleton import FIT_SKELETON
+    from ..skeleton import FIT_SKELETON
 
     target = np.asarray(lengths, dtype=np.float64)
     rest = clip.rest_offsets.copy()

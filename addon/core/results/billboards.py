@@ -31,13 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
-from . import atomic, body_parts
-from .camera import Camera
-from .capture import Capture, player_silhouette
-from .consistency import posed_vertices, splat_labels
-from .errors import SpacetimeError
-from .skeleton import FIT_JOINTS
-from .template import Template
+from .. import atomic, body_parts
+from ..capture.camera import Camera
+from ..capture.format import Capture, player_silhouette
+from ..estimate.consistency import posed_vertices, splat_labels
+from ..errors import SpacetimeError
+from ..skeleton import FIT_JOINTS
+from ..database.template import Template
 
 BILLBOARD_FORMAT = "spacetime-billboards/1"
 # part: (label, bone start joint, bone end joint, extension beyond the bone's end in metres, coarse part)

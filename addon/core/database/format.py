@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import atomic
-from .errors import DatabaseError
+from .. import atomic
+from ..errors import DatabaseError
 from .silhouette import GRID_H, GRID_W, PACKED_BYTES
-from .skeleton import FIT_JOINTS, AnglePose
+from ..skeleton import FIT_JOINTS, AnglePose
 
 DB_FORMAT = "spacetime-posedb"
 DB_VERSION = 1
@@ -56,7 +56,7 @@ def user_data_dir() -> Path:
 def _default_database() -> Path:
     """A repository checkout keeps its database in .cache (`make database`); an installed add-on in the user data
     folder, where uninstalling or updating the extension leaves it."""
-    repo = Path(__file__).resolve().parent.parent.parent
+    repo = Path(__file__).resolve().parents[3]  # addon/core/database/format.py
     if (repo / "database_builder").is_dir() and (repo / "Makefile").is_file():
         return repo / ".cache" / "databases" / "default.stpdb"
     return user_data_dir() / "databases" / "default.stpdb"

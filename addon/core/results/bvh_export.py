@@ -16,9 +16,9 @@ import os
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import atomic
-from .errors import SpacetimeError
-from .skeleton import FIT_JOINTS, FIT_SKELETON, AnglePose, forward_kinematics
+from .. import atomic
+from ..errors import SpacetimeError
+from ..skeleton import FIT_JOINTS, FIT_SKELETON, AnglePose, forward_kinematics
 
 WORLD_TO_FILE = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # Z up -> Y up, -Y forward -> +Z
 

@@ -35,12 +35,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import body_parts
-from .camera import Camera
-from .joints import frame_runs as segments
-from .body_parts import ARM_MIRROR, COARSE_PARTS, LEG_MIRROR
-from .skeleton import FIT_JOINTS, FIT_SKELETON
-from .template import Template, bind_to_fit, skin_bound
+from .. import body_parts
+from ..capture.camera import Camera
+from ..results.joints import frame_runs as segments
+from ..body_parts import ARM_MIRROR, COARSE_PARTS, LEG_MIRROR
+from ..skeleton import FIT_JOINTS, FIT_SKELETON
+from ..database.template import Template, bind_to_fit, skin_bound
 
 LAMBDA_DB = 0.15
 LAMBDA_T = 0.3

@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .camera import Camera
-from .skeleton import FIT_JOINTS, FIT_SKELETON
+from ..capture.camera import Camera
+from ..skeleton import FIT_JOINTS, FIT_SKELETON
 
 LEFT, RIGHT, CENTRE = (0, 220, 255), (255, 60, 200), (255, 255, 0)  # RGB
 
@@ -76,7 +76,7 @@ def draw_legend(image: np.ndarray, lines: list[tuple[str, tuple]]) -> np.ndarray
 
 def mask_as_image(labels: np.ndarray) -> np.ndarray:
     """A label mask drawn as an RGB image: players light grey, unknown foreground dark grey."""
-    from .capture import UNKNOWN_LABEL
+    from ..capture.format import UNKNOWN_LABEL
 
     out = np.full(labels.shape + (3,), 30, np.uint8)
     top = UNKNOWN_LABEL if labels.dtype == np.uint16 else 255
@@ -92,9 +92,9 @@ def write_overlays(capture, joints, out, frames=None, crop: bool = False, progre
     import cv2
     from pathlib import Path
 
-    from . import atomic
-    from .capture import frame_name
-    from .errors import SpacetimeError
+    from .. import atomic
+    from ..capture.format import frame_name
+    from ..errors import SpacetimeError
 
     out = Path(out)
     wanted = list(capture.frames) if frames is None else list(frames)

@@ -8,12 +8,12 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from .capture import Capture
-from .database import PoseDatabase
-from .errors import SpacetimeError
-from .initial import InitialResult, InitialSettings
+from ..capture.format import Capture
+from ..database.format import PoseDatabase
+from ..errors import SpacetimeError
+from ..estimate.initial import InitialResult, InitialSettings
 from .joints import JointsFile, write_joints
-from .pipeline import run_consistency, run_optimise, to_joints_file
+from ..estimate.pipeline import run_consistency, run_optimise, to_joints_file
 
 
 def flip_in_result(path: Path, player: str, frame: int, arms: bool = False, legs: bool = False) -> Path:
@@ -24,7 +24,7 @@ def flip_in_result(path: Path, player: str, frame: int, arms: bool = False, legs
     """
     import shutil
 
-    from .consistency import flip_from
+    from ..estimate.consistency import flip_from
     from .joints import read_joints
 
     if not (arms or legs):
@@ -59,7 +59,7 @@ def initial_from_result(joints: JointsFile, player: str, camera_names: list[str]
     """The initial stage of one player as a result file stored it (to rerun later stages without matching again)."""
     import numpy as np
 
-    from .skeleton import FIT_SKELETON
+    from ..skeleton import FIT_SKELETON
 
     stages = joints.extra.get("stages")
     stored = stages.get("initial") if isinstance(stages, dict) else None
@@ -165,8 +165,8 @@ def resume(capture_path: Path, previous: Path, out: Path, database: Path, player
         by_stage = {"initial": init}
         start = joints.players[pid].positions
         if "consistency" in stages:
-            from .consistency import PosePrior
-            from .template import template_from_database
+            from ..estimate.consistency import PosePrior
+            from ..database.template import template_from_database
 
             cons = run_consistency(capture, init, template_from_database(db), PosePrior.from_database(db), evidence,
                                    weights=consistency_weights)

@@ -42,10 +42,10 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .camera import Camera
-from .capture import Capture, player_silhouette
-from .silhouette import fit_to_grid
-from .skeleton import FIT_SKELETON, AnglePose
+from ..capture.camera import Camera
+from ..capture.format import Capture, player_silhouette
+from ..database.silhouette import fit_to_grid
+from ..skeleton import FIT_SKELETON, AnglePose
 
 N_JOINTS = FIT_SKELETON.n_joints
 _SEGMENTS = np.arange(1, N_JOINTS)
@@ -392,7 +392,7 @@ class _Sequence:
 
     def __init__(self, problem: Problem, frames: np.ndarray, X: np.ndarray, lengths: np.ndarray, shifts: np.ndarray,
                  fps: float = 25.0):
-        from .joints import frame_runs
+        from ..results.joints import frame_runs
 
         self.p = problem
         self.time_scale = time_scale(fps)

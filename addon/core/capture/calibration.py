@@ -27,9 +27,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import atomic
+from .. import atomic
 from .camera import Camera
-from .errors import CaptureError
+from ..errors import CaptureError
 
 
 def _rodrigues_to_matrix(rvec) -> np.ndarray:
@@ -305,7 +305,7 @@ def read_calibration(path: str | os.PathLike, units_to_metres: float = 1.0) -> l
     if suffix in (".yml", ".yaml", ".xml"):
         return read_opencv(path, units_to_metres)
     if suffix == ".json":
-        from .capture import Capture
+        from .format import Capture
 
         return Capture.open(path.parent if path.name == "capture.json" else path).cameras
     raise CaptureError(f"{path}: unknown calibration format (use .toml, .yml, .yaml, .xml, .qca.txt or capture.json)")
@@ -330,8 +330,8 @@ def write_capture_cameras(path: Path, cameras: list[Camera]) -> Path | None:
     import json
     import shutil
 
-    from . import atomic
-    from .capture import Capture
+    from .. import atomic
+    from .format import Capture
 
     if not path.is_file():
         raise CaptureError(f"{path} does not exist: a capture.json also holds the frames, fps and players, so "

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import SpacetimeError
+from ..errors import SpacetimeError
 
 INSTALL_HINT = ("the person segmenter needs MediaPipe 0.10.14 with its bundled pose models: `make person-segmenter` "
                 "(or `.venv/bin/pip install --no-deps mediapipe==0.10.14 absl-py attrs flatbuffers 'protobuf>=4.25.3,<5'`; "
@@ -59,7 +59,7 @@ def load_mediapipe(solution: str = "pose"):
 def _muted(make):
     import sys
 
-    from ..blender_env import fd_muted
+    from ...blender_env import fd_muted
 
     with fd_muted(sys.stderr):  # absl and TensorFlow Lite announce themselves from C++ at the first frame
         return make()

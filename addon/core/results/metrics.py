@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from .joints import JointsFile
-from .skeleton import FIT_JOINTS, FIT_SKELETON
+from ..skeleton import FIT_JOINTS, FIT_SKELETON
 
 PCK_THRESHOLD_MM = 150.0
 _PELVIS = FIT_JOINTS.index("pelvis")

@@ -7,8 +7,8 @@ A weight set (``weights.json``)::
      "optimise": {"w_s": 9.0, "w_f": 15.0, "w_db": 0.05, "w_rot": 2.0, "w_p": 1.0, "w_l": 20.0},
      "tuned": {...how it was made: captures, objective, cross-validation...}}
 
-``consistency`` are :class:`~addon.core.consistency.ConsistencyWeights` (dimensionless, each term divided by a
-typical size), ``optimise`` the weights of eq. 4 (:class:`~addon.core.optimise.OptimiseSettings`). "default" is
+``consistency`` are :class:`~addon.core.estimate.consistency.ConsistencyWeights` (dimensionless, each term divided by a
+typical size), ``optimise`` the weights of eq. 4 (:class:`~addon.core.estimate.optimise.OptimiseSettings`). "default" is
 the shipped set; "paper" is Table I (eq. 4 on the paper's own terms, eq. 2's lambda_DB = 0.15 and lambda_t = 0.3
 on the raw E_DB and E_t).
 
@@ -36,9 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import atomic
-from .errors import SpacetimeError
-from .skeleton import FIT_JOINTS
+from .. import atomic
+from ..errors import SpacetimeError
+from ..skeleton import FIT_JOINTS
 
 WEIGHTS_FORMAT = "spacetime-weights/1"
 JOINTS2D_FORMAT = "spacetime-joints2d/1"
@@ -152,8 +152,8 @@ def read_annotations(path: str | Path, camera_names: list[str]) -> dict:
 
 def annotations_of(capture, annotations: Path | None = None) -> dict:
     """The capture's annotated 2D joints: the given file, its joints2d.json, or its truth projected."""
-    from .camera import Camera
-    from .joints import read_joints
+    from ..capture.camera import Camera
+    from ..results.joints import read_joints
 
     root = Path(capture.root)
     for path in (annotations, root / "joints2d.json"):
@@ -200,7 +200,7 @@ class _Case:
     """One capture's fixed part of the pipeline (the initial stage, the views) and its annotations."""
 
     def __init__(self, capture_path: Path, db, matcher, prior, annotations: Path | None = None):
-        from .capture import Capture
+        from ..capture.format import Capture
         from .initial import estimate_initial, observe
         from .optimise import prepare_views
 

@@ -57,7 +57,7 @@ class GrassModel:
 
 def fit_grass(samples: np.ndarray) -> GrassModel:
     """The grass colour of RGB frames (..., 3): the dominant chromaticity, refined on the pixels near it."""
-    from .errors import CaptureError
+    from ..errors import CaptureError
 
     pixels = samples.reshape(-1, 3)
     if len(pixels) > 400_000:  # the model has 5 numbers: a regular subsample is plenty

@@ -20,7 +20,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from .camera import Camera
-from .errors import CaptureError, SpacetimeError
+from ..errors import CaptureError, SpacetimeError
 
 MAX_FIT_PX = 16  # --fit-footage pads or crops at most this many pixels per side: more is another camera
 SAMPLES = 40  # frames per camera that the background is learned from
@@ -227,8 +227,8 @@ def prepare_steps(videos: dict[str, str | os.PathLike], cameras: list[Camera], o
     """Yield (done, total) while making the capture ``out``; ``report`` (a dict) receives what was found."""
     import cv2
 
-    from .atomic import check_output
-    from .capture import Capture, Player
+    from ..atomic import check_output
+    from .format import Capture, Player
     from .segment import detections, person_detections
     from .tracking import UNKNOWN, Tracker
 

@@ -1,0 +1,1 @@
+"""The pose database: its file format and index, the CMU clips, the template body, and packed silhouettes."""
