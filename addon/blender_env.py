@@ -10,18 +10,31 @@ import signal
 import tempfile
 from pathlib import Path
 
+from .core.quiet import fd_muted
+
+
+def private_blender_config_folder() -> Path:
+    """Where a headless bpy keeps its user configuration: in a repository checkout the folder the Makefile
+    exports (``.cache/blender-user``), so that every entry point, test and benchmark shares it; in an installed
+    add-on, one folder per user in the temporary folder."""
+    repo = Path(__file__).resolve().parent.parent
+    if (repo / "Makefile").is_file() and (repo / "database_builder").is_dir():
+        return repo / ".cache" / "blender-user"
+    user = os.getuid() if hasattr(os, "getuid") else os.environ.get("USERNAME", "user")
+    return Path(tempfile.gettempdir()) / f"spacetime-blender-{user}"
+
 
 def use_private_blender_config() -> None:
-    """Point bpy's user configuration at one folder per user, reused by every run.
+    """Point bpy's user configuration at :func:`private_blender_config_folder`, reused by every run; every entry
+    point (the command line, the database builder, the benchmarks, the tests) calls this before bpy is imported.
 
     Left alone, bpy writes into ~/.config/blender (the user's own Blender); a fresh temporary folder per run, as
     before, left one empty folder behind per export. An explicit BLENDER_USER_RESOURCES wins.
     """
     if "BLENDER_USER_RESOURCES" in os.environ:
         return
-    user = os.getuid() if hasattr(os, "getuid") else os.environ.get("USERNAME", "user")
-    path = Path(tempfile.gettempdir()) / f"spacetime-blender-{user}"
-    path.mkdir(mode=0o700, exist_ok=True)
+    path = private_blender_config_folder()
+    path.mkdir(mode=0o700, parents=True, exist_ok=True)
     os.environ["BLENDER_USER_RESOURCES"] = str(path)
 
 
@@ -53,27 +66,6 @@ def blender_chatter_muted():
 
     with fd_muted(sys.stdout):
         yield
-
-
-@contextlib.contextmanager
-def fd_muted(stream):
-    """Send what C code writes to ``stream``'s file descriptor to /dev/null for a while (library start-up chatter)."""
-    try:
-        fd = stream.fileno()
-    except (AttributeError, OSError, ValueError):  # no real file behind it (an embedded interpreter): nothing to mute
-        yield
-        return
-    stream.flush()
-    saved = os.dup(fd)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, fd)
-        yield
-    finally:
-        stream.flush()
-        os.dup2(saved, fd)
-        os.close(saved)
-        os.close(devnull)
 
 
 def import_bpy():
@@ -115,3 +107,15 @@ def interrupts_between_steps():
         signal.signal(signal.SIGINT, previous if callable(previous) else signal.default_int_handler)
     if hit:
         raise KeyboardInterrupt
+
+
+def import_blender_layer(module: str):
+    """A module of the Blender layer (``addon.blender.<module>``) for a headless command, bpy first
+    (:func:`import_bpy`), with Ctrl-C noted while they load and raised once they have: an interrupt that lands in an
+    import Blender's C code runs is swallowed there, and the command would go on and exit 0."""
+    import importlib
+
+    with interrupts_between_steps() as checkpoint:
+        import_bpy()
+        checkpoint()
+        return importlib.import_module(f"{__package__}.blender.{module}")

@@ -180,16 +180,63 @@ def cmd_overlay(args) -> int:
 
 def parse_players(text: str | None, numeric: bool = True) -> list | None:
     """--players 1,2,5 as a list (None: every listed player)."""
+    from .core.capture.format import MAX_PLAYER_ID
+
     if text is None:
         return None
     items = [p.strip() for p in text.split(",")]
     if not items or any(not p for p in items):
         raise SpacetimeError(f"--players takes comma-separated player ids such as 1,2, not {text!r}")
     if numeric:
-        if not all(p.isdigit() and 1 <= int(p) < 65535 for p in items):
-            raise SpacetimeError(f"--players takes player ids from 1 to 65534 such as 1,2, not {text!r}")
+        if not all(p.isdigit() and 1 <= int(p) <= MAX_PLAYER_ID for p in items):
+            raise SpacetimeError(f"--players takes player ids from 1 to {MAX_PLAYER_ID} such as 1,2, not {text!r}")
         return [int(p) for p in items]
     return items
+
+
+# The options of EstimateSettings' fields each command takes: their help, range and default are the fields'.
+ESTIMATE_OPTIONS = ("stages", "players", "window", "hypotheses", "evidence", "iterations")
+TUNE_OPTIONS = ("window", "hypotheses", "iterations")  # tune fits the captures' players with these, then tunes
+
+
+def option_of(name: str) -> str:
+    """The command line's name of an EstimateSettings field."""
+    return "--" + name.replace("_", "-")
+
+
+def add_settings_options(parser, names) -> None:
+    """Options for these EstimateSettings fields, generated from their metadata (not given: the field's default)."""
+    from .core.estimate.settings import EstimateSettings, spec_of
+
+    defaults = EstimateSettings()
+    for name in names:
+        spec, default = spec_of(name), getattr(defaults, name)
+        shown = "" if default is None else f" (default {','.join(default) if isinstance(default, tuple) else default})"
+        kind = {"int": {"type": int}, "float": {"type": float}, "choice": {"choices": spec.choices}}.get(spec.kind, {})
+        parser.add_argument(option_of(name), default=None, help=f"{spec.help}: {spec.describe()}{shown}", **kind)
+
+
+def settings_from(args, names, base):
+    """``base`` (EstimateSettings) with the options of ``names`` that were given, validated: an error names the
+    option and its range."""
+    from dataclasses import replace
+
+    from .core.estimate.settings import spec_of
+
+    given = {}
+    for name in names:
+        value = getattr(args, name)
+        if value is None:
+            continue
+        kind = spec_of(name).kind
+        if kind == "ints":  # the only list of numbers is the players'
+            value = tuple(parse_players(value))
+        elif kind == "choices":
+            value = tuple(s.strip() for s in value.split(",") if s.strip())
+            if not value:
+                raise SpacetimeError(f"{option_of(name)} names none of {', '.join(spec_of(name).choices)}")
+        given[name] = value
+    return replace(base, **given).validate(name_of=option_of)
 
 
 def check_jobs(jobs: int) -> None:
@@ -200,63 +247,45 @@ def check_jobs(jobs: int) -> None:
 def cmd_estimate(args) -> int:
     from .core.atomic import check_output
     from .core.database.format import DEFAULT_DATABASE
-    from .core.estimate.initial import InitialSettings
     from .core.estimate.pipeline import run
+    from .core.estimate.settings import EstimateSettings
+    from .core.estimate.tuning import load_weights
 
     database = Path(args.database) if args.database else DEFAULT_DATABASE
     if not (database / "header.json").is_file():
         raise SpacetimeError(f"no pose database at {database}: build it with `make database` or pass --database")
-    players = parse_players(args.players)
+    base = EstimateSettings.paper() if args.paper_optimiser else load_weights(args.weights).settings()
+    settings = settings_from(args, ESTIMATE_OPTIONS, base)
     check_jobs(args.jobs)
-    stages = [s.strip() for s in args.stages.split(",") if s.strip()]
-    if not stages:
-        raise SpacetimeError(f"--stages names no stage: choose from initial, consistency, optimise")
     check_output(args.out, "--out", protect=args.capture if Path(args.capture).is_dir() else None)
     if args.blend:
         check_output(args.blend, "--blend", protect=args.capture if Path(args.capture).is_dir() else None)
-    from .core.estimate.optimise import OptimiseSettings, paper_settings
-
-    from .core.estimate.tuning import load_weights
-
-    if args.window < 1 or args.window > 31 or args.window % 2 == 0:
-        raise SpacetimeError(f"--window must be an odd number of frames from 1 to 31, not {args.window}")
-    if not 1 <= args.hypotheses <= 6:
-        raise SpacetimeError(f"--hypotheses must be from 1 to 6, not {args.hypotheses}")
-    settings = InitialSettings(window=args.window, hypotheses=args.hypotheses)
-    weights = load_weights("paper" if args.paper_optimiser else args.weights)
-    optimise_settings = weights.optimise_settings(paper_settings() if args.paper_optimiser else OptimiseSettings())
-    if args.iterations is not None:
-        if not 0 <= args.iterations <= 200:
-            raise SpacetimeError(f"--iterations must be from 0 to 200, not {args.iterations}")
-        optimise_settings.iterations = args.iterations
     if args.scheduler:
-        return _estimate_on_dask(args, database, players, stages, settings, optimise_settings, weights)
+        return _estimate_on_dask(args, database, settings)
     if args.resume:
         from .core.results.edits import resume
 
-        joints = resume(Path(args.capture), Path(args.resume), Path(args.out), database, players,
-                        [s for s in stages if s != "initial"], optimise_settings=optimise_settings, evidence=args.evidence,
-                        consistency_weights=weights.consistency_weights())
+        joints = resume(Path(args.capture), Path(args.resume), Path(args.out), database, settings)
     else:
-        joints = run(Path(args.capture), Path(args.out), database, players, stages, settings,
-                     progress=TextProgress("fitting players"), evidence=args.evidence,
-                     optimise_settings=optimise_settings, jobs=args.jobs,
-                     consistency_weights=weights.consistency_weights(),
-                     warn=lambda line: print(f"warning: {line}", file=sys.stderr))
+        joints = run(Path(args.capture), Path(args.out), database, settings, progress=TextProgress("fitting players"),
+                     jobs=args.jobs, warn=lambda line: print(f"warning: {line}", file=sys.stderr))
     fitted = {pid: len(t.frames) for pid, t in joints.players.items()}
     print(f"wrote {args.out}: " + ", ".join(f"player {p}: {n} frames" for p, n in fitted.items())
           + f" in {joints.extra['timings']['total_s']:.1f} s")
     if args.blend:
-        blend = write_blend(Path(args.capture), Path(args.out), Path(args.blend))
+        from .blender_env import import_blender_layer
+
+        blend = import_blender_layer("blend_file").write_blend(Path(args.capture), Path(args.out), Path(args.blend))
         print(f"wrote {blend}")
     return 0
 
 
-def _estimate_on_dask(args, database, players, stages, settings, optimise_settings, weights) -> int:
+def _estimate_on_dask(args, database, settings) -> int:
     """estimate --scheduler: the match in tasks (one player x one window) on a Dask cluster, resumable."""
     from .core.estimate.chunked import local_client, run_chunked
+    from .core.estimate.settings import STAGES
 
-    if args.resume or args.blend or stages != ["initial", "consistency", "optimise"]:
+    if args.resume or args.blend or settings.stages != STAGES:
         raise SpacetimeError("--scheduler runs all three stages and writes result.json; without --resume, --blend "
                              "or --stages (open the result in Blender afterwards)")
     if not 0 <= args.overlap <= 500:
@@ -265,8 +294,7 @@ def _estimate_on_dask(args, database, players, stages, settings, optimise_settin
     try:
         if client.dashboard_link:
             print(f"Dask dashboard: {client.dashboard_link}", file=sys.stderr)
-        summary = run_chunked(Path(args.capture), Path(args.out), database, client, players, settings,
-                              optimise_settings, weights.consistency_weights(), args.evidence, args.chunk_frames,
+        summary = run_chunked(Path(args.capture), Path(args.out), database, client, settings, args.chunk_frames,
                               args.overlap, progress=TextProgress("tasks"))
     finally:
         cluster = getattr(client, "cluster", None)
@@ -280,42 +308,6 @@ def _estimate_on_dask(args, database, players, stages, settings, optimise_settin
           + f" in {summary['seconds']:.1f} s ({summary['computed']} tasks computed, {summary['skipped']} already done, "
             f"{len(summary['failed'])} failed; peak worker memory {summary['peak_rss_mb']:.0f} MB)")
     return 0
-
-
-def write_blend(capture: Path, result: Path, blend: Path) -> Path:
-    """A .blend with the capture's cameras (footage, masks) and the result's keyed armatures, saved atomically."""
-    import os
-
-    from .blender_env import blender_chatter_muted, import_bpy, interrupts_between_steps, interrupts_deferred
-    from .core.atomic import atomic_path
-
-    capture = Path(capture).resolve()  # a relative path would be kept relative to the working directory
-    with interrupts_between_steps() as checkpoint:
-        bpy = import_bpy()
-        checkpoint()
-        from . import blender as layer
-        from .blender.estimate_ops import load_result
-
-        bpy.ops.wm.read_factory_settings(use_empty=True)
-        checkpoint()
-        layer.register()
-        try:
-            with blender_chatter_muted():
-                checkpoint()
-                if bpy.ops.spacetime.import_capture(directory=str(capture)) != {"FINISHED"}:
-                    checkpoint()  # an interrupt cancels the operator: report the interrupt, not the import
-                    raise SpacetimeError(f"could not import {capture} into Blender")
-                checkpoint()
-                load_result(bpy.context.scene, result.resolve())
-                checkpoint()
-                with atomic_path(blend) as tmp:
-                    os.unlink(tmp)  # Blender writes a fresh file: no .blend1 backup of the empty placeholder
-                    with interrupts_deferred():
-                        bpy.ops.wm.save_as_mainfile(filepath=str(tmp), check_existing=False, copy=True)
-                    checkpoint()  # interrupted while saving: the temporary goes, the previous .blend stays
-        finally:
-            layer.unregister()
-    return blend
 
 
 def cmd_export(args) -> int:
@@ -450,9 +442,14 @@ def cmd_billboards(args) -> int:
     template = template_from_database(PoseDatabase.load(database))
     from .core.atomic import check_output
 
-    players = parse_players(args.players, numeric=False)
+    result = read_joints(args.result)
+    players = parse_players(args.players) or list(result.players)
+    named = [p for p in players if not str(p).isdigit()]  # the masks label players by number
+    if named:
+        raise SpacetimeError(f"{args.result}: player id(s) {', '.join(map(repr, named))[:200]} are not numbers: "
+                             f"billboards cut each player out of the masks by its number")
     check_output(args.out, "--out", folder=True, protect=args.capture if Path(args.capture).is_dir() else None)
-    out = export(Capture.open(args.capture), read_joints(args.result), template, args.out, players,
+    out = export(Capture.open(args.capture), result, template, args.out, players,
                  progress=TextProgress("billboards"))
     print(f"wrote {out} (index.json and per player, frame and camera an RGBA crop and a part-label image)")
     return 0
@@ -485,9 +482,9 @@ def cmd_tune(args) -> int:
         if not sep:
             raise SpacetimeError(f"--annotations takes CAPTURE_NAME=FILE, not {item!r}")
         annotations[name] = Path(path)
-    weights = tune([Path(c) for c in args.captures], PoseDatabase.load(database), folds=args.folds, budget=args.budget,
-                   start=load_weights(args.start), annotations=annotations,
-                   log=lambda line: print(line, file=sys.stderr))
+    settings = settings_from(args, TUNE_OPTIONS, load_weights(args.start).settings())
+    weights = tune([Path(c) for c in args.captures], PoseDatabase.load(database), settings, folds=args.folds,
+                   budget=args.budget, annotations=annotations, log=lambda line: print(line, file=sys.stderr))
     save_weights(args.out, weights)
     tuned = weights.tuned
     print(f"wrote {args.out}: 2D joint error {tuned['start_objective']:.3f} % -> {tuned['objective_percent_of_height']:.3f} % "
@@ -600,26 +597,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("capture", help="capture folder (spacetime-capture/1)")
     p.add_argument("--out", required=True, help="result.json to write (atomically; never inside the capture's masks)")
     p.add_argument("--database", default=None, help=database_help)
-    p.add_argument("--players", default=None, help="comma-separated player ids (default: every listed player)")
-    p.add_argument("--stages", default="initial,consistency,optimise",
-                   help="comma-separated stages: initial, consistency, optimise (default: all three)")
-    p.add_argument("--window", type=int, default=5,
-                   help="odd number of frames in eq. 1's space-time window, 1 to 31 (1: single-frame match; default 5)")
-    p.add_argument("--hypotheses", type=int, default=2, help="database hypotheses per camera, 1 to 6 (default 2)")
+    add_settings_options(p, ESTIMATE_OPTIONS)
     p.add_argument("--blend", default=None, metavar="OUT.blend",
                    help="also write a .blend with the cameras, footage, masks and keyed armatures")
     p.add_argument("--jobs", type=int, default=1, help="fit players in this many processes, 1 to 256 (default 1)")
     p.add_argument("--resume", default=None, metavar="RESULT_JSON",
                    help="rerun the later stages of --stages (consistency, optimise) from a stored result, "
                         "without matching again; the optimisation starts from its reported joints")
-    p.add_argument("--iterations", type=int, default=None,
-                   help="Levenberg-Marquardt iterations of the optimisation, 0 to 200 (default 6)")
     p.add_argument("--weights", default="default", metavar="default|paper|WEIGHTS_JSON",
                    help="weights of eq. 2 and eq. 4: the shipped (tuned) set, Table I of the paper, or a file from `tune`")
     p.add_argument("--paper-optimiser", action="store_true",
                    help="the optimisation as printed: Table I's weights, J+ filling, frame-to-frame temporal terms")
-    p.add_argument("--evidence", choices=["temporal", "flow"], default="temporal",
-                   help="what links consecutive frames in the consistency stage: 3D motion, or optical flow votes too")
     p.add_argument("--scheduler", default=None, metavar="local:N|tcp://HOST:PORT",
                    help="run in tasks (one player x one window) on Dask: a LocalCluster of N workers or a running "
                         "scheduler; parts go to OUT.parts/ and a rerun skips those done (needs dask[distributed])")
@@ -675,6 +663,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--folds", type=int, default=0, help="cross-validate over this many folds (0: no cross-validation)")
     p.add_argument("--budget", type=int, default=40, help="objective evaluations per search, 1 to 10000 (default 40)")
     p.add_argument("--start", default="default", metavar="default|paper|WEIGHTS_JSON", help="weights to start from")
+    add_settings_options(p, TUNE_OPTIONS)
     p.set_defaults(func=cmd_tune)
     p = sub.add_parser("demo", help="run the pipeline end to end on the embedded default capture")
     p.add_argument("--out", default="demo", help="folder for the capture, result, report and demo.blend (default demo)")

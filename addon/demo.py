@@ -30,9 +30,9 @@ DEMO_HELD_OUT = ("02_*", "07_04")
 
 
 def demo_database_path() -> Path:
-    from .blender.database_build import default_database_path
+    from .core.database.format import DEFAULT_DATABASE
 
-    return default_database_path().with_name("demo.stpdb")
+    return DEFAULT_DATABASE.with_name("demo.stpdb")
 
 
 def demo_capture(out: Path) -> Path:
@@ -73,8 +73,8 @@ def run_demo(out: Path, capture_path: Path | None = None) -> int:
 
     bpy = import_bpy()
 
-
-    from .blender.database_build import DEFAULT_CLIPS, BuildConfig, build_database
+    from .blender.database_build import build_database
+    from .core.database.build_plan import DEFAULT_CLIPS, BuildConfig
     from .core.progress import TextProgress
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -92,9 +92,10 @@ def run_demo(out: Path, capture_path: Path | None = None) -> int:
 
     atomic.write_text(out / "report.md", "\n".join(["# Space-Time Pose demo", ""] + lines))
     print(f"wrote {out / 'result.json'} and {out / 'report.md'}")
-    from .cli import write_blend
+    from .blender_env import import_blender_layer
     from .core.results.joints import read_joints
 
+    write_blend = import_blender_layer("blend_file").write_blend
     blend = write_blend(capture_path, out / "result.json", (out / "demo.blend").resolve())
     print(f"wrote {blend} ({len(capture.cameras)} cameras with footage and masks, "
           f"{len(read_joints(out / 'result.json').players)} keyed player armature(s))")
@@ -159,23 +160,22 @@ def _estimate_and_report(capture_path: Path, out: Path, db_path: Path, result_na
     import time
 
     from .core import atomic
-    from .core.estimate.initial import InitialSettings
     from .core.results.joints import read_joints
     from .core.results.metrics import score
     from .core.estimate.pipeline import run
+    from .core.estimate.settings import EstimateSettings
 
     from .core.results.joints import JointsFile, PlayerTrack
 
     rows = []
     gt = read_joints(capture_path / "gt.json")
     started = time.perf_counter()
-    single = run(capture_path, out / result_name.replace(".json", "_single_frame.json"), db_path, stages=("initial",),
-                 settings=InitialSettings(window=1))
+    single = run(capture_path, out / result_name.replace(".json", "_single_frame.json"), db_path,
+                 EstimateSettings(stages=("initial",), window=1))
     n_frames = max(sum(len(t.frames) for t in single.players.values()), 1)
     rows.append(("single-frame lookup (Germann 2010)", score(gt, single), (time.perf_counter() - started) / n_frames))
     started = time.perf_counter()
-    joints = run(capture_path, out / result_name, db_path, stages=("initial", "consistency", "optimise"),
-                 settings=InitialSettings(window=5))
+    joints = run(capture_path, out / result_name, db_path, EstimateSettings(window=5))
     per_frame = (time.perf_counter() - started) / n_frames
     for stage, label in (("initial", "space-time initial (eq. 1, window 5)"), ("consistent", "+ consistency"),
                          ("final", "+ optimisation (eq. 4)")):

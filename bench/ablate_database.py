@@ -35,7 +35,8 @@ VARIANTS = {
 
 
 def build(name: str, out: Path, jobs: int):
-    from addon.blender.database_build import DEFAULT_CLIPS, BuildConfig, build_database
+    from addon.blender.database_build import build_database
+    from addon.core.database.build_plan import DEFAULT_CLIPS, BuildConfig
     from addon.core.progress import TextProgress
 
     clips = [c for c in DEFAULT_CLIPS if not any(fnmatch.fnmatch(Path(c).stem, pat) for pat in HELD_OUT)]

@@ -22,6 +22,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
+from addon.blender_env import use_private_blender_config  # noqa: E402
+
+use_private_blender_config()  # before anything imports bpy
 
 CLIPS = ["data/mocap/cmu_mb/01_01.bvh", "data/mocap/cmu_mb/02_05.bvh", "data/mocap/cmu_mb/03_03.bvh",
          "data/mocap/cmu_mb/02_10.bvh"]

@@ -6,9 +6,7 @@ Per image: skin the template to a pose (4 flip combinations share nothing) and d
 120 x 60 px crop of a broadcast camera.
 """
 import argparse
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -16,7 +14,9 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
-os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="spacetime-bench-"))
+from addon.blender_env import use_private_blender_config  # noqa: E402
+
+use_private_blender_config()  # before anything imports bpy
 
 
 def main():

@@ -19,6 +19,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+from addon.blender_env import use_private_blender_config  # noqa: E402
+
+use_private_blender_config()  # before anything imports bpy
 
 HELD_OUT_DB_CLIPS = ["data/mocap/cmu_mb/07_01.bvh", "data/mocap/cmu_mb/08_01.bvh", "data/mocap/cmu_mb/07_04.bvh",
                      "data/mocap/cmu_mb/09_05.bvh"]
@@ -31,7 +34,8 @@ def _database(path: Path | None, work: Path):
 
     if path:
         return PoseDatabase.load(path)
-    from addon.blender.database_build import BuildConfig, build_database
+    from addon.blender.database_build import build_database
+    from addon.core.database.build_plan import BuildConfig
 
     out = work / "walks.stpdb"
     if (out / "header.json").is_file():
@@ -54,15 +58,15 @@ def _capture(fps: float, work: Path) -> Path:
 
 def _fit(capture_path: Path, db) -> dict:
     from addon.core.capture.format import Capture
-    from addon.core.estimate.initial import InitialSettings
     from addon.core.results.joints import JointsFile, PlayerTrack, read_joints
     from addon.core.results.metrics import score
     from addon.core.estimate.pipeline import estimate
+    from addon.core.estimate.settings import EstimateSettings
 
     capture = Capture.open(capture_path)
     ids = [p.id for p in capture.players]
     started = time.perf_counter()
-    full = estimate(capture, db, ids, ("initial", "consistency", "optimise"), InitialSettings(window=5))
+    full = estimate(capture, db, EstimateSettings(players=ids, window=5))
     seconds = time.perf_counter() - started
     frames = sum(len(r["initial"].frames) for r in full.values())
     row = {"fps": capture.fps, "cameras": len(capture.cameras),
@@ -72,7 +76,7 @@ def _fit(capture_path: Path, db) -> dict:
     if gt_path.is_file():
         gt = read_joints(gt_path)
         gt = JointsFile({pid: gt.players[pid] for pid in full if pid in gt.players})
-        single = estimate(capture, db, ids, ("initial",), InitialSettings(window=1))
+        single = estimate(capture, db, EstimateSettings(players=ids, stages=("initial",), window=1))
         for name, res, stage in (("single", single, "initial"), ("window", full, "initial"), ("final", full, "optimise")):
             s = score(gt, JointsFile({pid: PlayerTrack(r[stage].frames, r[stage].positions) for pid, r in res.items()}))
             row[name] = {"rr": s["rr_mpjpe_mm"], "world": s["mpjpe_mm"], "flip_arms": s["flip_rate_arms"],

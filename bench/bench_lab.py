@@ -31,7 +31,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
-os.environ.setdefault("BLENDER_USER_RESOURCES", str(REPO / ".cache" / "blender-user"))
+from addon.blender_env import use_private_blender_config  # noqa: E402
+
+use_private_blender_config()  # before anything imports bpy
 
 PY = str(REPO / ".venv" / "bin" / "python") if (REPO / ".venv" / "bin" / "python").is_file() else sys.executable
 STAGES = [("initial", "space-time initial"), ("consistent", "+ consistency"), ("final", "+ optimisation")]
@@ -49,7 +51,8 @@ def build_database(path: Path, clips: str, exclude: str, azimuths: int, distance
     import fnmatch
     import glob
 
-    from addon.blender.database_build import BuildConfig, build_database as build
+    from addon.blender.database_build import build_database as build
+    from addon.core.database.build_plan import BuildConfig
     from addon.core.progress import TextProgress
 
     chosen = sorted(str(Path(c).relative_to(REPO)) for c in glob.glob(str(REPO / clips))

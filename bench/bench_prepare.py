@@ -111,13 +111,14 @@ def compare_estimates(truth, prepared, database: Path, match: dict) -> dict:
     from addon.core.results.joints import read_joints
     from addon.core.results.metrics import score
     from addon.core.estimate.pipeline import estimate
+    from addon.core.estimate.settings import EstimateSettings
 
     db = PoseDatabase.load(database)
     out = {}
     fits = {}
     for name, capture, pids in (("shipped", truth, [p.id for p in truth.players]),
                                 ("prepared", prepared, [v for v in match.values() if v is not None])):
-        fits[name] = estimate(capture, db, pids, ("initial", "consistency", "optimise"))
+        fits[name] = estimate(capture, db, EstimateSettings(players=pids))
     gt = read_joints(truth.root / "gt.json") if (truth.root / "gt.json").is_file() else None
     diffs = []
     for tid, oid in match.items():

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -23,7 +22,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
-os.environ.setdefault("BLENDER_USER_RESOURCES", str(REPO / ".cache" / "blender-user"))
+from addon.blender_env import use_private_blender_config  # noqa: E402
+
+use_private_blender_config()  # before anything imports bpy
 
 SAMPLES = REPO.parent / "shared" / "samples"
 DEV_CAPTURES = ["s02_walk_3cam", "s02_run_2cam", "s02_jump_3cam", "s09_run_3cam_exact", "s02_walk_2cam"]
@@ -129,18 +130,19 @@ def energies(capture, db, player: int, result: dict) -> dict:
 
 
 def run_dev(db, captures: list[Path], window: int = 5, stages=("initial", "consistency", "optimise"),
-            single_frame: bool = True, floors: bool = True, log=print, initial=None, **estimate_kwargs) -> dict:
+            single_frame: bool = True, floors: bool = True, log=print, settings=None, matcher=None) -> dict:
     """Per capture: scores of every stage (and the single-frame lookup), naive reference, coverage floors, timings."""
     from dataclasses import replace
 
     from addon.core.capture.format import Capture
-    from addon.core.estimate.initial import InitialSettings
+    from addon.core.estimate.settings import EstimateSettings
     from addon.core.results.joints import JointsFile, PlayerTrack, read_joints
     from addon.core.results.metrics import score
     from addon.core.estimate.matching import Matcher
     from addon.core.estimate.pipeline import STORED_AS, estimate
 
-    estimate_kwargs.setdefault("matcher", Matcher(db))  # the index loads once for every capture
+    matcher = matcher or Matcher(db)  # the index loads once for every capture
+    settings = settings or EstimateSettings()
     results = {}
     for path in captures:
         capture = Capture.open(path)
@@ -150,12 +152,12 @@ def run_dev(db, captures: list[Path], window: int = 5, stages=("initial", "consi
         row = {"cameras": len(capture.cameras), "frames": len(capture.frames), "scores": {}, "seconds_per_player_frame": {}}
         if single_frame:
             started = time.perf_counter()
-            single = estimate(capture, db, ids, ("initial",), replace(initial or InitialSettings(), window=1), **estimate_kwargs)
+            single = estimate(capture, db, replace(settings, players=ids, stages=("initial",), window=1), matcher=matcher)
             row["seconds_per_player_frame"]["single_frame"] = (time.perf_counter() - started) / n_frames
             row["scores"]["single_frame"] = score(gt, JointsFile({p: PlayerTrack(r["initial"].frames, r["initial"].positions)
                                                                   for p, r in single.items()}))
         started = time.perf_counter()
-        full = estimate(capture, db, ids, stages, replace(initial or InitialSettings(), window=window), **estimate_kwargs)
+        full = estimate(capture, db, replace(settings, players=ids, stages=stages, window=window), matcher=matcher)
         row["seconds_per_player_frame"]["pipeline"] = (time.perf_counter() - started) / n_frames
         for stage in stages:
             name = STORED_AS[stage]

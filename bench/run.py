@@ -29,7 +29,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
-os.environ.setdefault("BLENDER_USER_RESOURCES", str(REPO / ".cache" / "blender-user"))
+from addon.blender_env import use_private_blender_config  # noqa: E402
+
+use_private_blender_config()  # before anything imports bpy
 
 HELD_OUT = ["02_*", "09_01", "09_02", "09_03", "09_04"]
 CROSSER = dict(start_xy=(-10.0, -19.0), heading_deg=160.0, shirt=(0.8, 0.15, 0.1), shorts=(0.95, 0.95, 0.95))
@@ -69,7 +71,8 @@ def clip_path(name: str) -> str:
 
 def benchmark_database(out_dir: Path, suite: str):
     """Every shipped clip but the held-out ones (the smoke suite: two walks, few views, to stay fast)."""
-    from addon.blender.database_build import DEFAULT_CLIPS, BuildConfig, build_database
+    from addon.blender.database_build import build_database
+    from addon.core.database.build_plan import DEFAULT_CLIPS, BuildConfig
     from addon.core.progress import TextProgress
 
     clips = [c for c in DEFAULT_CLIPS if not any(fnmatch.fnmatch(Path(c).stem, pat) for pat in HELD_OUT)]
@@ -102,18 +105,18 @@ def make_capture(out_dir: Path, entry, seed: int) -> Path:
 
 def run_capture(path: Path, db) -> dict:
     from addon.core.capture.format import Capture
-    from addon.core.estimate.initial import InitialSettings
     from addon.core.results.joints import JointsFile, PlayerTrack, read_joints
     from addon.core.results.metrics import score
     from addon.core.estimate.pipeline import estimate
+    from addon.core.estimate.settings import EstimateSettings
 
     capture = Capture.open(path)
     gt = read_joints(path / "gt.json")
     ids = [int(p) for p in gt.players]
     started = time.perf_counter()
-    single = estimate(capture, db, ids, ("initial",), InitialSettings(window=1))
+    single = estimate(capture, db, EstimateSettings(players=ids, stages=("initial",), window=1))
     t_single = time.perf_counter() - started
-    full = estimate(capture, db, ids, ("initial", "consistency", "optimise"), InitialSettings(window=5))
+    full = estimate(capture, db, EstimateSettings(players=ids, window=5))
     n_frames = sum(len(capture.frames) for _ in ids)
     tracks = {"single_frame": {p: single[p]["initial"] for p in single}}
     for stage, key in (("initial", "initial"), ("consistent", "consistency"), ("final", "optimise")):
@@ -237,17 +240,16 @@ def report(results: dict, out_dir: Path, db, seconds: float, peak_mb: float, plo
 
 def ablation_settings() -> dict:
     """The four pieces of the generalisation work, each switched off in turn (issue 13)."""
-    from addon.core.estimate.initial import InitialSettings
-    from addon.core.estimate.optimise import OptimiseSettings
+    from addon.core.estimate.settings import EstimateSettings
+    from addon.core.estimate.tuning import Weights, paper_weights
 
     return {
-        "all on": {},
-        "proportions off (mean lengths, not refined)": {"optimise_settings": OptimiseSettings(lengths=False, length_start="mean")},
-        "consistency off (no per-camera flips, no candidates)": {"initial": InitialSettings(flips=False, candidates=1)},
-        "optimisation as printed (J+ filling, frame-to-frame terms)": {
-            "optimise_settings": OptimiseSettings(filling_points="joints+midpoints", temporal="velocity")},
-        "tuning off (Table I weights on these terms)": {"optimise_settings": OptimiseSettings(
-            w_s=9.0, w_f=15.0, w_db=0.05, w_rot=0.1, w_p=1.0, w_l=1.0)},
+        "all on": EstimateSettings(),
+        "proportions off (mean lengths, not refined)": EstimateSettings(refine_lengths=False, length_start="mean"),
+        "consistency off (no per-camera flips, no candidates)": EstimateSettings(flips=False, candidates=1),
+        "optimisation as printed (J+ filling, frame-to-frame terms)": EstimateSettings(
+            filling_points="joints+midpoints", temporal="velocity"),
+        "tuning off (Table I weights on these terms)": Weights(optimise=paper_weights().optimise).settings(),
     }
 
 
@@ -255,9 +257,8 @@ def run_ablation(db, captures) -> dict:
     from bench import devset
 
     out = {}
-    for name, kwargs in ablation_settings().items():
-        init = kwargs.pop("initial", None)
-        results = devset.run_dev(db, captures, single_frame=False, floors=False, initial=init, **kwargs,
+    for name, settings in ablation_settings().items():
+        results = devset.run_dev(db, captures, single_frame=False, floors=False, settings=settings,
                                  log=lambda line, n=name: print(f"ablation {n}: {line}", file=sys.stderr))
         out[name] = {cap: r["scores"]["final"]["rr_mpjpe_mm"] for cap, r in results.items()}
     return out

@@ -3,19 +3,20 @@
     .venv/bin/python database_builder/bench_render.py [--clip data/mocap/cmu_mb/02_01.bvh] [--views 24]
 """
 import argparse
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
-os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="spacetime-bench-"))
+from addon.blender_env import use_private_blender_config  # noqa: E402
+
+use_private_blender_config()  # before anything imports bpy
 
 
 def main():
-    from addon.blender.database_build import BuildConfig, render_clip, start_engine
+    from addon.blender.database_build import render_clip, start_engine
+    from addon.core.database.build_plan import BuildConfig
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--clip", default=str(REPO / "data" / "mocap" / "cmu_mb" / "02_01.bvh"))

@@ -6,7 +6,8 @@
 
 Resumable: an interrupted build (Ctrl-C) keeps the finished clips and
 continues from there; an up-to-date database is left alone. Progress and ETA
-go to stderr. See ``addon/blender/database_build.py``.
+go to stderr. See ``addon/core/database/build_plan.py`` (what is rendered) and
+``addon/blender/database_build.py`` (the rendering).
 """
 from __future__ import annotations
 
@@ -21,13 +22,15 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-# bpy must not write into ~/.config/blender; set before bpy is imported (by addon.blender).
-os.environ.setdefault("BLENDER_USER_RESOURCES", str(REPO / ".cache" / "blender-user"))
+from addon.blender_env import use_private_blender_config  # noqa: E402
 
-from addon.blender.database_build import (BUILDS, DEFAULT_CLIPS, BuildConfig, append_result,  # noqa: E402
-                                           build_database, default_database_path)
-from addon.core.progress import TextProgress  # noqa: E402
+use_private_blender_config()  # before the engine imports bpy
+
+from addon.blender.database_build import append_result, build_database  # noqa: E402
+from addon.core.database.build_plan import BUILDS, DEFAULT_CLIPS, BuildConfig  # noqa: E402
+from addon.core.database.format import DEFAULT_DATABASE  # noqa: E402
 from addon.core.errors import SpacetimeError  # noqa: E402
+from addon.core.progress import TextProgress  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -54,7 +57,7 @@ def main(argv=None) -> int:
     parser.add_argument("--players", default=None, help="with --add-poses: comma-separated player ids (default: all)")
     args = parser.parse_args(argv)
     if args.add_poses:
-        out = args.out or default_database_path()
+        out = args.out or DEFAULT_DATABASE
         try:
             append_result(out, args.add_poses, args.players.split(",") if args.players else None,
                           progress=TextProgress(f"adding to {out.name}"), log=lambda line: print(line, file=sys.stderr))
@@ -74,7 +77,7 @@ def main(argv=None) -> int:
                          elevations=tuple(float(e) for e in args.elevations.split(",")), binding=args.binding,
                          mirror=not args.no_mirror, builds=tuple(b for b in args.builds.split(",") if b),
                          prune_mm=args.prune_mm)
-    out = args.out or default_database_path()
+    out = args.out or DEFAULT_DATABASE
     try:
         build_database(config, out, args.work, args.force, progress=TextProgress(f"building {out.name}"),
                        log=lambda line: print(line, file=sys.stderr), jobs=args.jobs)

@@ -2,7 +2,6 @@
 import os
 import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 import pytest
@@ -11,9 +10,10 @@ ROOT = Path(__file__).resolve().parent.parent
 DATA = ROOT / "tests" / "data"  # what the tests read ships with the repository (tests/data/README.md)
 SAMPLE = DATA / "s02_walk_3cam"
 
-# bpy must not write into ~/.config/blender; set before any test imports it.
-os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="spacetime-test-blender-"))
 sys.path.insert(0, str(ROOT))
+from addon.blender_env import use_private_blender_config  # noqa: E402
+
+use_private_blender_config()  # before any test imports bpy
 
 
 @pytest.fixture(scope="session")
@@ -58,10 +58,37 @@ WALKS_DB_CLIPS = ["data/mocap/cmu_mb/07_01.bvh", "data/mocap/cmu_mb/08_01.bvh", 
 @pytest.fixture(scope="session")
 def walks_db(tmp_path_factory):
     """A small pose database (about 5,000 entries) built by the real builder, shared by the estimation tests."""
-    from addon.blender.database_build import BuildConfig, build_database
+    from addon.blender.database_build import build_database
+    from addon.core.database.build_plan import BuildConfig
 
     out = tmp_path_factory.mktemp("walks-db") / "walks.stpdb"
     return build_database(BuildConfig(clips=WALKS_DB_CLIPS, azimuths=12, elevations=(12.0, 28.0)), out, log=lambda _l: None)
+
+
+# The joints a pose gets wrong when it misses the motion; a body's trunk is near its mean pose in any frame.
+LIMB_ENDS = ("l_wrist", "r_wrist", "l_ankle", "r_ankle")
+
+
+def naive_reference(gt):
+    """The naive answer an accuracy bound must be below: each player's mean pelvis-relative pose of the truth,
+    placed at his true pelvis in every frame. It knows where he is, which way he faces and his build, only not
+    how he moves (its pelvis-relative and world MPJPE are equal)."""
+    from addon.core.results.joints import JointsFile, PlayerTrack
+
+    return JointsFile({pid: PlayerTrack(t.frames, (t.positions - t.positions[:, :1]).mean(axis=0) + t.positions[:, :1])
+                       for pid, t in gt.players.items()})
+
+
+def limb_end_error_mm(gt, result, pid="1"):
+    """Mean world distance (mm) of the wrists and ankles from the truth over the frames the result fitted."""
+    import numpy as np
+
+    from addon.core.skeleton import FIT_JOINTS
+
+    truth, track = gt.players[pid], result.players[pid]
+    at = np.searchsorted(truth.frames, track.frames)
+    ends = [FIT_JOINTS.index(j) for j in LIMB_ENDS]
+    return float(np.linalg.norm(track.positions[:, ends] - truth.positions[at][:, ends], axis=-1).mean() * 1000.0)
 
 
 # Measured in a full run (CI at this commit's parent): after the last test, the interpreter's exit hung in bpy's C++

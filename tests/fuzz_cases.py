@@ -31,6 +31,7 @@ class Case:
     expect: str = "any"  # "any": exit 0 or 2; "error": exit 2; "ok": exit 0
     result: str | None = None  # a joints file that must be readable when the command succeeds
     memory_limit: bool = True
+    warns: list[str] = field(default_factory=list)  # on exit 0, a "warning:" line must name one of these
 
     def to_dict(self, root: Path, index: int) -> dict:
         return {"argv": self.argv, "cwd": self.cwd, "memory_limit": self.memory_limit,
@@ -63,6 +64,26 @@ class Sandbox:
 
 def _write_json(path: Path, data) -> None:
     path.write_text(json.dumps(data))
+
+
+LITERAL = "@literal@"
+TOO_LARGE_FOR_A_FLOAT = "1" + "0" * 400  # valid JSON, an integer no float holds
+
+
+def _write_json_literal(path: Path, data, literal: str) -> None:
+    """``data`` as JSON with the string LITERAL replaced by ``literal`` as it stands: numbers json.dumps never
+    writes (an integer of 400 digits, 1e400)."""
+    path.write_text(json.dumps(data).replace(json.dumps(LITERAL), literal))
+
+
+def _turned(camera: dict, degrees: float) -> None:
+    """Tilt a capture.json camera about its own x axis (its line of sight moves up), keeping its position."""
+    a = np.radians(degrees)
+    tilt = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]])
+    R = np.asarray(camera["R"])
+    centre = -R.T @ np.asarray(camera["t"])
+    camera["R"] = (tilt @ R).tolist()
+    camera["t"] = (-(tilt @ R) @ centre).tolist()
 
 
 def _png(width: int, height: int, bit_depth: int, colour_type: int, rows: bytes) -> bytes:
@@ -101,6 +122,7 @@ def _mask_variants(width: int, height: int) -> dict[str, bytes | None]:
         "sixteen_bit_huge_ids": enc(np.full((height, width), 40000, np.uint16)),
         "float_tiff_named_png": cv2.imencode(".tiff", label.astype(np.float32))[1].tobytes(),
         "jpeg_named_png": cv2.imencode(".jpg", label)[1].tobytes(),
+        "header_claims_huge": _png(100000, 100000, 8, 0, b"\x00" * 100),  # OpenCV would assert on its pixel limit
         "a_folder": None,
     }
 
@@ -189,6 +211,67 @@ def capture_cases(box: Sandbox) -> list[Case]:
             case = capture_with(wrapped, command)
             case.name = f"capture.{name}/{command}"
             cases.append(case)
+    # a result no real camera could give: a one-line error on reading the capture
+    def scale_focal(d, factor):
+        for cam in d["cameras"]:
+            cam["K"][0][0] *= factor
+            cam["K"][1][1] *= factor
+
+    impossible = {
+        "fps_too_large_for_a_float": lambda d, c: (d.update(fps=LITERAL), _write_json_literal(c / "capture.json", d, TOO_LARGE_FOR_A_FLOAT), d.clear()),
+        "fps_1e400": lambda d, c: (d.update(fps=LITERAL), _write_json_literal(c / "capture.json", d, "1e400"), d.clear()),
+        "t_too_large_for_a_float": lambda d, c: (d["cameras"][0].update(t=[LITERAL, 0, 0]), _write_json_literal(c / "capture.json", d, TOO_LARGE_FOR_A_FLOAT), d.clear()),
+        "fy_1": lambda d, c: d["cameras"][0]["K"][1].__setitem__(1, 1.0),
+        "fx_x10": lambda d, c: d["cameras"][0]["K"][0].__setitem__(0, 10 * K[0][0]),
+        "skew_huge": lambda d, c: d["cameras"][0]["K"][0].__setitem__(1, 10 * K[0][0]),
+        "every_focal_x100": lambda d, c: scale_focal(d, 100.0),
+        "every_focal_div100": lambda d, c: scale_focal(d, 0.01),
+        "p1_1e3": lambda d, c: d["cameras"][0].update(dist=[0, 0, 1e3, 0, 0]),
+        "k1_1e3": lambda d, c: d["cameras"][0].update(dist=[1e3, 0, 0, 0, 0]),
+        "k3_minus_1e3": lambda d, c: d["cameras"][0].update(dist=[0, 0, 0, 0, -1e3]),
+        "R_identity": lambda d, c: d["cameras"][0].update(R=np.eye(3).tolist()),  # the camera under the pitch
+    }
+    for name, mutate in impossible.items():
+        for command in ("check", "estimate"):
+            case = capture_with(lambda d, c, mutate=mutate: mutate(d, c), command)
+            case.name, case.expect = f"capture.{name}/{command}", "error"
+            cases.append(case)
+    # cameras each plausible alone that disagree with the others: the estimate names the camera in a warning
+    disagreeing = {
+        "R_transposed": lambda d, c: d["cameras"][0].update(R=np.asarray(d["cameras"][0]["R"]).T.tolist()),
+        "tilted_5_degrees": lambda d, c: _turned(d["cameras"][0], 5.0),
+        "principal_point_outside": lambda d, c: d["cameras"][0]["K"][0].__setitem__(2, -float(cam0["width"])),
+        "t_near_the_origin": lambda d, c: d["cameras"][0].update(t=[1.0, 2.0, 3.0]),
+    }
+    for name, mutate in disagreeing.items():
+        case = capture_with(lambda d, c, mutate=mutate: mutate(d, c), "estimate")
+        case.name, case.warns = f"capture.{name}/estimate", [f"camera {cam0['name']!r}"]
+        cases.append(case)
+    # footage of another size than its camera, read by the flow evidence of the consistency stage
+    import cv2
+
+    def footage_images(cap: Path, h: int, w: int):
+        (cap / "footage" / cam0["name"]).mkdir(parents=True)
+        for frame in range(first, meta["frame_end"] + 1):
+            cv2.imwrite(str(cap / "footage" / cam0["name"] / f"{frame:06d}.png"), np.full((h, w, 3), 90, np.uint8))
+
+    def footage_video(cap: Path, h: int, w: int):
+        (cap / "footage").mkdir()
+        writer = cv2.VideoWriter(str(cap / "footage" / f"{cam0['name']}.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 25, (w, h))
+        for _ in range(meta["frame_end"] - first + 1):
+            writer.write(np.full((h, w, 3), 90, np.uint8))
+        writer.release()
+
+    for name, write in (("images", footage_images), ("video", footage_video)):
+        for command in ("check", "estimate"):
+            folder = box.folder()
+            cap = box.copy_capture(folder)
+            write(cap, cam0["height"] // 4, cam0["width"] // 4)
+            argv = (["check", str(cap), "--deep"] if command == "check" else
+                    ["estimate", str(cap), "--out", str(folder / "result.json"), "--database", str(box.database),
+                     "--stages", "initial,consistency", "--evidence", "flow"])
+            cases.append(Case(f"footage.{name}_of_another_size/{command}", argv, str(folder),
+                              mentions=["footage", cam0["name"]], outputs=[str(folder / "result.json")], expect="error"))
     width, height = cam0["width"], cam0["height"]
     for name, data in _mask_variants(width, height).items():
         for command in ("check", "estimate"):
@@ -212,8 +295,6 @@ def capture_cases(box: Sandbox) -> list[Case]:
     for command in ("check", "estimate"):
         folder = box.folder()
         cap = box.copy_capture(folder)
-        import cv2
-
         for png in (cap / "masks" / cam0["name"]).iterdir():
             png.write_bytes(cv2.imencode(".png", np.full((height, width), 255, np.uint8))[1].tobytes())
         argv = (["check", str(cap), "--deep"] if command == "check" else
@@ -271,6 +352,7 @@ def result_cases(box: Sandbox) -> list[Case]:
         "fps_string": _set(["fps"], "abc"),
         "fps_negative": _set(["fps"], -25),
         "fps_nan": _set(["fps"], float("nan")),
+        "fps_too_large_for_a_float": _set(["fps"], int(TOO_LARGE_FOR_A_FLOAT)),  # json writes the integer as it is
         "stages_list": _set(["stages"], []),
         "stages_garbage": _set(["stages"], {"initial": "x"}),
         "stage_unknown": _set(["stage"], "nonsense"),
@@ -461,6 +543,10 @@ def argument_cases(box: Sandbox) -> list[Case]:
     add("unknown_command", lambda f: ["nonsense"])
     add("no_command", lambda f: [])
     add("billboards_no_result", lambda f: ["billboards", cap, str(f / "nope.json"), "--out", str(f / "bb"), "--database", db])
+    add("billboards_players_not_numbers", lambda f: ["billboards", cap, res, "--out", str(f / "bb"), "--database", db,
+                                                     "--players", "abc"])
+    add("billboards_result_player_not_a_number", lambda f: ["billboards", cap, _result_with_player_named(box, f, "abc"),
+                                                            "--out", str(f / "bb"), "--database", db])
     add("tune_budget_zero", lambda f: ["tune", cap, "--out", str(f / "w.json"), "--database", db, "--budget", "0"])
     # prepare: footage and calibration of the shipped sample, arguments hostile
     sample = Path(__file__).resolve().parent / "data" / "s02_walk_3cam"
@@ -508,6 +594,14 @@ def _capture_copy(box: Sandbox, folder: Path) -> Path:
 def _result_copy(box: Sandbox, folder: Path) -> str:
     dst = folder / "result.json"
     shutil.copy(box.result, dst)
+    return str(dst)
+
+
+def _result_with_player_named(box: Sandbox, folder: Path, name: str) -> str:
+    data = json.loads(box.result.read_text())
+    data["players"] = {name: next(iter(data["players"].values()))}
+    dst = folder / "result.json"
+    _write_json(dst, data)
     return str(dst)
 
 

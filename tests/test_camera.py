@@ -79,3 +79,34 @@ def test_truth_cameras_put_the_sample_truth_on_its_silhouettes(sample_path):
         loose = capture.camera(cam.name)
         offsets = np.linalg.norm(loose.project(gt.positions) - cam.project(gt.positions), axis=-1)
         assert 2.0 < np.median(offsets) < 8.0
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda d: d["K"][1].__setitem__(1, 1.0), "fx / fy"),  # fy = 1
+    (lambda d: d["K"][0].__setitem__(1, 10 * d["K"][0][0]), "skew"),
+    (lambda d: [d["K"][r].__setitem__(r, 100 * d["K"][r][r]) for r in (0, 1)], "spans 0.44 x"),  # a 0.44-degree view
+    (lambda d: [d.update(dist=[0.0] * 5)] + [d["K"][r].__setitem__(r, 0.01 * d["K"][r][r]) for r in (0, 1)],
+     "lenses give 1 to 170 degrees"),  # a pinhole of 25 px: 178 degrees
+    (lambda d: d.update(dist=[-5.0, 0, 0, 0, 0]), "turns back before the image's corners"),
+    (lambda d: d.update(dist=[0, 0, 0, 0, -1e3]), "turns back before the image's corners"),
+    (lambda d: d.update(dist=[0, 0, 1e3, 0, 0]), "no pixel-to-ray map undoes it"),
+    (lambda d: d.update(dist=[1e3, 0, 0, 0, 0]), "corner at"),
+], ids=["fy_1", "skew", "focal_x100", "focal_div100", "k1_folds", "k3_folds", "p1_folds", "k1_too_strong"])
+def test_camera_validation_rejects_what_no_lens_or_sensor_gives(change, message):
+    data = distorted_camera().to_dict()
+    change(data)
+    with pytest.raises(CaptureError, match=message):
+        Camera.from_dict(data)
+
+
+def test_real_lenses_and_sensors_pass():
+    for dist in ([-0.12, 0.05, 0.001, -0.0015, 0.01], [-0.3, 0.09, 0.001, -0.001, 0.0], [0.2, 0.0, 0.0, 0.0, 0.0]):
+        data = distorted_camera().to_dict()
+        data["dist"] = dist
+        Camera.from_dict(data)  # moderate, strong barrel (a wide action camera) and pincushion
+    data = distorted_camera().to_dict()
+    data["K"][0][0] = 2 * data["K"][1][1]  # the pixels of a 2x anamorphic squeeze
+    data["K"][0][1] = 0.01 * data["K"][0][0]  # a calibration that estimated a little skew
+    Camera.from_dict(data)
+    fov = Camera.from_dict(distorted_camera().to_dict()).field_of_view_deg()
+    assert 41.0 < fov[0] < 43.0 and 23.5 < fov[1] < 25.0, fov  # 1920 x 1080 at 2,500 px, barrel widening it a little

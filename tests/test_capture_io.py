@@ -112,3 +112,53 @@ def test_write_and_read_back_8_and_16_bit_masks_and_images(tmp_path):
     assert back.footage_kind("a") == "images" and back.read_footage("a", 6).shape == (48, 64, 3)
     assert back.validate() == {1: 6, 300: 3}
     assert not list((tmp_path / "cap").rglob(".*"))  # no temporary files left behind
+
+
+def test_a_camera_under_the_pitch(sample_copy):
+    edit_json(sample_copy, lambda d: d["cameras"][0].update(R=np.eye(3).tolist()))  # looks up from 74 m below
+    with pytest.raises(CaptureError, match="camera 'cam_left' is at height -74.3 m, not above the pitch"):
+        Capture.open(sample_copy)
+
+
+def test_numbers_too_large_for_a_float(sample_copy):
+    text = (sample_copy / "capture.json").read_text()
+    (sample_copy / "capture.json").write_text(text.replace('"fps": 25.0', '"fps": 1' + "0" * 400))
+    with pytest.raises(CaptureError, match=r"fps must be a number from 1 to 1000, got 1000.*\(401 characters\)"):
+        Capture.open(sample_copy)
+    (sample_copy / "capture.json").write_text(text.replace('"fps": 25.0', '"fps": 1' + "0" * 5000))
+    with pytest.raises(CaptureError, match="not valid JSON"):  # beyond the digits Python converts at all
+        Capture.open(sample_copy)
+
+
+def test_a_mask_whose_header_claims_a_huge_image_is_refused_before_decoding(sample_copy):
+    import struct
+    import zlib
+
+    header = struct.pack(">IIBBBBB", 100000, 100000, 8, 0, 0, 0, 0)  # an 8-bit greyscale PNG of 10^10 pixels
+    ihdr = struct.pack(">I", len(header)) + b"IHDR" + header + struct.pack(">I", zlib.crc32(b"IHDR" + header))
+    (sample_copy / "masks" / "cam_left" / "000003.png").write_bytes(b"\x89PNG\r\n\x1a\n" + ihdr)
+    with pytest.raises(CaptureError, match="000003.png is 100000x100000, the camera is 1920x1080"):
+        Capture.open(sample_copy).read_mask("cam_left", 3)
+
+
+@pytest.mark.parametrize("kind", ["video", "images"])
+def test_footage_of_another_size_than_its_camera(sample_copy, kind):
+    os.unlink(sample_copy / "footage" / "cam_left.mp4")
+    small = np.full((270, 480, 3), 90, np.uint8)
+    if kind == "video":
+        writer = cv2.VideoWriter(str(sample_copy / "footage" / "cam_left.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 25,
+                                 (480, 270))
+        for _ in range(3):
+            writer.write(small)
+        writer.release()
+        name = "cam_left.mp4"
+    else:
+        (sample_copy / "footage" / "cam_left").mkdir()
+        cv2.imwrite(str(sample_copy / "footage" / "cam_left" / "000001.png"), small)
+        name = "000001.png"
+    cap = Capture.open(sample_copy)
+    with pytest.raises(CaptureError, match=f"camera 'cam_left': footage .*{name} is 480x270, the camera is 1920x1080"):
+        cap.read_footage("cam_left", 1)
+    with pytest.raises(CaptureError, match="480x270"):
+        cap.validate()
+    assert cap.read_footage("cam_right", 1).shape == (1080, 1920, 3)

@@ -31,10 +31,9 @@ def match(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def settings():
-    from addon.core.estimate.initial import InitialSettings
-    from addon.core.estimate.optimise import OptimiseSettings
+    from addon.core.estimate.settings import EstimateSettings
 
-    return InitialSettings(), OptimiseSettings(iterations=3)  # fewer iterations: the comparison, not the accuracy
+    return EstimateSettings(iterations=3)  # fewer iterations: the comparison, not the accuracy
 
 
 @pytest.fixture(scope="module")
@@ -42,8 +41,7 @@ def single(match, walks_db, settings, tmp_path_factory):
     from addon.core.estimate.pipeline import run
 
     out = tmp_path_factory.mktemp("single") / "result.json"
-    return run(match, out, walks_db.path, stages=("initial", "consistency", "optimise"), settings=settings[0],
-               optimise_settings=settings[1])
+    return run(match, out, walks_db.path, settings)
 
 
 @pytest.fixture(scope="module")
@@ -60,8 +58,7 @@ def cluster():
 def _run(client, match, walks_db, settings, out, progress=None):
     from addon.core.estimate.chunked import run_chunked
 
-    return run_chunked(match, out, walks_db.path, client, settings=settings[0], optimise_settings=settings[1],
-                       chunk_frames=CHUNK, overlap=20, progress=progress)
+    return run_chunked(match, out, walks_db.path, client, settings, chunk_frames=CHUNK, overlap=20, progress=progress)
 
 
 def _differences(a, b, stage):

@@ -11,7 +11,7 @@ from addon.core.database.bvh import load_clip, parse_bvh
 from addon.core.database.format import PoseDatabase
 from addon.core.errors import DatabaseError
 from addon.core.results.joints import read_joints
-from addon.core.database.silhouette import unpack
+from addon.core.database.silhouette import PACKED_BYTES, unpack
 from addon.core.skeleton import BVH_TO_WORLD, CMU_SKELETON, CMU_UNIT_METRES, FIT_JOINTS, cmu_to_fit
 
 CLIPS = [ROOT / "data" / "mocap" / "cmu_mb" / "09_03.bvh", ROOT / "data" / "mocap" / "cmu_daz" / "10_03.bvh"]
@@ -19,7 +19,8 @@ CLIPS = [ROOT / "data" / "mocap" / "cmu_mb" / "09_03.bvh", ROOT / "data" / "moca
 
 @pytest.fixture(scope="module")
 def small_db(tmp_path_factory):
-    from addon.blender.database_build import BuildConfig, build_database
+    from addon.blender.database_build import build_database
+    from addon.core.database.build_plan import BuildConfig
 
     out = tmp_path_factory.mktemp("db") / "small.stpdb"
     config = BuildConfig(clips=[str(c) for c in CLIPS], azimuths=8, elevations=(20.0,), prune_mm=0.0)  # every frame
@@ -118,11 +119,11 @@ def test_rerendering_an_entry_reproduces_its_bits(small_db):
     n = db.clip_n_poses[0]
     assert db.segment_source[0] == 0 and not db.segment_mirrored[0] and n == len(again["bits"])
     stored = np.asarray(db.bits[first * 8:(first + n) * 8])
-    assert np.array_equal(again["bits"].reshape(-1, 160), stored)
+    assert np.array_equal(again["bits"].reshape(-1, PACKED_BYTES), stored)
     # the mirrored motion's entries are the same renders flipped left to right, from the mirrored views
     mirror = int(np.flatnonzero(np.asarray(db.segment_mirrored) & (np.asarray(db.segment_source) == 0))[0])
     m_first = db.clip_first_pose[mirror]
-    assert np.array_equal(again["mirror_bits"].reshape(-1, 160), np.asarray(db.bits[m_first * 8:(m_first + n) * 8]))
+    assert np.array_equal(again["mirror_bits"].reshape(-1, PACKED_BYTES), np.asarray(db.bits[m_first * 8:(m_first + n) * 8]))
 
 
 def test_temporal_neighbour_lookup(small_db):
@@ -181,7 +182,8 @@ def test_corrupt_or_old_databases_are_refused(small_db, tmp_path):
 def test_building_leaves_the_users_scene_alone(tmp_path):
     import bpy
 
-    from addon.blender.database_build import BuildConfig, build_database
+    from addon.blender.database_build import build_database
+    from addon.core.database.build_plan import BuildConfig
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     user_obj = bpy.data.objects.new("users_empty", None)
@@ -245,7 +247,8 @@ def test_operators_build_a_database_and_add_poses(blender, tmp_path, sample_path
 
 
 def test_an_interrupted_build_continues_from_its_finished_clips(tmp_path):
-    from addon.blender.database_build import BuildConfig, build_database, build_steps
+    from addon.blender.database_build import build_database, build_steps
+    from addon.core.database.build_plan import BuildConfig
     from addon.core.database.bvh import resampled_frame_count
 
     config = BuildConfig(clips=[str(c) for c in CLIPS], azimuths=2, elevations=(15.0,), prune_mm=0.0)
@@ -265,12 +268,14 @@ def test_an_interrupted_build_continues_from_its_finished_clips(tmp_path):
 
 
 def test_a_second_build_of_the_same_database_is_refused_while_one_runs(tmp_path):
-    from addon.blender.database_build import BuildConfig, _lock, build_database
+    from addon.blender.database_build import build_database
+    from addon.core.database.build_plan import BuildConfig
+    from addon.core.database.chunks import lock_work_folder
 
     out = tmp_path / "busy.stpdb"
     work = tmp_path / "busy.stpdb.work"
     work.mkdir()
-    held = _lock(work, out)  # as a running build holds it
+    held = lock_work_folder(work, out)  # as a running build holds it
     try:
         with pytest.raises(DatabaseError, match="another build of .* is running"):
             build_database(BuildConfig(clips=[str(CLIPS[0])], azimuths=2, elevations=(15.0,)), out)

@@ -24,11 +24,11 @@ import importlib
 pkg = "bl_ext.user_default.spacetime_pose"
 database = importlib.import_module(pkg + ".addon.core.database.format")
 demo = importlib.import_module(pkg + ".addon.demo")  # the demo and its synthesiser ship inside the package
-builder = importlib.import_module(pkg + ".addon.blender.database_build")
+plan = importlib.import_module(pkg + ".addon.core.database.build_plan")
 installed = os.path.dirname(importlib.import_module(pkg).__file__)
 report["demo_clips"] = [os.path.isfile(os.path.join(installed, c)) for c in ("data/mocap/cmu_mb/02_01.bvh", "data/mocap/cmu_mb/07_04.bvh")]
-report["default_clips"] = len(builder.DEFAULT_CLIPS)
-db = str(builder.default_database_path())
+report["default_clips"] = len(plan.DEFAULT_CLIPS)
+db = str(database.DEFAULT_DATABASE)
 report["database_outside_extension"] = not db.startswith(installed)
 os.makedirs(db, exist_ok=True)
 with open(os.path.join(db, "header.json"), "w") as f:

@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, limb_end_error_mm, naive_reference
 from addon.core.results.joints import read_joints
 from addon.core.results.metrics import score
 from addon.core.estimate.optimise import temporal_terms, time_scale
@@ -51,20 +51,26 @@ def initial_scores(captures, walks_db, tmp_path_factory):
             _estimate(capture, walks_db.path, out, "--stages", "initial", "--window", str(window))
             result = read_joints(out)
             assert result.extra["fps"] == pytest.approx(fps)
-            scores[fps, window] = score(read_joints(capture / "gt.json"), result)
+            gt = read_joints(capture / "gt.json")
+            scores[fps, window] = {**score(gt, result), "limb_ends_mm": limb_end_error_mm(gt, result)}
     return scores
 
 
 @pytest.mark.parametrize("fps", [29.97, 50.0, 60.0])
-def test_a_capture_at_any_rate_is_fitted_with_a_25_fps_database(initial_scores, fps):
+def test_a_capture_at_any_rate_is_fitted_with_a_25_fps_database(initial_scores, captures, fps):
     """As accurate as the same second of motion at the database's own rate (measured: 64-66 mm against 64 mm on
-    this walk), every frame fitted, with the window and with the single-frame match."""
+    this walk), every frame fitted, with the window and with the single-frame match. The naive reference (the
+    truth's mean pose on its pelvis, 69 mm) is near that over all joints; on the wrists and ankles it is 161 mm
+    and the fits 54-61 mm (measured), so that a fit that lost the motion at one rate fails here."""
     base = initial_scores[25.0, 5]["rr_mpjpe_mm"]
+    gt = read_joints(captures[fps] / "gt.json")
+    naive_ends = limb_end_error_mm(gt, naive_reference(gt))
     for window in (1, 5):
         s = initial_scores[fps, window]
         assert s["coverage"] == 1.0, s
         assert s["rr_mpjpe_mm"] < base + 10.0, (fps, window, s["rr_mpjpe_mm"], base)
         assert s["mpjpe_mm"] < initial_scores[25.0, 5]["mpjpe_mm"] + 15.0, (fps, window, s)
+        assert s["limb_ends_mm"] < 0.5 * naive_ends, (fps, window, s["limb_ends_mm"], naive_ends)
 
 
 def test_the_temporal_terms_are_rates_in_time():

@@ -1,7 +1,8 @@
 """The fuzz suite: hundreds of hostile inputs through the real command line (tests/fuzz_cases.py).
 
 Every case must end in exit 0 with a plausible output, or exit 2 with one line naming the file and the problem:
-no traceback, no hang (60 s), and no file touched outside the command's output. The cases run in forked children
+no traceback, no hang (60 s), and no file touched outside the command's output. Input no real camera could give
+must be rejected, and cameras that disagree with each other named in a warning. The cases run in forked children
 of one warm process (tests/fuzz_server.py), two at a time.
 """
 import json
@@ -40,6 +41,7 @@ def sandbox(tmp_path_factory, sample_path, walks_db):
     """The base capture (the sample's first frames, no footage), a result fitted on it, and the walks database."""
     from addon.core.results.joints import read_joints, write_joints
     from addon.core.estimate.pipeline import run
+    from addon.core.estimate.settings import EstimateSettings
 
     root = tmp_path_factory.mktemp("fuzz")
     base = root / "base"
@@ -52,7 +54,7 @@ def sandbox(tmp_path_factory, sample_path, walks_db):
             shutil.copy(sample_path / "masks" / cam["name"] / f"{frame:06d}.png", capture / "masks" / cam["name"])
     (capture / "capture.json").write_text(json.dumps(meta))
     result = base / "result.json"
-    run(capture, result, walks_db.path, stages=("initial", "consistency", "optimise"))
+    run(capture, result, walks_db.path, EstimateSettings(stages=("initial", "consistency", "optimise")))
     gt = read_joints(sample_path / "gt.json")
     for track in gt.players.values():
         keep = track.frames <= meta["frame_end"]
@@ -114,6 +116,9 @@ def test_fuzz_suite(sandbox, tmp_path):
                 problems.append(f"{where}: exit 0 but warned: {err.strip()[-200:]}")
             if case.expect == "error":
                 problems.append(f"{where}: exit 0 for input that must be rejected")
+            warned = [line for line in err.splitlines() if line.startswith("warning:")]
+            if case.warns and not any(w in line for line in warned for w in case.warns):
+                problems.append(f"{where}: exit 0 without a warning naming {' or '.join(case.warns)}: {warned}")
             if case.result and Path(case.result).exists():
                 try:
                     read_joints(case.result)

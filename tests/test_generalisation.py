@@ -57,7 +57,7 @@ def test_a_fit_poses_the_template_in_its_own_proportions():
 
 
 def test_mirrored_views_and_pruning():
-    from addon.blender.database_build import BuildConfig, canonical_poses, mirrored_fit, prune
+    from addon.core.database.build_plan import BuildConfig, canonical_poses, mirrored_fit, prune
 
     config = BuildConfig(clips=[], azimuths=16, elevations=(12.0, 28.0))
     mirror = config.mirror_views()
@@ -130,7 +130,7 @@ def test_weight_sets_round_trip_and_refuse_bad_values(tmp_path):
     save_weights(tmp_path / "w.json", w)
     again = load_weights(tmp_path / "w.json")
     assert again.optimise == w.optimise and again.consistency == w.consistency
-    assert again.optimise_settings().w_rot == 3.5 and again.consistency_weights().db == w.consistency["db"]
+    assert again.settings().w_rot == 3.5 and again.settings().consistency_weights().db == w.consistency["db"]
     assert paper_weights().optimise["w_rot"] == 0.1 and load_weights("paper").optimise["w_l"] == 1.0
     for bad, message in (({"format": "x"}, "is not a weight set"),
                          ({"format": "spacetime-weights/1", "optimise": {"w_q": 1.0}}, "unknown optimise weight"),
@@ -159,25 +159,61 @@ def test_annotated_2d_joints_are_read_and_checked(tmp_path):
         read_annotations(tmp_path / "j.json", ["cam_a"])
 
 
-def test_tune_lowers_the_2d_error_and_writes_weights_that_estimate_reads(walks_db, tmp_path):
-    """`tune` on a short generated capture (its truth projected is the annotation): the objective does not rise,
-    the file is a weight set, and `estimate --weights` runs with it."""
+def test_tune_folds_find_a_mis_set_weight_and_improve_the_held_out_capture(walks_db, tmp_path):
+    """`tune --folds 2` on two short generated captures (their truth projected is the annotation), started from the
+    shipped weights with eq. 4's filling weight w_f x100, which measurably worsens both fits (2D error 2.4 -> 3.1 %
+    and 3.3 -> 5.4 % of the height). Each capture is held out once; tuning on the other must bring w_f back and
+    lower the held-out capture's error. Eq. 4's minimum depends on its weights' ratios only, so the search may as
+    well raise the others (it doubles w_s, then halves w_f: measured): what must fall is w_f against the rest."""
     from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
+    from addon.core.estimate.tuning import default_weights, save_weights
 
-    cap = generate_capture(CaptureSpec([PlayerSpec(1, "data/mocap/cmu_mb/02_01.bvh", heading_deg=10.0)], n_frames=12,
-                                       n_cameras=2, seed=21, footage=None), tmp_path / "cap")
+    captures = [generate_capture(CaptureSpec([PlayerSpec(1, clip, heading_deg=heading)], n_frames=12, n_cameras=2,
+                                             seed=seed, footage=None), tmp_path / name)
+                for name, clip, heading, seed in (("a", "data/mocap/cmu_mb/02_01.bvh", 10.0, 21),
+                                                  ("b", "data/mocap/cmu_mb/02_02.bvh", 60.0, 22))]
+    start = default_weights()
+    start.optimise["w_f"] *= 100.0
+    save_weights(tmp_path / "start.json", start)
     out = tmp_path / "weights.json"
-    done = subprocess.run([sys.executable, "-m", "addon.cli", "tune", str(cap), "--out", str(out), "--database",
-                           str(walks_db.path), "--budget", "4"], capture_output=True, text=True, cwd=ROOT, timeout=900)
+    # 13 evaluations reach w_f's halving in the first round: the start, then each of t, db, motion, heading, w_s
+    # and w_f doubled and halved in turn
+    done = subprocess.run([sys.executable, "-m", "addon.cli", "tune", *map(str, captures), "--out", str(out),
+                           "--database", str(walks_db.path), "--folds", "2", "--budget", "13",
+                           "--start", str(tmp_path / "start.json")], capture_output=True, text=True, cwd=ROOT, timeout=900)
     assert done.returncode == 0, done.stderr
     doc = json.loads(out.read_text())
     assert doc["format"] == "spacetime-weights/1"
-    assert doc["tuned"]["objective_percent_of_height"] <= doc["tuned"]["start_objective"] < 20.0
-    done = subprocess.run([sys.executable, "-m", "addon.cli", "estimate", str(cap), "--out", str(tmp_path / "r.json"),
+    tuned, folds = doc["tuned"], doc["tuned"]["cross_validation"]
+    # the fold structure: each capture held out exactly once, scored before and after tuning on the other
+    assert tuned["captures"] == ["a", "b"] and len(folds) == 2
+    assert sorted(name for fold in folds for name in fold["held_out"]) == ["a", "b"]
+    at_start = {}
+    for fold in folds:
+        assert len(fold["held_out"]) == 1 and set(fold["held_out_before"]) == set(fold["held_out_after"]) == set(fold["held_out"])
+        at_start.update(fold["held_out_before"])
+    assert tuned["start_objective"] == pytest.approx(np.mean(list(at_start.values())), abs=1e-3)
+    for fold in folds:
+        (held,) = fold["held_out"]
+        (trained,) = {"a", "b"} - {held}
+        before, after = fold["held_out_before"][held], fold["held_out_after"][held]
+        assert fold["train_objective"] < at_start[trained] - 0.2, (fold, at_start)  # in-sample: measured -0.53, -0.32
+        assert after < before - 0.15, fold  # held out: measured -0.32 (a), -0.53 (b) % of the height
+        assert f"held out {held}: {before:.3f} % -> {after:.3f} %" in done.stdout
+    assert tuned["objective_percent_of_height"] < tuned["start_objective"] - 0.2, tuned  # measured 4.228 -> 3.807
+
+    def w_f_excess(optimise):  # log of w_f over the geometric mean of eq. 4's weights, against the shipped set's
+        def relative(w):
+            return np.log(w["w_f"]) - np.mean(np.log(list(w.values())))
+        return relative(optimise) - relative(default_weights().optimise)
+
+    # w_f halved alone would take ln 2 * 5/6 = 0.58 off; measured 3.84 -> 3.14 (w_s doubled as well)
+    assert w_f_excess(doc["optimise"]) < w_f_excess(start.optimise) - 0.5, doc["optimise"]
+    done = subprocess.run([sys.executable, "-m", "addon.cli", "estimate", str(captures[0]), "--out", str(tmp_path / "r.json"),
                            "--database", str(walks_db.path), "--weights", str(out)],
                           capture_output=True, text=True, cwd=ROOT, timeout=900)
     assert done.returncode == 0, done.stderr
-    bad = subprocess.run([sys.executable, "-m", "addon.cli", "estimate", str(cap), "--out", str(tmp_path / "r.json"),
+    bad = subprocess.run([sys.executable, "-m", "addon.cli", "estimate", str(captures[0]), "--out", str(tmp_path / "r.json"),
                           "--database", str(walks_db.path), "--weights", str(tmp_path / "none.json")],
                          capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from conftest import LIMB_ENDS, ROOT, limb_end_error_mm, naive_reference
 from addon.core.capture.camera import Camera
 from addon.core.capture.format import UNKNOWN_LABEL, Capture
 from addon.core.database.format import PoseDatabase
@@ -20,7 +20,7 @@ from addon.core.estimate.initial import InitialSettings, _translation_jacobian, 
 from addon.core.results.joints import JointsFile, PlayerTrack, read_joints
 from addon.core.estimate.matching import Matcher
 from addon.core.results.metrics import score
-from addon.core.skeleton import FIT_SKELETON
+from addon.core.skeleton import FIT_JOINTS, FIT_SKELETON
 
 @pytest.fixture(scope="module")
 def test_db(walks_db):
@@ -48,40 +48,56 @@ def run(capture_path, db, window=5, **settings):
 
 
 def test_2d_joints_land_within_a_few_grid_cells_of_the_truth(walk_capture, test_db):
+    """The chosen hypotheses' joints in the images, against the truth and against the naive reference projected."""
     cap, res = run(walk_capture, test_db)
     truth = truth_cameras(walk_capture)
-    gt = read_joints(walk_capture / "gt.json").players["1"]
-    errors = []
+    gt = read_joints(walk_capture / "gt.json")
+    naive = naive_reference(gt).players["1"]
+    errors, naive_errors = [], []  # per camera-frame: each joint's distance in grid cells
     for i, frame in enumerate(res.frames):
         for c, name in enumerate(res.cameras):
             if res.entries[i, c] < 0:
                 continue
-            true_uv = truth[name].project(gt.at(frame))
+            true_uv = truth[name].project(gt.players["1"].at(frame))
             height = (cap.read_mask(name, int(frame)) == 1).any(axis=1).sum()
             cell = height / 40.0  # the grid spans the silhouette's height in 40 cells
-            # a silhouette cannot tell left from right: compare with the better labelling
-            variants = [FIT_SKELETON.swap_limbs(res.joints2d[i, c], arms=a, legs=l) for a in (0, 1) for l in (0, 1)]
-            errors.append(min(np.linalg.norm(v - true_uv, axis=-1).mean() for v in variants) / cell)
-    assert np.median(errors) < 2.5, np.median(errors)
+            for uv, out in ((res.joints2d[i, c], errors), (truth[name].project(naive.at(frame)), naive_errors)):
+                # a silhouette cannot tell left from right: compare with the better labelling
+                variants = [FIT_SKELETON.swap_limbs(uv, arms=a, legs=l) for a in (0, 1) for l in (0, 1)]
+                out.append(min((np.linalg.norm(v - true_uv, axis=-1) for v in variants), key=np.mean) / cell)
+    errors, naive_errors = np.array(errors), np.array(naive_errors)
+    assert np.median(errors.mean(axis=1)) < 1.5, np.median(errors.mean(axis=1))  # measured 1.06 cells
+    # The naive pose stands on the true pelvis, so its trunk is exact (0.97 cells over all joints): the wrists and
+    # ankles tell whether the motion was seen (measured 1.11 cells, the naive pose 2.46).
+    ends = [FIT_JOINTS.index(j) for j in LIMB_ENDS]
+    end_error, naive_end_error = np.median(errors[:, ends].mean(axis=1)), np.median(naive_errors[:, ends].mean(axis=1))
+    assert end_error < 0.65 * naive_end_error, (end_error, naive_end_error)
 
 
 def test_3d_error_is_bounded_and_every_frame_is_fitted(walk_capture, test_db):
     _cap, res = run(walk_capture, test_db)
     gt = read_joints(walk_capture / "gt.json")
-    s = score(gt, JointsFile({"1": PlayerTrack(res.frames, res.positions)}))
+    fit, naive_fit = JointsFile({"1": PlayerTrack(res.frames, res.positions)}), naive_reference(gt)
+    s, naive = score(gt, fit), score(gt, naive_fit)
     assert s["coverage"] == 1.0
-    assert s["mpjpe_mm"] < 200 and s["rr_mpjpe_mm"] < 170, s
+    # measured 51.4 and 64.6 mm against the naive pose's 74.5 (it stands on the true pelvis: world = relative)
+    assert s["mpjpe_mm"] < naive["mpjpe_mm"] - 15.0 and s["rr_mpjpe_mm"] < naive["rr_mpjpe_mm"] - 5.0, (s, naive)
+    # the wrists and ankles: measured 52 mm against the naive pose's 173
+    assert limb_end_error_mm(gt, fit) < 0.5 * limb_end_error_mm(gt, naive_fit), limb_end_error_mm(gt, fit)
     assert res.angles.swing.shape == (50, 15, 2)  # ready for the later stages
     assert np.abs(FIT_SKELETON.forward(res.angles) - res.positions).max() < 1e-6
 
 
 def test_space_time_window_beats_the_single_frame_match(walk_capture, test_db):
     gt = read_joints(walk_capture / "gt.json")
-    rr = {}
+    rr, ends = {}, {}
     for window in (1, 5):  # each frame's pose by triangulation alone, so that the window's matching decides
         _cap, res = run(walk_capture, test_db, window, prior_weight=0.0)
-        rr[window] = score(gt, JointsFile({"1": PlayerTrack(res.frames, res.positions)}))["rr_mpjpe_mm"]
-    assert rr[5] < rr[1], rr
+        fit = JointsFile({"1": PlayerTrack(res.frames, res.positions)})
+        rr[window], ends[window] = score(gt, fit)["rr_mpjpe_mm"], limb_end_error_mm(gt, fit)
+    # measured 64.7 against 66.2 mm, the wrists and ankles 52.5 against 56.0 mm; the naive pose 74.5 and 173 mm
+    assert rr[5] < rr[1] - 1.0 and ends[5] < ends[1] - 2.0, (rr, ends)
+    assert rr[5] < score(gt, naive_reference(gt))["rr_mpjpe_mm"] - 5.0, rr
 
 
 def test_camera_shift_recovers_an_injected_calibration_offset(walk_capture, test_db, tmp_path):
@@ -140,4 +156,5 @@ def test_estimate_command_writes_a_result(walk_capture, test_db, tmp_path):
     assert scored.returncode == 0 and "MPJPE" in scored.stdout
     refused = run_cli("estimate", walk_capture, "--out", tmp_path / "x.json", "--database", test_db.path,
                       "--stages", "initial,polish")
-    assert refused.returncode == 2 and "unknown stage(s) polish" in refused.stderr and not (tmp_path / "x.json").exists()
+    assert refused.returncode == 2 and "polish" in refused.stderr and "Traceback" not in refused.stderr
+    assert not (tmp_path / "x.json").exists()

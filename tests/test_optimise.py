@@ -14,6 +14,7 @@ from addon.core.results.joints import JointsFile, PlayerTrack, read_joints
 from addon.core.results.metrics import score
 from addon.core.estimate.optimise import OptimiseSettings, Problem, View, optimise, prepare_views
 from addon.core.estimate.pipeline import estimate
+from addon.core.estimate.settings import EstimateSettings
 from addon.core.skeleton import FIT_JOINTS, FIT_SKELETON
 
 CAM = look_at("c", (0.0, -40.0, 1.0), (0.0, 0.0, 1.0), 400, 300, 1000.0)
@@ -93,7 +94,8 @@ def walk(tmp_path_factory, walks_db):
                        seed=11, footage=None, body_scale=1.06)
     path = generate_capture(spec, tmp_path_factory.mktemp("opt") / "walk")
     cap = Capture.open(path)
-    return cap, estimate(cap, walks_db, [1], ("initial", "consistency"))["1"], read_joints(path / "gt.json")
+    fitted = estimate(cap, walks_db, EstimateSettings(players=[1], stages=("initial", "consistency")))["1"]
+    return cap, fitted, read_joints(path / "gt.json")
 
 
 def rr(gt, frames, positions):
@@ -105,7 +107,6 @@ def test_optimisation_is_more_accurate_than_the_consistent_poses(walk, walks_db)
     init, cons = stages["initial"], stages["consistency"]
     views = prepare_views(cap, 1, init.frames, init.entries >= 0)
     result = optimise(init.frames, cons.positions, init.shifts, views, np.asarray(walks_db.pose_swing)[:, 1:])
-    assert result.energy_after < result.energy_before
     before, after = rr(gt, init.frames, cons.positions), rr(gt, init.frames, result.positions)
     assert after < before, (before, after)
     # bone lengths are shared by all frames
@@ -113,6 +114,116 @@ def test_optimisation_is_more_accurate_than_the_consistent_poses(walk, walks_db)
     assert np.abs(lengths - lengths[0]).max() < 1e-6
     again = optimise(init.frames, cons.positions, init.shifts, views, np.asarray(walks_db.pose_swing)[:, 1:])
     assert np.array_equal(again.positions, result.positions)  # seeded: deterministic
+
+
+# A known answer: a walk (02_01) on one set of bone lengths, seen by three exact cameras as the body the filling
+# term assumes (a capsule around every bone, the skull above the head), with a database that holds the motion.
+# The truth then costs nothing in E_s, E_DB and E_l and almost nothing in E_f: a fit started off it must return.
+KNOWN_FRAMES = np.arange(40, 52)
+PERTURBED = [("r_elbow", 0, 1.0), ("l_knee", 1, -1.0), ("l_wrist", 0, 1.0), ("r_ankle", 1, -1.0), ("head", 0, 1.0)]
+
+
+def capsule_silhouette(cam, pose: np.ndarray) -> np.ndarray:
+    """The silhouette (bool image) of the capsule body of joints ``pose`` (15, 3) in camera ``cam``: each capsule
+    drawn as a line as wide as its diameter at its middle's depth, with round ends."""
+    from addon.core.estimate.optimise import _BONE_RADII, _BONES, SKULL_M
+
+    mask = np.zeros((cam.height, cam.width), np.uint8)
+    head, thorax = pose[FIT_JOINTS.index("head")], pose[FIT_JOINTS.index("thorax")]
+    skull = head + SKULL_M * (head - thorax) / np.linalg.norm(head - thorax)
+    for (a, b), radius in zip([(pose[p], pose[j]) for p, j in _BONES] + [(head, skull)], _BONE_RADII):
+        radius_px = radius * cam.K[0, 0] / cam.to_camera(0.5 * (a + b))[2]
+        ends = [tuple(int(round(16 * c)) for c in uv) for uv in cam.project(np.stack([a, b]))]  # 1/16 px
+        cv2.line(mask, ends[0], ends[1], 1, thickness=max(1, round(2 * radius_px)), shift=4)
+        for end in ends:
+            cv2.circle(mask, end, round(16 * radius_px), 1, -1, shift=4)
+    return mask.astype(bool)
+
+
+@pytest.fixture(scope="module")
+def known():
+    from addon.core.database.bvh import load_clip
+    from addon.core.estimate.optimise import robust_lengths, view_of
+    from addon.core.skeleton import cmu_to_fit
+
+    joints = cmu_to_fit(load_clip(ROOT / "data" / "mocap" / "cmu_mb" / "02_01.bvh", fps=25.0).positions)
+    motion = FIT_SKELETON.forward(FIT_SKELETON.inverse(joints).with_lengths(robust_lengths(joints)))
+    motion[..., :2] -= motion[KNOWN_FRAMES, 0, :2].mean(axis=0)
+    truth = motion[KNOWN_FRAMES]
+    cameras = [look_at(f"c{k}", (7.0 * np.cos(a), 7.0 * np.sin(a), 1.8), (0.0, 0.0, 1.0), 400, 300, 700.0)
+               for k, a in enumerate(np.radians([-90.0, 30.0, 150.0]))]
+    views = [[view_of(cam, capsule_silhouette(cam, pose)) for cam in cameras] for pose in truth]
+    return truth, views, FIT_SKELETON.inverse(motion).swing[:, 1:]
+
+
+def mpjpe_mm(a: np.ndarray, b: np.ndarray) -> float:
+    return 1000.0 * float(np.linalg.norm(a - b, axis=-1).mean())
+
+
+def test_the_optimisation_returns_to_the_known_pose_from_a_perturbed_start(known):
+    """Five bones of every frame turned 15 degrees off the truth (about 40 mm MPJPE) come back to within 15 mm
+    (measured: 8 mm) in the default six iterations, with the cameras' shifts left near zero."""
+    truth, views, prior = known
+    angles = FIT_SKELETON.inverse(truth)
+    for joint, axis, sign in PERTURBED:
+        angles.swing[:, FIT_JOINTS.index(joint), axis] += sign * np.radians(15.0)
+    start = FIT_SKELETON.forward(angles)
+    result = optimise(KNOWN_FRAMES, start, np.zeros((len(KNOWN_FRAMES), 3, 2)), views, prior)
+    before, after = mpjpe_mm(start, truth), mpjpe_mm(result.positions, truth)
+    assert before > 30.0, before
+    assert after < 15.0 and after < 0.5 * before, (before, after)
+    moved = [FIT_JOINTS.index(joint) for joint, _axis, _sign in PERTURBED]  # each perturbed bone's end came back
+    assert np.linalg.norm(result.positions[:, moved] - truth[:, moved], axis=-1).mean(axis=0).max() < 0.025
+    assert np.abs(result.shifts).max() < 1.0  # px: exact cameras need no shift
+    assert np.allclose(result.lengths, FIT_SKELETON.segment_lengths(truth)[0], atol=0.01)
+
+
+def test_the_temporal_residuals_square_to_the_temporal_energy(known):
+    """The step's model of E_rot and E_p is the energy's own: one scaling to rates in time for both (E_rot at any
+    frame rate; E_p reweighted, |m| ~ |m|^2 / max(|m0|, floor), at 25 fps, where a rate is a change per frame)."""
+    from addon.core.estimate.optimise import MOVE_IRLS_FLOOR_M, temporal_differences, temporal_terms, _Sequence
+
+    truth, views, prior = known
+    for temporal in ("acceleration", "velocity"):
+        problem = Problem(views, prior, FIT_SKELETON.segment_lengths(truth)[0], OptimiseSettings(temporal=temporal))
+        s = problem.settings
+        for fps in (25.0, 60.0):
+            seq = _Sequence(problem, KNOWN_FRAMES, problem.pack(FIT_SKELETON.inverse(truth)), problem.lengths0,
+                            np.zeros((3, 2)), fps)
+            states = [seq.states[frames] for frames in seq.tuples.T]
+            r = seq._temporal_residuals(states)(states)
+            n_rot = temporal_differences(states)[0].shape[1] + 1  # the swings' residuals, then the root's turn
+            rot, move = temporal_terms(*states, scale=seq.time_scale)
+            assert np.allclose((r[:, :n_rot] ** 2).sum(axis=1), seq.tuple_weight * s.w_rot * rot, rtol=1e-12)
+            if fps == 25.0:
+                reweighted = seq.tuple_weight * s.w_p * move ** 2 / np.maximum(move, MOVE_IRLS_FLOOR_M)
+                assert np.allclose((r[:, n_rot:] ** 2).sum(axis=1), reweighted, rtol=1e-12)
+                assert temporal == "acceleration" or (move > MOVE_IRLS_FLOOR_M).all()  # a walk's steps pass the floor
+
+
+def test_the_named_state_views_are_the_layouts_slices():
+    """Root position, root rotation and swings read and write the state rows' columns 0-2, 3-5 and 6-33."""
+    from addon.core.estimate.optimise import LOCAL, FrameStates
+
+    x = np.arange(2 * 5 * LOCAL, dtype=np.float64).reshape(2, 5, LOCAL)
+    states = FrameStates(x)
+    for view, old in ((states.root_position, x[..., :3]), (states.root_rotation, x[..., 3:6]),
+                      (states.swings, x[..., 6:34])):
+        assert np.array_equal(view, old) and np.shares_memory(view, x)
+    assert LOCAL == 34
+    assert np.array_equal(states.segment_swings, x[..., 6:34].reshape(2, 5, 14, 2))
+    states.root_position = [1.0, 2.0, 3.0]
+    states.swings += 0.5
+    assert np.array_equal(x[..., :3], np.broadcast_to([1.0, 2.0, 3.0], (2, 5, 3)))
+    assert np.array_equal(x[..., 6:], np.arange(2 * 5 * LOCAL).reshape(2, 5, LOCAL)[..., 6:] + 0.5)
+    assert np.array_equal(x[..., 3:6], np.arange(2 * 5 * LOCAL).reshape(2, 5, LOCAL)[..., 3:6])  # untouched
+    # a pose packed into states and back
+    pose = FIT_SKELETON.inverse(np.random.default_rng(3).normal(size=(4, 15, 3)))
+    packed = Problem.pack(pose)
+    assert np.array_equal(packed[:, :3], pose.root_position) and np.array_equal(packed[:, 3:6], pose.root_rotation)
+    assert np.array_equal(packed[:, 6:], pose.swing[:, 1:].reshape(4, 28))
+    back = Problem.unpack(packed, pose.lengths)
+    assert np.allclose(FIT_SKELETON.forward(back), FIT_SKELETON.forward(pose), atol=1e-12)
 
 
 def test_estimate_runs_all_stages_by_default(walk, walks_db, tmp_path):

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from conftest import naive_reference
 from addon import cli
 from addon.core.capture.format import Capture
 from addon.core.capture.prepare import mask_agreement as score_masks
@@ -415,8 +416,14 @@ def test_blender_relabel_reestimates_the_changed_players(blender, sample_copy, w
     np.testing.assert_allclose(fitted.players["9"].positions, other.positions + [5.0, 0.0, 0.0], atol=1e-5)
     track = fitted.players["2"]
     assert len(track.frames) == 60
-    err = np.linalg.norm((track.positions - track.positions[:, :1]) - (other.positions - other.positions[:, :1]), axis=-1)
-    assert err.mean() < 0.06  # a real fit: measured 37 mm; the centroid standing pose scores 96 mm on this walk
+
+    def relative_error(positions):
+        return np.linalg.norm((positions - positions[:, :1]) - (other.positions - other.positions[:, :1]), axis=-1).mean()
+
+    naive = naive_reference(JointsFile({"1": other})).players["1"].positions
+    # a real fit: measured 37 mm; the naive reference (the truth's mean pose on its pelvis) 66 mm on this walk, the
+    # centroid standing pose 96 mm
+    assert relative_error(track.positions) < relative_error(naive) - 0.015
     assert (tmp_path / "result.before-relabel-1.json").is_file()
     assert [p.player_id for p in scene.spacetime.players] == [2]
 

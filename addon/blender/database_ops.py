@@ -1,103 +1,46 @@
 """Operators of the Database section: build a pose database, add fitted poses to one.
 
-Both run the builder's generators. With a window they are modal: a timer
-renders frames in slices of about a tenth of a second, the status bar shows
-progress and ETA, and Esc cancels (finished clips of a build are kept, so
-building again continues). Without a window (``blender -b``, the bpy module)
-they run to the end in ``execute``.
+Both run the builder's generators through :class:`.modal.SteppedOperator`: with a window a timer renders frames
+in slices, the status bar shows progress and ETA, and Esc cancels (finished clips of a build are kept, so building
+again continues); without one they run to the end.
 """
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import bpy
 from bpy.props import CollectionProperty, StringProperty
 
-from ..core.database.format import PoseDatabase
+from ..core.database.assemble import result_sequences
+from ..core.database.build_plan import DEFAULT_CLIPS, BuildConfig
+from ..core.database.format import DEFAULT_DATABASE, PoseDatabase
 from ..core.errors import SpacetimeError
 from . import database_build
-
-SLICE_SECONDS = 0.1
+from .modal import SteppedOperator
 
 
 def database_path(context) -> Path:
     chosen = context.scene.spacetime.database_path
-    return Path(bpy.path.abspath(chosen)) if chosen else database_build.default_database_path()
+    return Path(bpy.path.abspath(chosen)) if chosen else DEFAULT_DATABASE
 
 
-class _SteppedOperator:
-    """Runs ``self.make_steps(context)`` (a generator calling ``self.on_progress``) modal or to the end."""
+class _DatabaseSteps(SteppedOperator):
+    """The builder's generators report progress and a last line through callbacks."""
 
-    _steps = None
-    _timer = None
-    _done = 0
-    _total = 0
-    _started = 0.0
+    progress_unit = "frames"
     _message = ""
-
-    def on_progress(self, done: int, total: int) -> None:
-        self._done, self._total = done, total
 
     def on_log(self, line: str) -> None:
         self._message = line
 
-    def execute(self, context):
-        if context.window is not None and not bpy.app.background:
-            return self._start_modal(context)
-        try:
-            database_build.run_to_end(self.make_steps(context))
-        except SpacetimeError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        self.report({"INFO"}, self._message or "done")
-        return {"FINISHED"}
+    def finish_steps(self, context, _value) -> str:
+        return self._message or "done"
 
-    def _start_modal(self, context):
-        try:
-            self._steps = self.make_steps(context)
-        except SpacetimeError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.01, window=context.window)
-        self._started = time.monotonic()
-        wm.progress_begin(0, 1000)
-        wm.modal_handler_add(self)
-        return {"RUNNING_MODAL"}
-
-    def modal(self, context, event):
-        if event.type == "ESC":
-            self._steps.close()  # the generators' finally blocks free Blender objects and keep finished chunks
-            return self._finish(context, {"WARNING"}, f"Cancelled after {self._done} of {self._total} frames; "
-                                                      "finished clips are kept", {"CANCELLED"})
-        if event.type != "TIMER":
-            return {"PASS_THROUGH"}
-        deadline = time.monotonic() + SLICE_SECONDS
-        try:
-            while time.monotonic() < deadline:
-                next(self._steps)
-        except StopIteration:
-            return self._finish(context, {"INFO"}, self._message or "done", {"FINISHED"})
-        except SpacetimeError as exc:
-            return self._finish(context, {"ERROR"}, str(exc), {"CANCELLED"})
-        if self._total:
-            elapsed = time.monotonic() - self._started
-            eta = elapsed * (self._total - self._done) / max(self._done, 1)
-            context.window_manager.progress_update(int(1000 * self._done / self._total))
-            context.workspace.status_text_set(f"{self.bl_label}: {self._done}/{self._total} frames, ETA {eta:.0f} s (Esc cancels)")
-        return {"RUNNING_MODAL"}
-
-    def _finish(self, context, level, message, result):
-        wm = context.window_manager
-        wm.event_timer_remove(self._timer)
-        wm.progress_end()
-        context.workspace.status_text_set(None)
-        self.report(level, message)
-        return result
+    def cancel_steps(self, context) -> str:
+        return f"Cancelled after {self._done} of {self._total} frames; finished clips are kept"
 
 
-class SPACETIME_OT_build_database(_SteppedOperator, bpy.types.Operator):
+class SPACETIME_OT_build_database(_DatabaseSteps, bpy.types.Operator):
     """Render a pose database from BVH motion capture (the shipped CMU clips when none are chosen) on the template body"""
 
     bl_idname = "spacetime.build_database"
@@ -115,13 +58,13 @@ class SPACETIME_OT_build_database(_SteppedOperator, bpy.types.Operator):
             return {"RUNNING_MODAL"}
         return self.execute(context)
 
-    def make_steps(self, context):
+    def start_steps(self, context):
         chosen = [str(Path(self.directory) / f.name) for f in self.files if f.name]
-        config = database_build.BuildConfig(clips=chosen or database_build.DEFAULT_CLIPS)
+        config = BuildConfig(clips=chosen or DEFAULT_CLIPS)
         return database_build.build_steps(config, database_path(context), progress=self.on_progress, log=self.on_log)
 
 
-class SPACETIME_OT_add_poses(_SteppedOperator, bpy.types.Operator):
+class SPACETIME_OT_add_poses(_DatabaseSteps, bpy.types.Operator):
     """Add the fitted players of a result.json to the pose database (the paper's hand-added poses; good fits grow it)"""
 
     bl_idname = "spacetime.add_poses_to_database"
@@ -137,12 +80,12 @@ class SPACETIME_OT_add_poses(_SteppedOperator, bpy.types.Operator):
             return {"RUNNING_MODAL"}
         return self.execute(context)
 
-    def make_steps(self, context):
+    def start_steps(self, context):
         from ..core.database.bvh import file_checksum
 
         result_path = Path(bpy.path.abspath(self.filepath))
         players = [p.strip() for p in self.players.split(",") if p.strip()] or None
-        return database_build.append_steps(database_path(context), database_build.result_sequences(result_path, players),
+        return database_build.append_steps(database_path(context), result_sequences(result_path, players),
                                            file_checksum(result_path), progress=self.on_progress, log=self.on_log)
 
 

@@ -9,6 +9,8 @@ from bpy.props import EnumProperty, StringProperty
 
 from ..core.errors import SpacetimeError
 from . import armature
+from .modal import SteppedOperator, reports_errors
+from .properties import panel_settings, show_settings
 
 
 def load_result(scene, path: Path) -> list:
@@ -34,37 +36,23 @@ class SPACETIME_OT_load_result(bpy.types.Operator):
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
 
+    @reports_errors
     def execute(self, context):
-        try:
-            objs = load_result(context.scene, Path(bpy.path.abspath(self.filepath)))
-        except SpacetimeError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        objs = load_result(context.scene, Path(bpy.path.abspath(self.filepath)))
         self.report({"INFO"}, f"Keyed {len(objs)} player armature(s)")
         return {"FINISHED"}
 
 
-_PROP_OF = {("consistency", "t"): "c_t", ("consistency", "db"): "c_db", ("consistency", "motion"): "c_motion",
-            ("consistency", "heading"): "c_heading"}
-
-
 def weights_of(props):
     """The weight set the Estimate panel shows."""
-    from ..core.estimate.tuning import default_weights
+    from ..core.estimate.tuning import weights_of as weights_of_settings
 
-    weights = default_weights()
-    for (part, key), name in _PROP_OF.items():
-        getattr(weights, part)[key] = getattr(props, name)
-    for key in weights.optimise:
-        weights.optimise[key] = getattr(props, key)
-    return weights
+    return weights_of_settings(panel_settings(props))
 
 
 def set_weights(props, weights) -> None:
-    for (part, key), name in _PROP_OF.items():
-        setattr(props, name, getattr(weights, part)[key])
-    for key, value in weights.optimise.items():
-        setattr(props, key, value)
+    """Show a weight set's weights on the Estimate panel (every weight of the set, the flow weight too)."""
+    show_settings(props, panel_settings(props).with_weights(weights))
 
 
 class SPACETIME_OT_load_weights(bpy.types.Operator):
@@ -85,17 +73,13 @@ class SPACETIME_OT_load_weights(bpy.types.Operator):
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
 
+    @reports_errors
     def execute(self, context):
         from ..core.estimate.tuning import load_weights
 
         if self.preset == "FILE" and not self.filepath:
-            self.report({"ERROR"}, "choose a weights.json (Estimate panel > Load Weights)")
-            return {"CANCELLED"}
-        try:
-            weights = load_weights(self.preset if self.preset != "FILE" else bpy.path.abspath(self.filepath))
-        except SpacetimeError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+            raise SpacetimeError("choose a weights.json (Estimate panel > Load Weights)")
+        weights = load_weights(self.preset if self.preset != "FILE" else bpy.path.abspath(self.filepath))
         set_weights(context.scene.spacetime, weights)
         self.report({"INFO"}, f"weights: {self.preset if self.preset != 'FILE' else self.filepath}")
         return {"FINISHED"}
@@ -113,27 +97,23 @@ class SPACETIME_OT_save_weights(bpy.types.Operator):
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
 
+    @reports_errors
     def execute(self, context):
         from ..core.estimate.tuning import save_weights
 
         if not self.filepath:
-            self.report({"ERROR"}, "choose where to write the weights (Estimate panel > Save Weights)")
-            return {"CANCELLED"}
+            raise SpacetimeError("choose where to write the weights (Estimate panel > Save Weights)")
         path = Path(bpy.path.abspath(self.filepath))
-        try:
-            save_weights(path, weights_of(context.scene.spacetime))
-        except OSError as exc:
-            self.report({"ERROR"}, f"cannot write {path}: {exc.strerror or exc}")
-            return {"CANCELLED"}
+        save_weights(path, weights_of(context.scene.spacetime))
         self.report({"INFO"}, f"wrote {path}")
         return {"FINISHED"}
 
 
-class SPACETIME_OT_estimate(bpy.types.Operator):
-    """Fit the players of the scene's capture with every stage, write result.json and key the armatures.
+class SPACETIME_OT_estimate(SteppedOperator, bpy.types.Operator):
+    """Fit the players of the scene's capture with the chosen stages, write result.json and key the armatures.
 
-    With a window it runs one player per timer tick (progress in the status bar, Esc cancels and keeps the
-    players already fitted); without one it runs to the end."""
+    With a window it runs a stage per timer tick (progress in the status bar, Esc cancels and keeps the players
+    already fitted); without one it runs to the end."""
 
     bl_idname = "spacetime.estimate"
     bl_label = "Run All Stages"
@@ -143,45 +123,33 @@ class SPACETIME_OT_estimate(bpy.types.Operator):
                                                ("INITIAL", "Initial only", ""),
                                                ("CONSISTENT", "Initial and consistency", "")], default="ALL")
 
-    def _setup(self, context):
+    def start_steps(self, context):
         from ..core.capture.format import Capture
         from ..core.database.format import PoseDatabase
+        from ..core.estimate.pipeline import estimate_steps
         from .database_ops import database_path
 
         props = context.scene.spacetime
         if not props.capture_path:
             raise SpacetimeError("Choose the capture folder in the Capture panel (or Import Capture) first")
+        stages = {"ALL": ("initial", "consistency", "optimise"), "INITIAL": ("initial",),
+                  "CONSISTENT": ("initial", "consistency")}[self.stages]
+        self._settings = panel_settings(props, stages=stages, players=[p.player_id for p in props.players] or None)
         self._capture = Capture.open(bpy.path.abspath(props.capture_path))
         self._db_path = database_path(context)
-        self._db = PoseDatabase.load(self._db_path)
-        self._stages = {"ALL": ("initial", "consistency", "optimise"), "INITIAL": ("initial",),
-                        "CONSISTENT": ("initial", "consistency")}[self.stages]
-        ids = [p.player_id for p in props.players] or [p.id for p in self._capture.players]
-        self._pending = list(ids)
-        self._results = {}
-        self._warnings = []
         self._out = Path(bpy.path.abspath(props.result_path)) if props.result_path else self._capture.root / "result.json"
-        self._settings_used = self._settings(props)
-        self._started = time.perf_counter()
+        self._results, self._warnings = {}, []
+        return estimate_steps(self._capture, PoseDatabase.load(self._db_path), self._settings,
+                              warnings=self._warnings, results=self._results)
 
-    def _settings(self, props):
-        from ..core.estimate.initial import InitialSettings
+    def finish_steps(self, context, _value) -> str:
+        return f"Fitted {self._write(context)} player(s) into {self._out}"
 
-        weights = weights_of(props)
-        optimise = weights.optimise_settings()
-        optimise.iterations = props.iterations
-        return InitialSettings(window=props.window, hypotheses=props.hypotheses), optimise, weights.consistency_weights()
+    def cancel_steps(self, context) -> str:
+        return f"Cancelled: kept {self._write(context)} player(s) in {self._out}"
 
-    def _step(self):
-        from ..core.estimate.pipeline import estimate
-
-        pid = self._pending.pop(0)
-        initial, optimise, consistency = self._settings_used
-        self._results.update(estimate(self._capture, self._db, [pid], self._stages, initial,
-                                      optimise_settings=optimise, consistency_weights=consistency,
-                                      warnings=self._warnings))
-
-    def _finish(self, context):
+    def _write(self, context) -> int:
+        """Write and load the players fitted so far; how many."""
         from ..core.results.joints import write_joints
         from ..core.estimate.pipeline import to_joints_file
 
@@ -192,70 +160,12 @@ class SPACETIME_OT_estimate(bpy.types.Operator):
                 raise SpacetimeError("No player is seen by two cameras in any frame: nothing to fit (check the "
                                      "capture's masks and the player list in the Players section)")
             return 0
-        joints = to_joints_file(self._results, self._settings_used[0], self._db_path, time.perf_counter() - self._started,
+        joints = to_joints_file(self._results, self._settings, self._db_path, time.monotonic() - self._started,
                                 self._capture.fps)
         if self._warnings:
             joints.extra["warnings"] = list(self._warnings)
         write_joints(self._out, joints)
         return len(load_result(context.scene, self._out))
-
-    def execute(self, context):
-        try:
-            self._setup(context)
-            while self._pending:
-                self._step()
-            n = self._finish(context)
-        except SpacetimeError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        self.report({"INFO"}, f"Fitted {n} player(s) into {self._out}")
-        return {"FINISHED"}
-
-    def invoke(self, context, event):
-        if context.window is None or bpy.app.background:
-            return self.execute(context)
-        try:
-            self._setup(context)
-        except SpacetimeError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        self._total = len(self._pending)
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.05, window=context.window)
-        wm.progress_begin(0, max(self._total, 1))
-        wm.modal_handler_add(self)
-        return {"RUNNING_MODAL"}
-
-    def modal(self, context, event):
-        wm = context.window_manager
-        if event.type == "ESC" or (event.type == "TIMER" and not self._pending):
-            cancelled = event.type == "ESC"
-            wm.event_timer_remove(self._timer)
-            wm.progress_end()
-            context.workspace.status_text_set(None)
-            try:
-                n = self._finish(context)
-            except SpacetimeError as exc:
-                self.report({"ERROR"}, str(exc))
-                return {"CANCELLED"}
-            self.report({"WARNING" if cancelled else "INFO"},
-                        f"{'Cancelled: kept' if cancelled else 'Fitted'} {n} player(s) in {self._out}")
-            return {"CANCELLED"} if cancelled else {"FINISHED"}
-        if event.type != "TIMER":
-            return {"PASS_THROUGH"}
-        try:
-            self._step()
-        except SpacetimeError as exc:
-            self.report({"ERROR"}, str(exc))
-            wm.event_timer_remove(self._timer)
-            wm.progress_end()
-            return {"CANCELLED"}
-        done = self._total - len(self._pending)
-        elapsed = time.perf_counter() - self._started
-        wm.progress_update(done)
-        context.workspace.status_text_set(
-            f"Space-Time Pose: {done}/{self._total} players, ETA {elapsed / done * (self._total - done):.0f} s (Esc cancels)")
-        return {"RUNNING_MODAL"}
 
 
 class SPACETIME_OT_export_players(bpy.types.Operator):
@@ -273,26 +183,20 @@ class SPACETIME_OT_export_players(bpy.types.Operator):
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
 
+    @reports_errors
     def execute(self, context):
         from ..core import atomic
-        from ..core.errors import CaptureError
         from ..core.results.joints import check_player_id
 
         if not self.directory.strip():  # bpy.path.abspath("") is the working directory: never export there silently
-            self.report({"ERROR"}, "Choose a folder to export into: the file browser's folder is empty")
-            return {"CANCELLED"}
+            raise SpacetimeError("Choose a folder to export into: the file browser's folder is empty")
         out = Path(bpy.path.abspath(self.directory))
         objs = [o for o in bpy.data.objects if o.type == "ARMATURE" and o.get(armature.PLAYER_PROP)]
         if not objs:
-            self.report({"ERROR"}, "No player armatures: run Estimate or Load Result (Estimate panel) first")
-            return {"CANCELLED"}
-        try:
-            atomic.check_output(out, "Export folder", folder=True)
-            for obj in objs:
-                check_player_id(str(obj[armature.PLAYER_PROP]), f"armature {obj.name!r}")
-        except (SpacetimeError, CaptureError) as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+            raise SpacetimeError("No player armatures: run Estimate or Load Result (Estimate panel) first")
+        atomic.check_output(out, "Export folder", folder=True)
+        for obj in objs:
+            check_player_id(str(obj[armature.PLAYER_PROP]), f"armature {obj.name!r}")
         out.mkdir(parents=True, exist_ok=True)
         fmt, naming = (self.file_format.split("-") + ["cmu"])[:2]
         for obj in objs:
@@ -314,6 +218,7 @@ class SPACETIME_OT_reoptimise_segment(bpy.types.Operator):
 
     player: StringProperty(name="Player", default="1")
 
+    @reports_errors
     def execute(self, context):
         import shutil
 
@@ -322,28 +227,28 @@ class SPACETIME_OT_reoptimise_segment(bpy.types.Operator):
         from .database_ops import database_path
 
         props = context.scene.spacetime
-        try:
-            if not props.result_path or not props.capture_path:
-                raise SpacetimeError("The scene needs a capture (Capture panel) and a result: run Estimate or Load Result (Estimate panel) first")
-            path = Path(bpy.path.abspath(props.result_path))
-            track = read_joints(path).players.get(self.player)
-            if track is None:
-                raise SpacetimeError(f"{path} has no player {self.player}")
-            frame = context.scene.frame_current
-            segment = next((track.frames[r] for r in frame_runs(track.frames)
-                            if track.frames[r][0] <= frame <= track.frames[r][-1]), None)
-            if segment is None:
-                raise SpacetimeError(f"player {self.player} is not fitted at frame {frame}")
-            n = 1
-            while (backup := path.with_name(f"{path.stem}.before-reoptimise-{n}{path.suffix}")).exists():
-                n += 1
-            shutil.copy2(path, backup)
-            resume(Path(bpy.path.abspath(props.capture_path)), path, path, database_path(context), [self.player],
-                   ("optimise",), frames_of={self.player: segment})
-            load_result(context.scene, path)
-        except SpacetimeError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        if not props.result_path or not props.capture_path:
+            raise SpacetimeError("The scene needs a capture (Capture panel) and a result: run Estimate or Load Result (Estimate panel) first")
+        path = Path(bpy.path.abspath(props.result_path))
+        track = read_joints(path).players.get(self.player)
+        if track is None:
+            raise SpacetimeError(f"{path} has no player {self.player}")
+        if not self.player.isdigit():
+            raise SpacetimeError(f"player {self.player!r} is not one of a capture's (numbered) players: nothing to "
+                                 f"re-optimise it against")
+        frame = context.scene.frame_current
+        segment = next((track.frames[r] for r in frame_runs(track.frames)
+                        if track.frames[r][0] <= frame <= track.frames[r][-1]), None)
+        if segment is None:
+            raise SpacetimeError(f"player {self.player} is not fitted at frame {frame}")
+        settings = panel_settings(props, stages=("optimise",), players=[int(self.player)])
+        n = 1
+        while (backup := path.with_name(f"{path.stem}.before-reoptimise-{n}{path.suffix}")).exists():
+            n += 1
+        shutil.copy2(path, backup)
+        resume(Path(bpy.path.abspath(props.capture_path)), path, path, database_path(context), settings,
+               frames_of={self.player: segment})
+        load_result(context.scene, path)
         self.report({"INFO"}, f"Re-optimised player {self.player}, frames {segment[0]}-{segment[-1]} (before: {backup.name})")
         return {"FINISHED"}
 
@@ -354,6 +259,7 @@ class SPACETIME_OT_overlays(bpy.types.Operator):
     bl_idname = "spacetime.overlays"
     bl_label = "Skeleton Overlays"
 
+    @reports_errors
     def execute(self, context):
         import cv2
 
@@ -364,30 +270,26 @@ class SPACETIME_OT_overlays(bpy.types.Operator):
 
         props = context.scene.spacetime
         frame = context.scene.frame_current
-        try:
-            if not props.result_path or not props.capture_path:
-                raise SpacetimeError("The scene needs a capture (Capture panel) and a result: run Estimate or Load Result (Estimate panel) first")
-            capture = Capture.open(bpy.path.abspath(props.capture_path))
-            result_path = Path(bpy.path.abspath(props.result_path))
-            result = read_joints(result_path)
-            written = []
-            for cam in capture.cameras:
-                image = capture.read_footage(cam.name, frame)
-                if image is None:
-                    continue
-                for pid, track in result.players.items():
-                    pose = track.at(frame)
-                    if pose is not None:
-                        image = draw_skeleton(image, cam, pose)
-                path = result_path.parent / "overlays" / f"{cam.name}_{frame:06d}.png"
-                ok, data = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-                atomic.write_bytes(path, data.tobytes())
-                img = bpy.data.images.load(str(path), check_existing=True)
-                img.reload()
-                written.append(path)
-        except SpacetimeError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        if not props.result_path or not props.capture_path:
+            raise SpacetimeError("The scene needs a capture (Capture panel) and a result: run Estimate or Load Result (Estimate panel) first")
+        capture = Capture.open(bpy.path.abspath(props.capture_path))
+        result_path = Path(bpy.path.abspath(props.result_path))
+        result = read_joints(result_path)
+        written = []
+        for cam in capture.cameras:
+            image = capture.read_footage(cam.name, frame)
+            if image is None:
+                continue
+            for pid, track in result.players.items():
+                pose = track.at(frame)
+                if pose is not None:
+                    image = draw_skeleton(image, cam, pose)
+            path = result_path.parent / "overlays" / f"{cam.name}_{frame:06d}.png"
+            ok, data = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+            atomic.write_bytes(path, data.tobytes())
+            img = bpy.data.images.load(str(path), check_existing=True)
+            img.reload()
+            written.append(path)
         if not written:
             self.report({"WARNING"}, "no camera has footage for this frame")
             return {"CANCELLED"}
@@ -407,18 +309,15 @@ class SPACETIME_OT_billboard_preview(bpy.types.Operator):
     bl_label = "Billboard Preview"
     bl_options = {"REGISTER", "UNDO"}
 
+    @reports_errors
     def execute(self, context):
         from ..core.capture.format import Capture
         from . import billboard_preview
 
         scene = context.scene
-        try:
-            if not scene.spacetime.capture_path:
-                raise SpacetimeError("The scene needs its capture folder: Import Capture (Capture panel) first")
-            created = billboard_preview.build_preview(scene, Capture.open(bpy.path.abspath(scene.spacetime.capture_path)))
-        except SpacetimeError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        if not scene.spacetime.capture_path:
+            raise SpacetimeError("The scene needs its capture folder: Import Capture (Capture panel) first")
+        created = billboard_preview.build_preview(scene, Capture.open(bpy.path.abspath(scene.spacetime.capture_path)))
         if not created:
             self.report({"WARNING"}, "no billboards: the preview needs player armatures and cameras with footage")
             return {"CANCELLED"}

@@ -1,7 +1,7 @@
 """From footage to a capture inside Blender, fixing identities, and the live skeleton overlay.
 
-* New Capture from Footage: ``core.prepare`` run as a modal operator (a few frames per timer tick, progress in the
-  status bar, Esc cancels and leaves nothing behind), then the capture is imported.
+* New Capture from Footage: ``core.capture.prepare`` run by :class:`.modal.SteppedOperator` (a few frames per
+  timer tick, progress in the status bar, Esc cancels and leaves nothing behind), then the capture is imported.
 * Relabel Player: ``core.relabel`` (reassign or merge ids in the masks, with a backup), then optionally a new
   estimate of the players that changed, merged into the scene's result.
 * Skeleton overlay: viewport draw handlers that draw the loaded result's skeletons at the current frame: in world
@@ -16,8 +16,10 @@ from pathlib import Path
 import bpy
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
+from ..core.capture.format import MAX_PLAYER_ID
 from ..core.errors import SpacetimeError
 from . import scene_io
+from .modal import SteppedOperator, reports_errors
 
 VIDEO_GLOBS = (".mp4", ".mov", ".avi", ".mkv", ".m4v", ".webm", ".mts", ".mpg", ".mpeg")
 
@@ -40,7 +42,7 @@ def videos_in(folder: Path, cameras) -> dict[str, Path]:
     return videos
 
 
-class SPACETIME_OT_capture_from_footage(bpy.types.Operator):
+class SPACETIME_OT_capture_from_footage(SteppedOperator, bpy.types.Operator):
     """Segment and track the players in each camera's footage and write a capture folder, then import it
     (Esc cancels; nothing is written until the capture is complete)"""
 
@@ -62,7 +64,7 @@ class SPACETIME_OT_capture_from_footage(bpy.types.Operator):
     units_to_metres: bpy.props.FloatProperty(name="Units to metres", default=1.0, min=1e-6,
                                              description="Scale of the calibration's translations (0.001: millimetres)")
 
-    def _start(self):
+    def start_steps(self, context):
         from ..core.capture.calibration import read_calibration
         from ..core.capture.prepare import PrepareSettings, prepare_steps
 
@@ -74,81 +76,26 @@ class SPACETIME_OT_capture_from_footage(bpy.types.Operator):
         settings = PrepareSettings(segmenter=self.segmenter, frame_start=self.frame_start,
                                    fit_footage=None if self.fit_footage == "EXACT" else self.fit_footage)
         self._report = {}
-        self._steps = prepare_steps(videos, cameras, self._out, settings, self._report)
-        self._done, self._total = next(self._steps)
-        self._started = time.perf_counter()
+        return prepare_steps(videos, cameras, self._out, settings, self._report)  # it ends once the capture is in place
 
-    def _advance(self, budget_s: float) -> bool:
-        """Run steps for about ``budget_s``; True when the capture is written."""
-        until = time.perf_counter() + budget_s
-        for self._done, self._total in self._steps:  # the generator ends once the capture is in place
-            if time.perf_counter() > until:
-                return False
-        return True
-
-    def _finish(self, context):
+    def finish_steps(self, context, _value) -> str:
         scene_io.import_capture(context.scene, self._out, show_masks=True)
-        self.report({"INFO"}, f"Wrote and imported {self._out}: {self._report.get('players', 0)} player(s), "
-                              f"{self._report.get('frames', 0)} frames")
+        return (f"Wrote and imported {self._out}: {self._report.get('players', 0)} player(s), "
+                f"{self._report.get('frames', 0)} frames")
 
-    def execute(self, context):
-        interactive = context.window is not None and not bpy.app.background
-        try:
-            self._start()
-            if interactive:  # after the dialog: the work runs a few frames per timer tick, Esc cancels
-                wm = context.window_manager
-                self._timer = wm.event_timer_add(0.05, window=context.window)
-                wm.progress_begin(0, max(self._total, 1))
-                wm.modal_handler_add(self)
-                return {"RUNNING_MODAL"}
-            self._advance(float("inf"))
-            self._finish(context)
-        except SpacetimeError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        return {"FINISHED"}
+    def cancel_steps(self, context) -> str:
+        return "Cancelled: no capture was written"  # closing the generator removed its staging folder
 
     def invoke(self, context, event):
         if context.window is None or bpy.app.background:
             return self.execute(context)
-        return context.window_manager.invoke_props_dialog(self, width=460)
+        return context.window_manager.invoke_props_dialog(self, width=460)  # then execute: modal, Esc cancels
 
     def draw(self, context):
         layout = self.layout
         for name in ("footage_directory", "calibration", "units_to_metres", "directory", "segmenter", "fit_footage",
                      "frame_start"):
             layout.prop(self, name)
-
-    def _close(self, context):
-        wm = context.window_manager
-        wm.event_timer_remove(self._timer)
-        wm.progress_end()
-        context.workspace.status_text_set(None)
-
-    def modal(self, context, event):
-        if event.type == "ESC":
-            self._steps.close()  # the generator removes its staging folder
-            self._close(context)
-            self.report({"WARNING"}, "Cancelled: no capture was written")
-            return {"CANCELLED"}
-        if event.type != "TIMER":
-            return {"PASS_THROUGH"}
-        try:
-            finished = self._advance(0.1)
-            if finished:
-                self._close(context)
-                self._finish(context)
-                return {"FINISHED"}
-        except SpacetimeError as exc:
-            self._close(context)
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        context.window_manager.progress_update(self._done)
-        elapsed = time.perf_counter() - self._started
-        eta = elapsed / max(self._done, 1) * (self._total - self._done)
-        context.workspace.status_text_set(f"Space-Time Pose: preparing {self._out.name}, {self._done}/{self._total}, "
-                                          f"ETA {eta:.0f} s (Esc cancels)")
-        return {"RUNNING_MODAL"}
 
 
 class SPACETIME_OT_relabel_player(bpy.types.Operator):
@@ -159,8 +106,9 @@ class SPACETIME_OT_relabel_player(bpy.types.Operator):
     bl_label = "Relabel Player"
     bl_options = {"REGISTER"}
 
-    source: IntProperty(name="From id", default=2, min=1, max=65534, description="The id to change")
-    target: IntProperty(name="To id", default=1, min=1, max=65534, description="The id it becomes (an existing id merges)")
+    source: IntProperty(name="From id", default=2, min=1, max=MAX_PLAYER_ID, description="The id to change")
+    target: IntProperty(name="To id", default=1, min=1, max=MAX_PLAYER_ID,
+                        description="The id it becomes (an existing id merges)")
     from_current_frame: BoolProperty(name="From this frame on", default=False,
                                      description="Only the current frame and the ones after it (an identity swap)")
     camera: StringProperty(name="Camera", default="", description="Only this capture camera (empty: every camera)")
@@ -170,39 +118,37 @@ class SPACETIME_OT_relabel_player(bpy.types.Operator):
     def invoke(self, context, event):
         return context.window_manager.invoke_props_dialog(self)
 
+    @reports_errors
     def execute(self, context):
         from ..core.capture.format import Capture
         from ..core.capture.relabel import relabel
 
         props = context.scene.spacetime
-        try:
-            if not props.capture_path:
-                raise SpacetimeError("Choose the capture folder in the Capture panel (or Import Capture) first")
-            capture = Capture.open(bpy.path.abspath(props.capture_path))
-            frames = range(max(context.scene.frame_current, capture.frame_start), capture.frame_end + 1) \
-                if self.from_current_frame else None
-            done = relabel(capture, self.source, self.target, frames, [self.camera] if self.camera else None)
-            scene_io.sync_players(context.scene, capture)
-            for obj in scene_io.scene_cameras(context.scene):  # the mask backgrounds show the new labels
-                for bg in obj.data.background_images:
-                    if bg.image is not None:
-                        bg.image.reload()
-            message = f"Relabelled {done['changed']} mask(s): player {self.source} -> {self.target}"
-            if self.rerun and props.result_path:
-                message += "; " + self._rerun(context, capture, done)
-        except SpacetimeError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        if not props.capture_path:
+            raise SpacetimeError("Choose the capture folder in the Capture panel (or Import Capture) first")
+        capture = Capture.open(bpy.path.abspath(props.capture_path))
+        frames = range(max(context.scene.frame_current, capture.frame_start), capture.frame_end + 1) \
+            if self.from_current_frame else None
+        done = relabel(capture, self.source, self.target, frames, [self.camera] if self.camera else None)
+        scene_io.sync_players(context.scene, capture)
+        for obj in scene_io.scene_cameras(context.scene):  # the mask backgrounds show the new labels
+            for bg in obj.data.background_images:
+                if bg.image is not None:
+                    bg.image.reload()
+        message = f"Relabelled {done['changed']} mask(s): player {self.source} -> {self.target}"
+        if self.rerun and props.result_path:
+            message += "; " + self._rerun(context, capture, done)
         self.report({"INFO"}, message)
         return {"FINISHED"}
 
     def _rerun(self, context, capture, done) -> str:
         from ..core.estimate.pipeline import estimate, to_joints_file
         from ..core.database.format import PoseDatabase
-        from ..core.estimate.initial import InitialSettings
+        from ..core.estimate.settings import STAGES
         from ..core.capture.relabel import replace_players
         from .database_ops import database_path
         from .estimate_ops import load_result
+        from .properties import panel_settings
 
         props = context.scene.spacetime
         present = {p.id for p in capture.players}
@@ -210,10 +156,9 @@ class SPACETIME_OT_relabel_player(bpy.types.Operator):
         db_path = database_path(context)
         started = time.perf_counter()
         warnings = []
-        results = estimate(capture, PoseDatabase.load(db_path), ids, ("initial", "consistency", "optimise"),
-                           InitialSettings(window=props.window, hypotheses=props.hypotheses), warnings=warnings)
-        fitted = to_joints_file(results, InitialSettings(window=props.window, hypotheses=props.hypotheses), db_path,
-                                time.perf_counter() - started, capture.fps)
+        settings = panel_settings(props, stages=STAGES, players=ids)
+        results = estimate(capture, PoseDatabase.load(db_path), settings, warnings=warnings)
+        fitted = to_joints_file(results, settings, db_path, time.perf_counter() - started, capture.fps)
         removed = [pid for pid in done["players"] if pid not in present or str(pid) not in results]
         path = Path(bpy.path.abspath(props.result_path))
         replace_players(path, fitted, removed)

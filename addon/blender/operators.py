@@ -9,11 +9,7 @@ from ..core.capture.calibration import read_calibration, write_calibration
 from ..core.capture.format import Capture
 from ..core.errors import SpacetimeError
 from . import scene_io
-
-
-def _fail(op, exc: Exception):
-    op.report({"ERROR"}, str(exc))
-    return {"CANCELLED"}
+from .modal import reports_errors
 
 
 class SPACETIME_OT_import_capture(bpy.types.Operator):
@@ -30,11 +26,9 @@ class SPACETIME_OT_import_capture(bpy.types.Operator):
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
 
+    @reports_errors
     def execute(self, context):
-        try:
-            objects = scene_io.import_capture(context.scene, bpy.path.abspath(self.directory), self.show_masks)
-        except SpacetimeError as exc:
-            return _fail(self, exc)
+        objects = scene_io.import_capture(context.scene, bpy.path.abspath(self.directory), self.show_masks)
         self.report({"INFO"}, f"Imported {len(objects)} cameras, frames {context.scene.frame_start}-{context.scene.frame_end}")
         return {"FINISHED"}
 
@@ -52,11 +46,9 @@ class SPACETIME_OT_export_capture(bpy.types.Operator):
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
 
+    @reports_errors
     def execute(self, context):
-        try:
-            path = scene_io.export_capture(context.scene, bpy.path.abspath(self.directory).rstrip("/\\") or ".")
-        except (SpacetimeError, OSError) as exc:
-            return _fail(self, exc)
+        path = scene_io.export_capture(context.scene, bpy.path.abspath(self.directory).rstrip("/\\") or ".")
         self.report({"INFO"}, f"Wrote capture {path}")
         return {"FINISHED"}
 
@@ -73,11 +65,9 @@ class SPACETIME_OT_import_calibration(bpy.types.Operator, ImportHelper):
     units_to_metres: FloatProperty(name="Units to metres", default=1.0, min=1e-9,
                                    description="Scale of the file's translations (0.001 for millimetres, as anipose often writes)")
 
+    @reports_errors
     def execute(self, context):
-        try:
-            cameras = read_calibration(self.filepath, self.units_to_metres)
-        except SpacetimeError as exc:
-            return _fail(self, exc)
+        cameras = read_calibration(self.filepath, self.units_to_metres)
         updated, created = scene_io.apply_calibration(context.scene, cameras)
         scene = context.scene
         if scene.camera is None and (updated or created):
@@ -104,14 +94,12 @@ class SPACETIME_OT_export_calibration(bpy.types.Operator, ExportHelper):
         self.filename_ext = {"TOML": ".toml", "YAML": ".yml", "XML": ".xml"}[self.file_format]
         return super().check(context)
 
+    @reports_errors
     def execute(self, context):
-        try:
-            cameras = [scene_io.camera_from_object(o, context.scene) for o in scene_io.scene_cameras(context.scene)]
-            if not cameras:
-                raise SpacetimeError("The scene has no cameras: Import Capture or Import Calibration (Capture panel) first")
-            write_calibration(self.filepath, cameras)
-        except (SpacetimeError, OSError) as exc:
-            return _fail(self, exc)
+        cameras = [scene_io.camera_from_object(o, context.scene) for o in scene_io.scene_cameras(context.scene)]
+        if not cameras:
+            raise SpacetimeError("The scene has no cameras: Import Capture or Import Calibration (Capture panel) first")
+        write_calibration(self.filepath, cameras)
         self.report({"INFO"}, f"Wrote {len(cameras)} cameras to {self.filepath}")
         return {"FINISHED"}
 
@@ -122,19 +110,16 @@ class SPACETIME_OT_check_capture(bpy.types.Operator):
     bl_idname = "spacetime.check_capture"
     bl_label = "Check Capture"
 
+    @reports_errors
     def execute(self, context):
         path = bpy.path.abspath(context.scene.spacetime.capture_path)
         wm = context.window_manager
+        capture = Capture.open(path)
+        wm.progress_begin(0, len(capture.frames) * len(capture.cameras))
         try:
-            capture = Capture.open(path)
-            total = len(capture.frames) * len(capture.cameras)
-            wm.progress_begin(0, total)
-            try:
-                seen = capture.validate(progress=lambda done, _total: wm.progress_update(done))
-            finally:
-                wm.progress_end()
-        except SpacetimeError as exc:
-            return _fail(self, exc)
+            seen = capture.validate(progress=lambda done, _total: wm.progress_update(done))
+        finally:
+            wm.progress_end()
         summary = ", ".join(f"player {pid}: {n} camera-frames" for pid, n in seen.items())
         self.report({"INFO"}, f"Capture OK: {len(capture.cameras)} cameras, {len(capture.frames)} frames; {summary}")
         return {"FINISHED"}
@@ -216,16 +201,14 @@ class SPACETIME_OT_flip_limbs(bpy.types.Operator):
             player = str(active[armature.PLAYER_PROP])
         return Path(bpy.path.abspath(path)), player
 
+    @reports_errors
     def execute(self, context):
         from ..core.results.edits import flip_in_result
 
         frame = context.scene.frame_current if self.frame < 0 else self.frame
-        try:
-            path, player = self._target(context)
-            backup = flip_in_result(path, player, frame,
-                                    arms=self.limbs in ("ARMS", "BOTH"), legs=self.limbs in ("LEGS", "BOTH"))
-        except SpacetimeError as exc:
-            return _fail(self, exc)
+        path, player = self._target(context)
+        backup = flip_in_result(path, player, frame,
+                                arms=self.limbs in ("ARMS", "BOTH"), legs=self.limbs in ("LEGS", "BOTH"))
         from . import armature
         from ..core.results.joints import read_joints
 

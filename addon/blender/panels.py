@@ -2,6 +2,7 @@
 import bpy
 
 from . import scene_io
+from .properties import panel_fields
 
 
 class SPACETIME_UL_players(bpy.types.UIList):
@@ -93,23 +94,15 @@ class SPACETIME_PT_estimate(_SidebarPanel, bpy.types.Panel):
         layout.operator("spacetime.load_result", icon="FILE_FOLDER")
         props = context.scene.spacetime
         box = layout.box()
-        box.label(text="Parameters")
-        row = box.row(align=True)
-        row.prop(props, "window")
-        row.prop(props, "hypotheses")
-        box.label(text="Consistency (eq. 2)")
-        col = box.column(align=True)
-        for a, b in (("c_t", "c_db"), ("c_motion", "c_heading")):
-            row = col.row(align=True)
-            row.prop(props, a)
-            row.prop(props, b)
-        box.label(text="Optimisation (eq. 4)")
-        col = box.column(align=True)
-        for a, b in (("w_s", "w_f"), ("w_db", "w_rot"), ("w_p", "w_l")):
-            row = col.row(align=True)
-            row.prop(props, a)
-            row.prop(props, b)
-        box.prop(props, "iterations")
+        for stage, title in (("initial", "Parameters"), ("consistency", "Consistency (eq. 2)"),
+                             ("optimise", "Optimisation (eq. 4)")):
+            box.label(text=title)
+            col = box.column(align=True)
+            names = [f.name for f, spec in panel_fields() if spec.stage == stage]
+            for pair in zip(names[::2], names[1::2] + [None]):  # two to a row
+                row = col.row(align=True)
+                for name in filter(None, pair):
+                    row.prop(props, name)
         row = box.row(align=True)
         row.operator("spacetime.load_weights", text="Load Weights", icon="FILE_FOLDER")
         row.operator("spacetime.save_weights", text="Save Weights", icon="FILE_TICK")

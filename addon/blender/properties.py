@@ -1,13 +1,78 @@
-"""Data the add-on keeps on the scene and on cameras (saved with the .blend)."""
+"""Data the add-on keeps on the scene and on cameras (saved with the .blend).
+
+The Estimate panel's parameters are generated from the fields of
+:class:`~addon.core.estimate.settings.EstimateSettings` marked for the panel: their defaults, ranges, help and the
+paper's values are the core's (:func:`estimate_properties`), and :func:`panel_settings` reads them back.
+"""
+from dataclasses import replace
+
 import bpy
 
-from ..core.estimate.consistency import ConsistencyWeights
-from ..core.estimate.optimise import OptimiseSettings
-from bpy.props import (CollectionProperty, FloatProperty, FloatVectorProperty, IntProperty,
+from ..core.capture.format import MAX_PLAYER_ID
+from ..core.estimate.settings import EstimateSettings, specs
+from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty,
                        PointerProperty, StringProperty)
 
 
-_C, _O = ConsistencyWeights(), OptimiseSettings()  # the defaults shown are the core's
+def panel_fields() -> list[tuple]:
+    """(field, Spec) of the EstimateSettings fields the Estimate panel shows, in order."""
+    return [(f, spec) for f, spec in specs() if spec.panel]
+
+
+def _round_to_odd(name: str):
+    """An update callback that moves an even value of ``name`` to the next odd one (down at the top of its range):
+    a property cannot hold only odd numbers by itself."""
+
+    def update(self, _context):
+        value = getattr(self, name)
+        if value % 2 == 0:
+            setattr(self, name, value + 1 if value + 1 <= type(self).bl_rna.properties[name].hard_max else value - 1)
+
+    return update
+
+
+def estimate_properties() -> dict:
+    """{name: bpy property} of the panel's fields of EstimateSettings, from their metadata."""
+    defaults = EstimateSettings()
+    out = {}
+    for f, spec in panel_fields():
+        default = getattr(defaults, f.name)
+        description = spec.help[0].upper() + spec.help[1:]
+        if spec.has_paper and spec.weight and "Table I" not in spec.help:
+            description += f"; Table I: {spec.paper:g}"
+        common = {"name": spec.panel, "description": description, "default": default}
+        if spec.kind == "int":
+            out[f.name] = IntProperty(min=int(spec.low), max=int(spec.high), **common,
+                                      **({"update": _round_to_odd(f.name), "step": 2} if spec.odd else {}))
+        elif spec.kind == "float":
+            out[f.name] = FloatProperty(min=spec.low, max=spec.high, **common)
+        elif spec.kind == "bool":
+            out[f.name] = BoolProperty(**common)
+        elif spec.kind == "choice":
+            out[f.name] = EnumProperty(items=[(c, c.capitalize(), "") for c in spec.choices], **common)
+        else:
+            raise TypeError(f"EstimateSettings.{f.name}: a {spec.kind} field has no panel property")
+    return out
+
+
+def panel_settings(props, **given) -> EstimateSettings:
+    """The EstimateSettings the panel shows (``given``: the fields it does not, e.g. the players and stages),
+    validated: an error names the panel's label and the range."""
+    labels = {f.name: spec.panel for f, spec in panel_fields()}
+    shown = {f.name: _typed(getattr(props, f.name), spec.kind) for f, spec in panel_fields()}
+    return replace(EstimateSettings(), **shown, **given).validate(name_of=lambda name: labels.get(name, name))
+
+
+def _typed(value, kind: str):
+    # Blender keeps floats in single precision: 7 significant digits give back the number set (0.05, not
+    # 0.0500000007), so that the panel fits with the numbers the command line fits with
+    return float(f"{value:.7g}") if kind == "float" else value
+
+
+def show_settings(props, settings: EstimateSettings) -> None:
+    """Put the panel's fields of ``settings`` on the panel."""
+    for f, _spec in panel_fields():
+        setattr(props, f.name, getattr(settings, f.name))
 
 
 class SpacetimeCameraProps(bpy.types.PropertyGroup):
@@ -27,8 +92,8 @@ class SpacetimeCameraProps(bpy.types.PropertyGroup):
 
 class SpacetimePlayer(bpy.types.PropertyGroup):
     # ``name`` comes with PropertyGroup
-    player_id: IntProperty(name="Id", min=1, max=65534, default=1, description="Player id in the capture")
-    mask_label: IntProperty(name="Mask label", min=1, max=65534, default=1,
+    player_id: IntProperty(name="Id", min=1, max=MAX_PLAYER_ID, default=1, description="Player id in the capture")
+    mask_label: IntProperty(name="Mask label", min=1, max=MAX_PLAYER_ID, default=1,
                             description="Pixel value of this player in the masks")
     color: FloatVectorProperty(name="Colour", subtype="COLOR", size=4, min=0.0, max=1.0, default=(0.9, 0.3, 0.2, 1.0))
 
@@ -47,27 +112,11 @@ class SpacetimeSceneProps(bpy.types.PropertyGroup):
     capture_path: StringProperty(name="Capture", subtype="DIR_PATH", description="Capture folder (capture.json, masks/, footage/)")
     database_path: StringProperty(name="Database", subtype="DIR_PATH",
                                   description="Pose database folder (.stpdb); empty: the default database of the add-on")
-    window: IntProperty(name="Window", default=5, min=1, max=15,
-                        description="Frames in the space-time window of eq. 1 (1: the single-frame match of Germann et al. 2010)")
-    hypotheses: IntProperty(name="Hypotheses", default=2, min=1, max=6, description="Database hypotheses kept per camera")
-    # eq. 2 (consistency) and eq. 4 (optimisation): the shipped weights by default; Load Weights sets a file's or Table I
-    c_t: FloatProperty(name="E_t", default=_C.t, min=0.0, description="Eq. 2: triangulation error of the chosen combination")
-    c_db: FloatProperty(name="E_DB", default=_C.db, min=0.0, description="Eq. 2: database prior (eq. 3)")
-    c_motion: FloatProperty(name="Motion", default=_C.motion, min=0.0, description="Eq. 2: motion between frames")
-    c_heading: FloatProperty(name="Heading", default=_C.heading, min=0.0,
-                             description="Eq. 2: a moving player faces where he goes")
-    w_s: FloatProperty(name="w_s", default=_O.w_s, min=0.0, description="Eq. 4: silhouette distance term (eq. 5); Table I: 9")
-    w_f: FloatProperty(name="w_f", default=_O.w_f, min=0.0, description="Eq. 4: silhouette filling term (eq. 6); Table I: 15")
-    w_db: FloatProperty(name="w_DB", default=_O.w_db, min=0.0, description="Eq. 4: database prior (eq. 3); Table I: 0.05")
-    w_rot: FloatProperty(name="w_rot", default=_O.w_rot, min=0.0, description="Eq. 4: angle smoothness (eq. 7); Table I: 0.1")
-    w_p: FloatProperty(name="w_p", default=_O.w_p, min=0.0, description="Eq. 4: root position smoothness (eq. 8); Table I: 1")
-    w_l: FloatProperty(name="w_l", default=_O.w_l, min=0.0, description="Eq. 4: bone length constancy (eq. 9); Table I: 1")
-    iterations: IntProperty(name="Iterations", default=_O.iterations, min=0, max=100,
-                            description="Levenberg-Marquardt iterations of the optimisation over the whole sequence")
+    # the Estimate panel's parameters (window, weights, iterations...) are added below, from EstimateSettings
     result_path: StringProperty(name="Result", subtype="FILE_PATH", description="result.json of the fitted players")
-    show_overlay: bpy.props.BoolProperty(name="Skeleton Overlay", default=True,
-                                         description="Draw the result's skeletons in the viewport at the current frame "
-                                                     "(look through a camera to see them over its footage)")
+    show_overlay: BoolProperty(name="Skeleton Overlay", default=True,
+                               description="Draw the result's skeletons in the viewport at the current frame "
+                                           "(look through a camera to see them over its footage)")
     players: CollectionProperty(type=SpacetimePlayer)
     active_player: IntProperty(name="Active player", default=0)
     # Retarget (Export section)
@@ -78,15 +127,17 @@ class SpacetimeSceneProps(bpy.types.PropertyGroup):
     retarget_map: CollectionProperty(type=SpacetimeBonePair)
     retarget_map_active: IntProperty(name="Active bone pair", default=0)
     retarget_map_for: StringProperty(name="Map for", description="The armature the bone map was found for")
-    retarget_in_place: bpy.props.BoolProperty(name="In Place", default=False,
-                                              description="No horizontal root motion (the character stays put)")
-    retarget_foot_lock: bpy.props.BoolProperty(name="Foot Lock", default=True,
-                                               description="Pin the feet where the fit shows them planted (no sliding)")
-    retarget_feet_on_floor: bpy.props.BoolProperty(name="Feet on Floor", default=True,
-                                                   description="Offset the motion so that planted feet touch z = 0")
+    retarget_in_place: BoolProperty(name="In Place", default=False,
+                                    description="No horizontal root motion (the character stays put)")
+    retarget_foot_lock: BoolProperty(name="Foot Lock", default=True,
+                                     description="Pin the feet where the fit shows them planted (no sliding)")
+    retarget_feet_on_floor: BoolProperty(name="Feet on Floor", default=True,
+                                         description="Offset the motion so that planted feet touch z = 0")
     retarget_contact_speed: FloatProperty(name="Contact Speed", default=0.15, min=0.01, max=2.0, unit="VELOCITY",
                                           description="An ankle slower than this (m/s) near its lowest is planted")
 
+
+SpacetimeSceneProps.__annotations__.update(estimate_properties())  # read when the class registers
 
 CLASSES = (SpacetimeCameraProps, SpacetimePlayer, SpacetimeBonePair, SpacetimeSceneProps)
 

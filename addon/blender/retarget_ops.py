@@ -18,6 +18,7 @@ from mathutils import Matrix
 
 from ..core.results import retarget as rt
 from ..core.errors import SpacetimeError
+from .modal import reports_errors
 
 ACTION_PROP = "spacetime_retarget"
 
@@ -218,11 +219,6 @@ def export_rig(obj, path: Path, fmt: str) -> None:
             raise SpacetimeError(f"the {fmt} export of {obj.name} failed")
 
 
-def _fail(op, exc):
-    op.report({"ERROR"}, str(exc))
-    return {"CANCELLED"}
-
-
 def _armature(name):
     obj = bpy.data.objects.get(name) if name else None
     return obj if obj is not None and obj.type == "ARMATURE" else None
@@ -238,28 +234,26 @@ class SPACETIME_OT_retarget(bpy.types.Operator):
     source: StringProperty(name="Fitted player", description="The fitted player armature (default: the panel's)")
     target: StringProperty(name="Target", description="The armature to key (default: the panel's)")
 
+    @reports_errors
     def execute(self, context):
         from .armature import PLAYER_PROP
 
         props = context.scene.spacetime
         src = _armature(self.source or (props.retarget_source.name if props.retarget_source else ""))
         tgt = _armature(self.target or (props.retarget_target.name if props.retarget_target else ""))
-        try:
-            if src is None or src.get(PLAYER_PROP) is None:
-                raise SpacetimeError("choose a fitted player armature as the source")
-            if tgt is None or tgt == src:
-                raise SpacetimeError("choose the target armature (another armature in the scene)")
-            bone_map = map_from_props(props) if props.retarget_map_for == tgt.name else {}
-            if not bone_map:
-                bone_map = auto_map(tgt)
-                fill_map_props(props, bone_map)
-                props.retarget_map_for = tgt.name
-            frames, positions = fitted_motion(src)
-            fps = context.scene.render.fps / context.scene.render.fps_base
-            action = retarget(context.scene, tgt, positions, frames, fps, bone_map, settings_from(props),
-                              f"{src.name} -> {tgt.name}")
-        except SpacetimeError as exc:
-            return _fail(self, exc)
+        if src is None or src.get(PLAYER_PROP) is None:
+            raise SpacetimeError("choose a fitted player armature as the source")
+        if tgt is None or tgt == src:
+            raise SpacetimeError("choose the target armature (another armature in the scene)")
+        bone_map = map_from_props(props) if props.retarget_map_for == tgt.name else {}
+        if not bone_map:
+            bone_map = auto_map(tgt)
+            fill_map_props(props, bone_map)
+            props.retarget_map_for = tgt.name
+        frames, positions = fitted_motion(src)
+        fps = context.scene.render.fps / context.scene.render.fps_base
+        action = retarget(context.scene, tgt, positions, frames, fps, bone_map, settings_from(props),
+                          f"{src.name} -> {tgt.name}")
         self.report({"INFO"}, f"Keyed {action.name} on {tgt.name} ({len(frames)} frames)")
         return {"FINISHED"}
 
@@ -271,11 +265,12 @@ class SPACETIME_OT_retarget_find_map(bpy.types.Operator):
     bl_label = "Find Bone Map"
     bl_options = {"REGISTER", "UNDO"}
 
+    @reports_errors
     def execute(self, context):
         props = context.scene.spacetime
         tgt = props.retarget_target
         if tgt is None or tgt.type != "ARMATURE":
-            return _fail(self, SpacetimeError("choose the target armature first"))
+            raise SpacetimeError("choose the target armature first")
         bone_map = auto_map(tgt)
         fill_map_props(props, bone_map)
         props.retarget_map_for = tgt.name
@@ -293,11 +288,9 @@ class SPACETIME_OT_retarget_save_map(bpy.types.Operator, ExportHelper):
     filename_ext = ".json"
     filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
 
+    @reports_errors
     def execute(self, context):
-        try:
-            rt.write_map(bpy.path.abspath(self.filepath), map_from_props(context.scene.spacetime))
-        except (SpacetimeError, OSError) as exc:
-            return _fail(self, exc)
+        rt.write_map(bpy.path.abspath(self.filepath), map_from_props(context.scene.spacetime))
         return {"FINISHED"}
 
 
@@ -308,12 +301,10 @@ class SPACETIME_OT_retarget_load_map(bpy.types.Operator, ImportHelper):
     bl_label = "Load Bone Map"
     filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
 
+    @reports_errors
     def execute(self, context):
         props = context.scene.spacetime
-        try:
-            bone_map = rt.read_map(bpy.path.abspath(self.filepath))
-        except SpacetimeError as exc:
-            return _fail(self, exc)
+        bone_map = rt.read_map(bpy.path.abspath(self.filepath))
         fill_map_props(props, bone_map)
         props.retarget_map_for = props.retarget_target.name if props.retarget_target else ""
         return {"FINISHED"}

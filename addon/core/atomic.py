@@ -93,7 +93,7 @@ def read_json(path: str | os.PathLike, error: type[Exception], problem: str = "i
     path = Path(path)
     try:
         return json.loads(path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (UnicodeDecodeError, ValueError) as exc:  # ValueError: JSONDecodeError, or an integer of 4,301+ digits
         raise error(f"{path} {problem}: {exc}") from None
     except RecursionError:
         raise error(f"{path} {problem}: nested too deeply") from None

@@ -41,9 +41,12 @@ def _matrix_to_rodrigues(R) -> np.ndarray:
 
 
 def _camera(name, width, height, K, dist, R, t, where) -> Camera:
-    data = {"name": str(name), "width": int(round(float(width))), "height": int(round(float(height))),
-            "K": np.asarray(K, dtype=np.float64).tolist(), "dist": np.asarray(dist, dtype=np.float64).ravel().tolist(),
-            "R": np.asarray(R, dtype=np.float64).tolist(), "t": np.asarray(t, dtype=np.float64).ravel().tolist()}
+    try:
+        data = {"name": str(name), "width": int(round(float(width))), "height": int(round(float(height))),
+                "K": np.asarray(K, dtype=np.float64).tolist(), "dist": np.asarray(dist, dtype=np.float64).ravel().tolist(),
+                "R": np.asarray(R, dtype=np.float64).tolist(), "t": np.asarray(t, dtype=np.float64).ravel().tolist()}
+    except (TypeError, ValueError, OverflowError) as exc:  # OverflowError: an infinite size, a 400-digit integer
+        raise CaptureError(f"{where}: the image size, matrix and distortions must be finite numbers ({exc})") from None
     return Camera.from_dict(data, where=where)
 
 
@@ -72,7 +75,7 @@ def read_toml(path: str | os.PathLike, units_to_metres: float = 1.0) -> list[Cam
             width, height = table["size"]
             R = _rodrigues_to_matrix(table["rotation"])
             t = np.asarray(table["translation"], dtype=np.float64) * units_to_metres
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:
             raise CaptureError(f"{where}: malformed size, rotation or translation ({exc})") from None
         cameras.append(_camera(table.get("name", key), width, height, table["matrix"],
                                table.get("distortions", [0.0] * 4), R, t, where))

@@ -24,6 +24,17 @@ MAX_IMAGE_SIDE = 32768  # pixels
 FOCAL_RANGE_PX = (1.0, 1e6)
 MAX_CAMERA_DISTANCE_M = 10_000.0  # from the world origin: a stadium fits in a few hundred metres
 MAX_DISTORTION = 1e3
+# What a lens and a sensor give, beyond the overflow guards above: a 2x anamorphic squeeze is the widest pixel
+# aspect in use (fy = 1 px is a typo); sensor pixels are not sheared (a skew of 0.1 fx shears them by 6 degrees);
+# 1 degree is a 2,000 mm lens on a 35 mm sensor, where a player filling a 1080-px-high frame is 200 m away, and a
+# pinhole (non-fisheye) lens model stops well short of 180 degrees.
+MAX_PIXEL_ASPECT = 3.0
+MAX_SKEW = 0.1
+FIELD_OF_VIEW_DEG = (1.0, 170.0)
+# A lens the polynomial model describes shows the image's corner within a factor of 2 of where a pinhole would
+# (even a fisheye's 130-degree view is within 0.5); beyond that the coefficients are in the wrong units or order.
+MAX_DISTORTION_RATIO = 2.0
+_LENS_GRID = 17  # pixels per image side where the lens is checked to be invertible
 
 
 @dataclass
@@ -67,7 +78,7 @@ class Camera:
             t = np.asarray(data["t"], dtype=np.float64)
             dist = np.asarray(data.get("dist", [0.0] * 5), dtype=np.float64).ravel()
             width, height = data["width"], data["height"]
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:  # OverflowError: an integer too large for a float
             raise CaptureError(f"{where}: K, R, t and dist must be numbers ({exc})") from None
         if not (isinstance(width, int) and isinstance(height, int)) or isinstance(width, bool) or isinstance(height, bool) \
                 or not (0 < width <= MAX_IMAGE_SIDE and 0 < height <= MAX_IMAGE_SIDE):
@@ -93,11 +104,26 @@ class Camera:
                                f"cx {K[0, 2]:g}, cy {K[1, 2]:g})")
         if np.abs(dist).max(initial=0.0) > MAX_DISTORTION:
             raise CaptureError(f"{where}: distortion coefficients beyond +-{MAX_DISTORTION:g} are not a lens's: {dist.tolist()}")
+        aspect = K[0, 0] / K[1, 1]
+        if not 1.0 / MAX_PIXEL_ASPECT <= aspect <= MAX_PIXEL_ASPECT:
+            raise CaptureError(f"{where}: K is not a camera's: fx / fy = {aspect:.3g} (fx {K[0, 0]:g}, fy {K[1, 1]:g}), "
+                               f"pixels are at most {MAX_PIXEL_ASPECT:g} times wider than high or high than wide")
+        if abs(K[0, 1]) > MAX_SKEW * K[0, 0]:
+            raise CaptureError(f"{where}: K is not a camera's: the skew K[0][1] = {K[0, 1]:g} is more than "
+                               f"{MAX_SKEW:g} fx ({K[0, 0]:g}): sensor pixels are not sheared (skew is 0 or nearly)")
+        camera = cls(name, width, height, K, dist[:5], R, t)
+        camera.check_lens(where)
+        fov = camera.field_of_view_deg()
+        lo, hi = FIELD_OF_VIEW_DEG
+        if not lo <= max(fov) <= hi:
+            raise CaptureError(f"{where}: the image spans {fov[0]:.3g} x {fov[1]:.3g} degrees (fx {K[0, 0]:g}, fy "
+                               f"{K[1, 1]:g} px for {width}x{height}): lenses give {lo:g} to {hi:g} degrees; "
+                               f"are K and width/height in the same pixels?")
         distance = float(np.linalg.norm(R.T @ t))
         if distance > MAX_CAMERA_DISTANCE_M:
             raise CaptureError(f"{where}: the camera is {distance:.3g} m from the world origin (more than "
                                f"{MAX_CAMERA_DISTANCE_M:g} m): is t in millimetres? t must be in metres")
-        return cls(name, width, height, K, dist[:5], R, t)
+        return camera
 
     def to_dict(self) -> dict:
         return {
@@ -170,20 +196,23 @@ class Camera:
             return xy_distorted
         target = np.asarray(xy_distorted, dtype=np.float64)
         xy = target.copy()
-        h = 1e-7
         for _ in range(iterations):
             residual = self.distort(xy) - target
             if np.max(np.abs(residual), initial=0.0) < 1e-14:
                 break
-            # 2x2 Jacobian by finite differences (cheap, and exact enough for a smooth polynomial)
-            dx = (self.distort(xy + [h, 0.0]) - self.distort(xy)) / h
-            dy = (self.distort(xy + [0.0, h]) - self.distort(xy)) / h
-            det = dx[..., 0] * dy[..., 1] - dy[..., 0] * dx[..., 1]
+            dx, dy, det = self._distortion_jacobian(xy)
             det = np.where(np.abs(det) > 1e-12, det, 1e-12)
             step_x = (dy[..., 1] * residual[..., 0] - dy[..., 0] * residual[..., 1]) / det
             step_y = (-dx[..., 1] * residual[..., 0] + dx[..., 0] * residual[..., 1]) / det
             xy = xy - np.stack([step_x, step_y], axis=-1)
         return xy
+
+    def _distortion_jacobian(self, xy: np.ndarray, h: float = 1e-7):
+        """The columns d distort / dx and d distort / dy (..., 2) at normalised points xy (..., 2), and their
+        determinant (...): by finite differences, cheap and exact enough for a smooth polynomial."""
+        dx = (self.distort(xy + [h, 0.0]) - self.distort(xy)) / h
+        dy = (self.distort(xy + [0.0, h]) - self.distort(xy)) / h
+        return dx, dy, dx[..., 0] * dy[..., 1] - dy[..., 0] * dx[..., 1]
 
     def without_distortion(self) -> "Camera":
         """The same camera with a pinhole lens: it sees at :meth:`undistorted_pixels` what this one shows."""
@@ -212,9 +241,53 @@ class Camera:
         world /= np.linalg.norm(world, axis=-1, keepdims=True)
         return self.centre, world
 
-    def projection_matrix(self) -> np.ndarray:
-        """The 3x4 matrix K [R | t] (no distortion)."""
-        return self.K @ np.hstack([self.R, self.t[:, None]])
+    def field_of_view_deg(self) -> tuple[float, float]:
+        """The angles (degrees) between the rays through the left and right, and the top and bottom image edges,
+        lens distortion included."""
+        cx, cy = self.K[0, 2], self.K[1, 2]
+        edges = np.array([[-0.5, cy], [self.width - 0.5, cy], [cx, -0.5], [cx, self.height - 0.5]])
+        xy = self.undistort(self.pixels_to_normalised(edges))
+        rays = np.concatenate([xy, np.ones((4, 1))], axis=1)
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        return tuple(float(np.degrees(np.arccos(np.clip(rays[a] @ rays[b], -1.0, 1.0)))) for a, b in ((0, 1), (2, 3)))
+
+    def check_lens(self, where: str) -> None:
+        """The lens distortion must map the scene onto the image one to one, as a lens does: a fold (a radius
+        where the distortion turns back, or a point where the map's Jacobian changes sign) would show one scene
+        point at two pixels, and :meth:`rays` could not undo it."""
+        if not self.has_distortion:
+            return
+        k1, k2, _p1, _p2, k3 = self.dist[:5]
+        corners = np.array([[-0.5, -0.5], [self.width - 0.5, -0.5], [-0.5, self.height - 0.5],
+                            [self.width - 0.5, self.height - 0.5]])
+        reach = float(np.linalg.norm(self.pixels_to_normalised(corners), axis=1).max())
+        # the radial part, r (1 + k1 r^2 + k2 r^4 + k3 r^6), must grow from the centre out to the farthest corner;
+        # it may reach it no farther out than the widest field of view allows
+        r = np.linspace(0.0, np.tan(np.radians(FIELD_OF_VIEW_DEG[1] / 2.0)), 20001)
+        r2 = r * r
+        radius = r * (1 + r2 * (k1 + r2 * (k2 + r2 * k3)))
+        slope = 1 + r2 * (3 * k1 + r2 * (5 * k2 + r2 * 7 * k3))
+        inside = np.flatnonzero(radius >= reach)
+        end = inside[0] if len(inside) else len(r)
+        if end == len(r) or np.any(slope[:end + 1] <= 0):
+            raise CaptureError(f"{where}: the lens distortion {np.round(self.dist, 6).tolist()} folds the "
+                               f"{self.width}x{self.height} image (it turns back before the image's corners): "
+                               f"not a lens's; are the coefficients in OpenCV's order (k1, k2, p1, p2, k3)?")
+        ratio = reach / max(r[end], 1e-12)
+        if not 1.0 / MAX_DISTORTION_RATIO <= ratio <= MAX_DISTORTION_RATIO:
+            raise CaptureError(f"{where}: the lens distortion {np.round(self.dist, 6).tolist()} shows the image's "
+                               f"corner at {ratio:.3g} times the radius a pinhole would: lenses stay within "
+                               f"{1.0 / MAX_DISTORTION_RATIO:g} to {MAX_DISTORTION_RATIO:g}")
+        u, v = np.meshgrid(np.linspace(-0.5, self.width - 0.5, _LENS_GRID), np.linspace(-0.5, self.height - 0.5, _LENS_GRID))
+        target = self.pixels_to_normalised(np.stack([u.ravel(), v.ravel()], axis=-1))
+        with np.errstate(all="ignore"):  # a Newton that runs away is what this looks for
+            xy = self.undistort(target, iterations=50)
+            _dx, _dy, det = self._distortion_jacobian(xy)
+            miss = np.abs(self.normalised_to_pixels(self.distort(xy)) - self.normalised_to_pixels(target)).max()
+        if not (np.all(np.isfinite(xy)) and miss < 1e-3 and np.all(det > 0)):  # NaN fails each comparison
+            raise CaptureError(f"{where}: the lens distortion {np.round(self.dist, 6).tolist()} folds the "
+                               f"{self.width}x{self.height} image (no pixel-to-ray map undoes it): not a lens's; "
+                               f"the tangential coefficients p1, p2 of real lenses are a few thousandths")
 
     def looks_at(self, points: np.ndarray) -> np.ndarray:
         """Boolean (...) of points in front of the camera and inside the image."""

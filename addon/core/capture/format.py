@@ -9,14 +9,15 @@ from __future__ import annotations
 import json
 import math
 import os
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable
 
 import numpy as np
 
 from .. import atomic
-from .camera import Camera
+from .camera import MAX_IMAGE_SIDE, Camera
 from ..errors import CaptureError
 
 # FFmpeg would print its own complaints about a damaged video on stderr, beside the one-line error we raise;
@@ -25,6 +26,7 @@ os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
 CAPTURE_FORMAT = "spacetime-capture/1"
 UNKNOWN_LABEL = 65535  # masks are returned as uint16 with "unknown foreground" normalised to this
+MAX_PLAYER_ID = UNKNOWN_LABEL - 1  # player ids are the other non-zero labels of a 16-bit mask
 FRAME_DIGITS = 6
 # Bounds on what a capture can hold. A 90-minute match at 60 fps is 324,000 frames; a frame number of 1e9 or a
 # million-pixel-wide camera is a typo or an attack, and would otherwise hang the checks or exhaust memory.
@@ -32,6 +34,22 @@ MAX_FRAMES = 2_000_000
 MAX_FRAME_NUMBER = 10 ** 9
 FPS_RANGE = (1.0, 1000.0)
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _as_float(value) -> float | None:
+    """A JSON number as a float; None for anything else, an integer too large for a float (10^400) included."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    try:
+        return float(value)
+    except OverflowError:
+        return None
+
+
+def _shortened(value, limit: int = 40) -> str:
+    """A JSON value for an error message, cut to its first ``limit`` characters."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
 
 def frame_name(frame: int) -> str:
@@ -48,14 +66,33 @@ class Player:
         return {**self.extra, "id": self.id, "name": self.name}
 
 
-def _load_png(path: Path, flags) -> np.ndarray | None:
+def _png_size(head: bytes) -> tuple[int, int] | None:
+    """(height, width) that a PNG's header (its first 24 bytes) claims; None for data that is not a PNG."""
+    if len(head) < 24 or head[:8] != PNG_SIGNATURE or head[12:16] != b"IHDR":
+        return None
+    width, height = struct.unpack(">II", head[16:24])
+    return height, width
+
+
+def _load_png(path: Path, flags, expected_shape: tuple[int, int] | None, what: str) -> np.ndarray | None:
+    """The decoded image, or None for an empty or undecodable file. A PNG whose header claims another size than
+    ``expected_shape`` (or an image beyond MAX_IMAGE_SIDE) is refused before decoding: a header claiming a huge
+    image would otherwise have OpenCV allocate it, or fail an assertion. ``what`` names the file in that error."""
     import cv2  # imported here: the rest of the core does not need OpenCV
 
     cv2.setLogLevel(2)  # errors only: a damaged PNG is reported once, by us, not also as an OpenCV warning
     data = np.fromfile(str(path), dtype=np.uint8)  # also handles non-ASCII paths
     if data.size == 0:
         return None
-    return cv2.imdecode(data, flags)
+    size = _png_size(data[:24].tobytes())
+    if size is not None and (size != tuple(expected_shape or size) or max(size) > MAX_IMAGE_SIDE):
+        expected = f", the camera is {expected_shape[1]}x{expected_shape[0]}" if expected_shape else \
+            f", more than {MAX_IMAGE_SIDE} pixels a side"
+        raise CaptureError(f"{what} {path} is {size[1]}x{size[0]}{expected}")
+    try:
+        return cv2.imdecode(data, flags)
+    except cv2.error:  # a header OpenCV's decoders refuse (beyond their pixel limit): a damaged file
+        return None
 
 
 def read_label_png(path: Path, expected_shape: tuple[int, int] | None = None, where: str = "") -> np.ndarray:
@@ -74,7 +111,7 @@ def read_label_png(path: Path, expected_shape: tuple[int, int] | None = None, wh
         raise CaptureError(f"{where}mask {path} is a {bit_depth}-bit PNG: label masks must be 8- or 16-bit")
     if colour_type == 3:
         raise CaptureError(f"{where}mask {path} is a palette PNG: label masks must be greyscale, one label per pixel")
-    labels = _load_png(path, cv2.IMREAD_UNCHANGED)
+    labels = _load_png(path, cv2.IMREAD_UNCHANGED, expected_shape, f"{where}mask")
     if labels is None:
         raise CaptureError(f"{where}cannot read mask {path} (a damaged PNG?)")
     if labels.ndim != 2:
@@ -86,9 +123,6 @@ def read_label_png(path: Path, expected_shape: tuple[int, int] | None = None, wh
         out = labels
     else:
         raise CaptureError(f"{where}mask {path} must be 8- or 16-bit, it is {labels.dtype}")
-    if expected_shape is not None and out.shape != tuple(expected_shape):
-        raise CaptureError(f"{where}mask {path} is {out.shape[1]}x{out.shape[0]}, "
-                           f"the camera is {expected_shape[1]}x{expected_shape[0]}")
     return out
 
 
@@ -182,10 +216,10 @@ class Capture:
         for key in ("fps", "frame_start", "frame_end", "cameras"):
             if key not in data:
                 raise CaptureError(f"{where}: missing {key!r}")
-        fps = data["fps"]
-        if not isinstance(fps, (int, float)) or isinstance(fps, bool) or not math.isfinite(fps) \
-                or not FPS_RANGE[0] <= fps <= FPS_RANGE[1]:
-            raise CaptureError(f"{where}: fps must be a number from {FPS_RANGE[0]:g} to {FPS_RANGE[1]:g}, got {fps!r}")
+        fps = _as_float(data["fps"])
+        if fps is None or not math.isfinite(fps) or not FPS_RANGE[0] <= fps <= FPS_RANGE[1]:
+            raise CaptureError(f"{where}: fps must be a number from {FPS_RANGE[0]:g} to {FPS_RANGE[1]:g}, "
+                               f"got {_shortened(data['fps'])}")
         start, end = data["frame_start"], data["frame_end"]
         if not all(isinstance(v, int) and not isinstance(v, bool) for v in (start, end)):
             raise CaptureError(f"{where}: frame_start and frame_end must be integers")
@@ -208,14 +242,19 @@ class Capture:
         dupes = sorted({n for n in names if names.count(n) > 1})
         if dupes:
             raise CaptureError(f"{where}: camera names must be unique, repeated: {', '.join(dupes)}")
+        for cam in cameras:  # the players stand on the pitch, Z = 0: a camera under it cannot see them
+            if cam.centre[2] <= 0:
+                raise CaptureError(f"{where}: camera {cam.name!r} is at height {cam.centre[2]:.3g} m, not above the "
+                                   f"pitch (Z = 0, Z up): is R transposed, or t the camera's position? "
+                                   f"(t = -R @ position)")
         players = []
         if not isinstance(data.get("players", []), list):
             raise CaptureError(f"{where}: 'players' must be a list of {{\"id\": ..., \"name\": ...}} objects")
         for i, p in enumerate(data.get("players", [])):
             if not isinstance(p, dict) or not isinstance(p.get("id"), int) or isinstance(p.get("id"), bool):
                 raise CaptureError(f"{where}: player {i} needs an integer 'id'")
-            if not 1 <= p["id"] < UNKNOWN_LABEL:
-                raise CaptureError(f"{where}: player id {p['id']} must be between 1 and {UNKNOWN_LABEL - 1}")
+            if not 1 <= p["id"] <= MAX_PLAYER_ID:
+                raise CaptureError(f"{where}: player id {p['id']} must be between 1 and {MAX_PLAYER_ID}")
             extra = {k: v for k, v in p.items() if k not in ("id", "name")}
             players.append(Player(p["id"], str(p.get("name", f"player_{p['id']}")), extra))
         ids = [p.id for p in players]
@@ -306,10 +345,6 @@ class Capture:
         cam = self.camera(camera)
         return read_label_png(self.mask_path(camera, frame), (cam.height, cam.width), where=f"camera {camera!r}: ")
 
-    def read_masks(self, camera: str, frames: Iterable[int]) -> np.ndarray:
-        """A window of label images (F, H, W)."""
-        return np.stack([self.read_mask(camera, f) for f in frames])
-
     def footage_kind(self, camera: str) -> str | None:
         """'video', 'images' or None (no colour footage for that camera)."""
         base = self.root / "footage"
@@ -325,20 +360,28 @@ class Capture:
         kind = self.footage_kind(camera)
         if kind is None:
             return None
+        cam = self.camera(camera)
         if kind == "images":
             import cv2
 
             path = self.root / "footage" / camera / frame_name(frame)
             if not path.is_file():
                 return None
-            image = _load_png(path, cv2.IMREAD_COLOR)
+            image = _load_png(path, cv2.IMREAD_COLOR, (cam.height, cam.width), f"camera {camera!r}: footage image")
             if image is None:
                 raise CaptureError(f"camera {camera!r}: cannot read footage image {path}")
-            return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-        reader = self._videos.get(camera)
-        if reader is None:
-            reader = self._videos[camera] = _VideoReader(self.root / "footage" / f"{camera}.mp4")
-        return reader.read(frame - self.frame_start)
+            rgb = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+        else:
+            reader = self._videos.get(camera)
+            if reader is None:
+                reader = self._videos[camera] = _VideoReader(self.root / "footage" / f"{camera}.mp4")
+            path, rgb = reader.path, reader.read(frame - self.frame_start)
+            if rgb is None:
+                return None
+        if rgb.shape[:2] != (cam.height, cam.width):  # the masks, the cameras and the crops assume the full frame
+            raise CaptureError(f"camera {camera!r}: footage {path} is {rgb.shape[1]}x{rgb.shape[0]}, the camera is "
+                               f"{cam.width}x{cam.height}")
+        return rgb
 
     def close(self) -> None:
         for reader in self._videos.values():

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import atomic
-from .format import UNKNOWN_LABEL, Capture, Player
+from .format import MAX_PLAYER_ID, UNKNOWN_LABEL, Capture, Player
 from ..errors import SpacetimeError
 
 
@@ -23,7 +23,6 @@ def relabel(capture: Capture, source: int, target: int, frames=None, cameras=Non
     Returns {"changed": number of mask files rewritten, "players": the ids whose silhouettes changed,
     "backup": the history folder, "removed": True when ``source`` no longer appears anywhere}.
     """
-    top = UNKNOWN_LABEL
     # unknown foreground (255 in an 8-bit mask, 65535 in a 16-bit one) as a source: merged silhouettes, or a player
     # the tracker could not name, given to a player by hand
     # (255 stays a player's id in a capture whose 16-bit masks have a player 255)
@@ -34,8 +33,8 @@ def relabel(capture: Capture, source: int, target: int, frames=None, cameras=Non
     for name, value in (("--from", source), ("--to", target)):
         if unknown and name == "--from":
             continue
-        if not isinstance(value, (int, np.integer)) or not 1 <= value < top:
-            raise SpacetimeError(f"{name} must be a player id from 1 to 65534"
+        if not isinstance(value, (int, np.integer)) or not 1 <= value <= MAX_PLAYER_ID:
+            raise SpacetimeError(f"{name} must be a player id from 1 to {MAX_PLAYER_ID}"
                                  + (" (or 255, unknown foreground)" if name == "--from" else "") + f", not {value!r}")
     if source == target or (unknown and target == 255):
         raise SpacetimeError(f"--from and --to are both {target}: nothing to change")

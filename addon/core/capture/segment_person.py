@@ -59,7 +59,7 @@ def load_mediapipe(solution: str = "pose"):
 def _muted(make):
     import sys
 
-    from ...blender_env import fd_muted
+    from ..quiet import fd_muted
 
     with fd_muted(sys.stderr):  # absl and TensorFlow Lite announce themselves from C++ at the first frame
         return make()

@@ -270,7 +270,6 @@ def load_clip(path: str | Path, fps: float = 25.0, restore_thorax: bool = True, 
     names, unit = _naming(bvh)
     local, root = resample(bvh, fps, start_time=start_time)
     n = len(root)
-    src_pos = bvh.global_positions(local, root)  # (n, Jsrc, 3), file axes and units
     src_mats = local.as_matrix().reshape(n, len(bvh.joints), 3, 3)
     src_glob = np.empty_like(src_mats)
     for k in range(len(bvh.joints)):

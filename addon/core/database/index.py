@@ -19,6 +19,7 @@ import numpy as np
 from .silhouette import GRID_CELLS, unpack
 
 COMPONENTS = 64
+INDEX_MIN_ENTRIES = 60000  # below this the exhaustive scan is fast enough (about 2 ms per camera-frame)
 INDEX_ARRAYS = ("index_mean", "index_basis", "index_coords", "index_centroids", "index_order", "index_offsets",
                 "index_position")
 
@@ -151,18 +152,3 @@ class SilhouetteIndex:
         return np.where(pos >= 0, d, np.inf)
 
 
-INDEX_MIN_ENTRIES = 60000  # below this the exhaustive scan is fast enough (about 2 ms per camera-frame)
-
-
-def index_database(path, log=print):
-    """Add an index to a database folder that has none (databases the builder makes above INDEX_MIN_ENTRIES have one)."""
-    from .format import PoseDatabase, save_database
-
-    db = PoseDatabase.load(path)
-    arrays = {k: np.array(v) for k, v in db.arrays.items() if k not in INDEX_ARRAYS}
-    arrays.update(build_index(arrays["bits"]))
-    header = {k: v for k, v in db.header.items() if k not in ("arrays", "counts", "format", "version", "grid")}
-    del db
-    out = save_database(path, header, arrays)
-    log(f"{path}: indexed {out.n_entries} entries in {len(out.arrays['index_centroids'])} clusters")
-    return out

@@ -16,7 +16,6 @@ import numpy as np
 GRID_H, GRID_W = 40, 32
 GRID_CELLS = GRID_H * GRID_W
 PACKED_BYTES = GRID_CELLS // 8
-POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)  # numpy 1.26 has no bitwise_count
 
 
 @dataclass
@@ -31,10 +30,6 @@ class GridFit:
 
     def image_to_grid(self, uv: np.ndarray) -> np.ndarray:
         return (np.asarray(uv) + 0.5 - self.origin) / self.scale
-
-    @property
-    def height_px(self) -> float:
-        return float(self.scale[1] * GRID_H)
 
 
 def bounding_box(mask: np.ndarray) -> tuple[int, int, int, int] | None:
@@ -92,8 +87,3 @@ def unpack(bits: np.ndarray) -> np.ndarray:
     """(..., 160) uint8 -> (..., 40, 32) bool."""
     bits = np.asarray(bits, dtype=np.uint8)
     return np.unpackbits(bits, axis=-1).reshape(bits.shape[:-1] + (GRID_H, GRID_W)).astype(bool)
-
-
-def popcount(bits: np.ndarray) -> np.ndarray:
-    """Number of set bits over the last axis of a uint8 array."""
-    return POPCOUNT[bits].sum(axis=-1, dtype=np.int32)

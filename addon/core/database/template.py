@@ -42,6 +42,15 @@ def template_from_database(db) -> Template:
                     np.zeros(len(heads)), np.zeros(len(heads), bool))
 
 
+def template_arrays(template: Template) -> dict:
+    """The arrays a pose database stores of its template (what :func:`template_from_database` reads back), and the
+    template's capture-format segment lengths at rest."""
+    rest = template_joints(template, np.tile(np.eye(3), (1, len(template.heads), 1, 1)), template.heads[None])
+    return {"template_vertices": template.vertices.astype(np.float32), "template_triangles": template.triangles,
+            "template_weights": template.weights, "template_heads": template.heads, "template_tails": template.tails,
+            "template_fit_lengths": FIT_SKELETON.segment_lengths(rest)[0]}
+
+
 def _read_obj_body(path: Path) -> tuple[np.ndarray, np.ndarray]:
     verts = []
     faces = []

@@ -36,6 +36,7 @@ import numpy as np
 from .. import atomic
 from ..capture.format import Capture
 from ..errors import SpacetimeError
+from .settings import EstimateSettings
 
 PART_FORMAT = "spacetime-part/1"
 
@@ -119,10 +120,11 @@ _INITIAL_FIELDS = ("frames", "positions", "error", "entries", "shifts", "joints2
                    "candidate_shifts", "candidate_entries", "flips")
 
 
-def initial_task(capture_path: str, database: str, window: Window, settings: dict, part: str) -> dict:
+def initial_task(capture_path: str, database: str, window: Window, settings: EstimateSettings, part: str) -> dict:
     """Task 1: the initial stage of one player on one window (its halo read, not reported)."""
-    from .initial import InitialSettings, database_fps, estimate_initial
+    from .initial import database_fps
     from .matching import frame_ratio, window_offsets
+    from .pipeline import run_initial
 
     path = Path(part)
     if load_part(path) is not None:
@@ -131,12 +133,11 @@ def initial_task(capture_path: str, database: str, window: Window, settings: dic
     try:
         capture = Capture.open(capture_path, check=False)  # a missing mask fails this window, not the match
         db = _database(database)
-        initial = InitialSettings(**settings)
-        ratio = frame_ratio(capture.fps, database_fps(db), initial.window)
-        halo = int(np.abs(window_offsets(initial.window, ratio)).max())
+        ratio = frame_ratio(capture.fps, database_fps(db), settings.window)
+        halo = int(np.abs(window_offsets(settings.window, ratio)).max())
         lo, hi = max(capture.frame_start, window.start - halo), min(capture.frame_end, window.end + halo)
         view = Capture(capture.root, capture.fps, lo, hi, capture.cameras, capture.players, capture.extra)
-        init = estimate_initial(view, db, window.player, initial, matcher=_matcher(db), prior=_prior(db))
+        init = run_initial(view, db, window.player, settings, matcher=_matcher(db), prior=_prior(db))
     except SpacetimeError as exc:
         return {"part": part, "error": f"player {window.player} frames {window.start}-{window.end}: {exc}"}
     keep = (init.frames >= window.start) & (init.frames <= window.end)
@@ -170,10 +171,9 @@ def merged_initial(parts: list[str], player: int):
     return init
 
 
-def sequence_task(capture_path: str, database: str, player: int, initial_parts: list[str], evidence: str,
-                  consistency_weights: dict | None, part: str) -> dict:
+def sequence_task(capture_path: str, database: str, player: int, initial_parts: list[str],
+                  settings: EstimateSettings, part: str) -> dict:
     """Task 2: the player's global labelling (consistency over the whole track) and bone lengths."""
-    from .consistency import ConsistencyWeights
     from .optimise import robust_lengths
     from .pipeline import chosen_errors, chosen_shifts, run_consistency
     from ..database.template import template_from_database
@@ -187,8 +187,7 @@ def sequence_task(capture_path: str, database: str, player: int, initial_parts: 
         return {"part": part, "error": f"player {player} is not seen by two cameras in any frame: not fitted"}
     capture = Capture.open(capture_path, check=False)
     db = _database(database)
-    weights = ConsistencyWeights(**consistency_weights) if consistency_weights else None
-    cons = run_consistency(capture, init, template_from_database(db), _prior(db), evidence, weights=weights)
+    cons = run_consistency(capture, init, settings, template_from_database(db), _prior(db))
     errors = chosen_errors(init, cons)
     lengths = robust_lengths(cons.positions, errors)
     save_part(path, {"frames": cons.frames, "positions": cons.positions, "flips": cons.flips,
@@ -200,13 +199,13 @@ def sequence_task(capture_path: str, database: str, player: int, initial_parts: 
 
 
 def optimise_task(capture_path: str, database: str, window: Window, overlap: int, initial_parts: list[str],
-                  sequence_part: str, optimise_settings: dict, part: str, lengths_parts: list[str] | None = None) -> dict:
+                  sequence_part: str, settings: EstimateSettings, part: str,
+                  lengths_parts: list[str] | None = None) -> dict:
     """Task 3: eq. 4 over one window of the player's consistent track, plus ``overlap`` frames each side.
 
     Two passes, as one process refines the bone lengths over the whole sequence: the first (``lengths_parts``
     None) lets each window refine them; the second fixes them to the frame-weighted mean of the first pass's
     windows, so that every window fits the same skeleton and the seams meet."""
-    from .optimise import OptimiseSettings
     from .pipeline import run_optimise
 
     path = Path(part)
@@ -234,7 +233,6 @@ def optimise_task(capture_path: str, database: str, window: Window, overlap: int
                         init.cameras, init.entries[isel], init.shifts[isel], init.joints2d[isel])
     capture = Capture.open(capture_path, check=False)
     db = _database(database)
-    settings = OptimiseSettings(**optimise_settings)
     lengths = None
     if lengths_parts is not None:
         first = [load_part(Path(p)) for p in lengths_parts]
@@ -283,34 +281,31 @@ def _prior(db):
 
 
 # -- the driver ---------------------------------------------------------------------------------------------------- #
-def run_chunked(capture_path: Path, out: Path, database: Path, client, players=None, settings=None,
-                optimise_settings=None, consistency_weights=None, evidence: str = "temporal",
+def run_chunked(capture_path: Path, out: Path, database: Path, client, settings: EstimateSettings | None = None,
                 chunk_frames: int = 250, overlap: int = 20, progress=None) -> dict:
-    """Fit the capture's players in tasks on a Dask client (or anything with ``submit`` and ``gather``).
+    """Fit the capture's players (``settings.players``; default: all) with every stage in tasks on a Dask client
+    (or anything with ``submit`` and ``gather``).
 
     Returns a summary (tasks done and skipped, seconds, peak memory per worker, missing frames). Writes
     ``out`` like :func:`.pipeline.run` and keeps the parts under ``<out>.parts/`` for a rerun.
     """
-    from .initial import InitialSettings
-    from .optimise import OptimiseSettings
-
     started = time.perf_counter()
+    settings = (settings or EstimateSettings()).validate()
     capture = Capture.open(capture_path, check=False)  # each task finds its own missing masks
     if len(capture.cameras) < 2:
         raise SpacetimeError(f"{capture.root} has {len(capture.cameras)} camera: a 3D pose needs at least two")
-    ids = players or [p.id for p in capture.players]
+    ids = list(settings.players or [p.id for p in capture.players])
     for pid in ids:
         capture.player(pid)
     if not ids:
         raise SpacetimeError(f"{capture.root} lists no players; pass --players")
-    settings = settings or InitialSettings()
-    optimise_settings = optimise_settings or OptimiseSettings()
     windows = plan_windows(capture, ids, chunk_frames)
     parts = Path(str(out) + ".parts")
     parts.mkdir(parents=True, exist_ok=True)
     db_print = database_fingerprint(database)
-    cw = asdict(consistency_weights) if consistency_weights is not None else None
-    sdict, odict = asdict(settings), asdict(optimise_settings)
+    # each part's key holds the settings of its own stage, so that changing another stage's keeps it
+    sdict, cw, odict = (asdict(settings.initial_settings()), asdict(settings.consistency_weights()),
+                        asdict(settings.optimise_settings()))
     halo = settings.window  # generous: the fingerprint covers the masks the halo reads
     init_parts, init_windows, futures = {}, {}, []
     for w in windows:
@@ -319,16 +314,16 @@ def run_chunked(capture_path: Path, out: Path, database: Path, client, players=N
         path = str(parts / f"initial-p{w.player}-f{w.start}-{key}.npz")
         init_parts.setdefault(w.player, []).append(path)
         init_windows.setdefault(w.player, []).append((w, path))
-        futures.append(client.submit(initial_task, str(capture_path), str(database), w, sdict, path, pure=False,
+        futures.append(client.submit(initial_task, str(capture_path), str(database), w, settings, path, pure=False,
                                      key=f"initial-{key}"))
     seq_futures, seq_parts = {}, {}
     for pid in ids:
-        key = _key("sequence", pid, [Path(p).name for p in init_parts[pid]], evidence, cw)
+        key = _key("sequence", pid, [Path(p).name for p in init_parts[pid]], settings.evidence, cw)
         path = str(parts / f"sequence-p{pid}-{key}.npz")
         seq_parts[pid] = path
         deps = [f for f, w in zip(futures, windows) if w.player == pid]
         seq_futures[pid] = client.submit(_after(sequence_task), deps, str(capture_path), str(database), pid,
-                                         init_parts[pid], evidence, cw, path, pure=False, key=f"sequence-{key}")
+                                         init_parts[pid], settings, path, pure=False, key=f"sequence-{key}")
 
     def near(w: Window, reach: int) -> list[str]:
         """The initial parts a window's optimisation reads: its own and those its overlap reaches into (never the
@@ -342,7 +337,7 @@ def run_chunked(capture_path: Path, out: Path, database: Path, client, players=N
         first_parts.setdefault(w.player, []).append(path)
         first_futures.setdefault(w.player, []).append(
             client.submit(_after(optimise_task), [seq_futures[w.player]], str(capture_path), str(database), w, 0,
-                          near(w, 0), seq_parts[w.player], odict, path, pure=False, key=f"lengths-{key}"))
+                          near(w, 0), seq_parts[w.player], settings, path, pure=False, key=f"lengths-{key}"))
     opt_futures, opt_parts = [], {}
     for w in windows:  # pass 2: the sequence's lengths fixed, windows overlapping
         key = _key("optimise", asdict(w), overlap, Path(seq_parts[w.player]).name, odict,
@@ -350,7 +345,7 @@ def run_chunked(capture_path: Path, out: Path, database: Path, client, players=N
         path = str(parts / f"optimise-p{w.player}-f{w.start}-{key}.npz")
         opt_parts.setdefault(w.player, []).append((w, path))
         opt_futures.append(client.submit(_after(optimise_task), first_futures[w.player], str(capture_path),
-                                         str(database), w, overlap, near(w, overlap), seq_parts[w.player], odict,
+                                         str(database), w, overlap, near(w, overlap), seq_parts[w.player], settings,
                                          path, first_parts[w.player], pure=False, key=f"optimise-{key}"))
     everything = futures + list(seq_futures.values()) + [f for fs in first_futures.values() for f in fs] + opt_futures
     summaries = _wait(client, everything, progress)
@@ -405,7 +400,8 @@ def _wait(client, futures, progress) -> list:
 
 
 def merge(capture: Capture, ids, init_parts, seq_parts, opt_parts, overlap, settings, database, errors):
-    """result.json's content from the parts: each frame's final pose from the window it lies deepest in."""
+    """result.json's content from the parts: each frame's final pose from the window it lies deepest in.
+    ``settings`` (EstimateSettings) are recorded as the single-process run records them."""
     from ..results.joints import JointsFile, PlayerTrack
 
     players, stages, missing = {}, {"initial": {}, "consistent": {}, "final": {}}, []
@@ -452,7 +448,8 @@ def merge(capture: Capture, ids, init_parts, seq_parts, opt_parts, overlap, sett
             missing.append({"player": str(pid), "frames": [int(f) for f in frames[lost]][:1000],
                             "reason": "its optimisation window failed"})
     joints = JointsFile(players, extra={"fps": capture.fps, "stage": "final", "stages": stages,
-                                        "settings": {"initial": asdict(settings)}, "database": str(database)})
+                                        "settings": {"initial": asdict(settings.initial_settings())},
+                                        "database": str(database)})
     return joints, missing
 
 

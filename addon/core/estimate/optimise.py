@@ -37,7 +37,7 @@ drops. Deterministic.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -49,7 +49,27 @@ from ..skeleton import FIT_SKELETON, AnglePose
 
 N_JOINTS = FIT_SKELETON.n_joints
 _SEGMENTS = np.arange(1, N_JOINTS)
-LOCAL = 34  # root position 3, root rotation 3, swings 28
+# One frame's state, in this order: the root position (m), the root orientation (rotation vector, rad) and two
+# swing angles (rad) for each segment 1..14. FrameStates names these parts of an array of states.
+ROOT_POSITION = slice(0, 3)
+ROOT_ROTATION = slice(3, 6)
+SWINGS = slice(6, 6 + 2 * (N_JOINTS - 1))
+LOCAL = SWINGS.stop  # variables per frame (34)
+# Levenberg-Marquardt. The numerical Jacobians move a state variable or a bone length by JACOBIAN_STEP (m or rad)
+# and a camera shift by SHIFT_JACOBIAN_STEP_PX.
+JACOBIAN_STEP = 1e-4
+SHIFT_JACOBIAN_STEP_PX = 1e-2
+# The IRLS floors of E_DB (an angle-space distance, rad) and of E_p (the root's move, m); E_s and E_f take
+# OptimiseSettings.irls_floor.
+PRIOR_IRLS_FLOOR = 0.05
+MOVE_IRLS_FLOOR_M = 0.01
+MIN_BONE_LENGTH_M = 0.02  # no step makes a bone shorter
+# The damping drops by DAMPING_DOWN (to MIN_DAMPING at least) after a step that lowers the energy and grows by
+# DAMPING_UP after one that does not; an iteration tries STEP_ATTEMPTS steps before it gives up (a minimum).
+DAMPING_DOWN = 3.0
+DAMPING_UP = 8.0
+MIN_DAMPING = 1e-6
+STEP_ATTEMPTS = 4
 # The time unit of the temporal terms: the frame time of the 25 fps captures the weights were chosen on.
 REFERENCE_FRAME_S = 1.0 / 25.0
 DT_SIDE_PX = 256  # silhouettes larger than this get their distance transform at this size
@@ -60,7 +80,8 @@ _LENGTH_GROUPS = [sorted({j, int(FIT_SKELETON.mirror[j])}) for j in range(1, N_J
 @dataclass
 class OptimiseSettings:
     """Weights and schedule. The defaults were chosen on the development set (see the notes and ``addon.cli
-    tune``); :func:`paper_settings` gives Table I's weights on the paper's own terms."""
+    tune``); ``EstimateSettings.paper()`` (:mod:`.settings`, with every range) gives Table I's weights on the
+    paper's own terms."""
 
     w_s: float = 9.0
     w_f: float = 15.0
@@ -124,8 +145,6 @@ class OptimiseResult:
 
 def prepare_views(capture: Capture, player: int, frames: np.ndarray, seen: np.ndarray, cell_stride: int = 3):
     """views[t][c]: View or None, from the masks (one decode per camera-frame)."""
-    import cv2
-
     views = []
     for t, frame in enumerate(frames):
         row = []
@@ -242,6 +261,35 @@ def _ray_to_bones(origin: np.ndarray, dirs: np.ndarray, positions: np.ndarray) -
     return np.maximum(dist.min(axis=2), 0.0)
 
 
+def _state_part(part: slice, doc: str) -> property:
+    def read(self) -> np.ndarray:
+        return self.x[..., part]
+
+    def write(self, value) -> None:
+        self.x[..., part] = value
+
+    return property(read, write, doc=doc)
+
+
+class FrameStates:
+    """Named views of states ``x`` (..., LOCAL), one row per frame or candidate: a part read is a view of ``x``,
+    a part written writes ``x``."""
+
+    __slots__ = ("x",)
+
+    def __init__(self, x: np.ndarray):
+        self.x = x
+
+    root_position = _state_part(ROOT_POSITION, "(..., 3) metres")
+    root_rotation = _state_part(ROOT_ROTATION, "(..., 3) rotation vector, radians")
+    swings = _state_part(SWINGS, "(..., 28) two swing angles per segment 1..14, radians")
+
+    @property
+    def segment_swings(self) -> np.ndarray:
+        """(..., 14, 2) the swings of segments 1..14."""
+        return self.swings.reshape(self.x.shape[:-1] + (N_JOINTS - 1, 2))
+
+
 class Problem:
     """Eq. 4 on one player's sequence: the data terms of a frame for many candidate states at once."""
 
@@ -251,21 +299,28 @@ class Problem:
         self.views = views
         self.prior = PosePrior(np.asarray(prior_swings, dtype=np.float64).reshape(len(prior_swings), -1))
         self.lengths0 = np.asarray(lengths0, dtype=np.float64)
-        self.s = settings
-        self.C = len(views[0]) if views else 0
+        self.settings = settings
+        self.n_cameras = len(views[0]) if views else 0
 
-    # x layout per frame: root position 3, root rotation 3, swings 28 (segments 1..14)
     @staticmethod
     def unpack(x: np.ndarray, lengths: np.ndarray) -> AnglePose:
+        """The poses of states x (N, LOCAL) on bone lengths (15,) or (N, 15)."""
+        states = FrameStates(x)
         n = len(x)
         swing = np.zeros((n, N_JOINTS, 2))
-        swing[:, 1:] = x[:, 6:LOCAL].reshape(n, N_JOINTS - 1, 2)
-        return AnglePose(x[:, :3], x[:, 3:6], swing, np.broadcast_to(lengths, (n, N_JOINTS)).copy())
+        swing[:, 1:] = states.segment_swings
+        return AnglePose(states.root_position, states.root_rotation, swing,
+                         np.broadcast_to(lengths, (n, N_JOINTS)).copy())
 
     @staticmethod
     def pack(pose: AnglePose) -> np.ndarray:
+        """The states (N, LOCAL) of poses."""
         n = len(pose)
-        return np.concatenate([pose.root_position, pose.root_rotation, pose.swing[:, 1:].reshape(n, -1)], axis=1)
+        states = FrameStates(np.empty((n, LOCAL)))
+        states.root_position = pose.root_position
+        states.root_rotation = pose.root_rotation
+        states.swings = pose.swing[:, 1:].reshape(n, -1)
+        return states.x
 
     def distances(self, t: int, x: np.ndarray, lengths: np.ndarray, shifts: np.ndarray) -> dict:
         """Per candidate the unsummed distances of the data terms at frame t: ``s`` (N, P_s), ``f`` (N, P_f) in box
@@ -276,9 +331,9 @@ class Problem:
         pose = self.unpack(x, lengths)
         positions = FIT_SKELETON.forward(pose)
         points = _points_plus(positions)
-        targets = points if self.s.filling_points == "joints+midpoints" else positions
+        targets = points if self.settings.filling_points == "joints+midpoints" else positions
         n = len(x)
-        shifts = np.broadcast_to(shifts, (n, self.C, 2))
+        shifts = np.broadcast_to(shifts, (n, self.n_cameras, 2))
         used = [c for c, v in enumerate(self.views[t]) if v is not None]
         s_parts, f_parts, s_w, f_w = [], [], [], []
         for c in used:
@@ -290,7 +345,7 @@ class Problem:
             if len(view.cells):
                 dirs = view.base_dirs[None] + np.einsum("nk,kd->nd", shifts[:, c], view.shift_dirs)[:, None]
                 dirs = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)  # (N, M, 3)
-                if self.s.filling_points == "bones":
+                if self.settings.filling_points == "bones":
                     metres = _ray_to_bones(cam.centre, dirs, positions)
                 else:
                     rel = targets - cam.centre
@@ -307,7 +362,7 @@ class Problem:
 
     def prior_distance(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """E_DB (N,) and the nearest database swings (N, 28)."""
-        d, i = self.prior.nearest(x[:, 6:LOCAL])
+        d, i = self.prior.nearest(FrameStates(x).swings)
         return d, self.prior.swings[i]
 
 
@@ -326,14 +381,29 @@ def temporal_terms(xa: np.ndarray, xb: np.ndarray, xc: np.ndarray | None = None,
     """E_rot's sum of squared angle changes (N,) and the root's move (N,) between consecutive frames a, b; with a
     third frame c, of the change of change (a, b, c). ``scale`` (:func:`time_scale`) turns a change per frame into
     a rate per reference frame time (a change of change takes it squared)."""
-    if xc is None:
-        swings = ((xb[:, 6:LOCAL] - xa[:, 6:LOCAL]) ** 2).sum(axis=1)
-        root = _rotation_angles(xa[:, 3:6], xb[:, 3:6]) ** 2
-        return scale ** 2 * (swings + root) / (2.0 * N_JOINTS), scale * np.linalg.norm(xb[:, :3] - xa[:, :3], axis=1)
-    swings = ((xa[:, 6:LOCAL] - 2.0 * xb[:, 6:LOCAL] + xc[:, 6:LOCAL]) ** 2).sum(axis=1)
-    root = _rotation_change(xa[:, 3:6], xb[:, 3:6], xc[:, 3:6]) ** 2
-    return (scale ** 4 * (swings + root) / (2.0 * N_JOINTS),
-            scale ** 2 * np.linalg.norm(xa[:, :3] - 2.0 * xb[:, :3] + xc[:, :3], axis=1))
+    states = (xa, xb) if xc is None else (xa, xb, xc)
+    swings, turn, move = temporal_differences(states)
+    rate = rate_factor(scale, len(states))
+    return rate ** 2 * ((swings ** 2).sum(axis=1) + turn ** 2) / (2.0 * N_JOINTS), rate * np.linalg.norm(move, axis=1)
+
+
+def rate_factor(scale: float, n_states: int) -> float:
+    """What turns the differences of :func:`temporal_differences` into rates per REFERENCE_FRAME_S: ``scale``
+    (:func:`time_scale`) for a change from frame to frame (two states), its square for a change of change (three)."""
+    return scale ** (n_states - 1)
+
+
+def temporal_differences(states) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The change from frame to frame of two consecutive states (N, LOCAL), or the change of that change of three,
+    per frame (unscaled): of the swings (N, 28), of the root's orientation as an angle (N,) and of the root's
+    position (N, 3)."""
+    if len(states) == 2:
+        a, b = (FrameStates(x) for x in states)
+        return (b.swings - a.swings, _rotation_angles(a.root_rotation, b.root_rotation),
+                b.root_position - a.root_position)
+    a, b, c = (FrameStates(x) for x in states)
+    return (a.swings - 2.0 * b.swings + c.swings, _rotation_change(a.root_rotation, b.root_rotation, c.root_rotation),
+            a.root_position - 2.0 * b.root_position + c.root_position)
 
 
 def _rotation_change(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -342,36 +412,44 @@ def _rotation_change(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     return ((ra.inv() * rb).inv() * (rb.inv() * rc)).magnitude()
 
 
-def _shift_basis(problem: "Problem", X: np.ndarray) -> np.ndarray:
+def _shift_basis(problem: "Problem", states: np.ndarray, step_m: float = 1e-3) -> np.ndarray:
     """(2C, K) an orthonormal basis of the camera-shift changes that no 3D translation of the player explains.
 
     Moving the player by d and every camera's shift by minus the image motion of d changes no silhouette term:
     a gauge freedom that would let the player drift in the world (the initial stage removes it the same way).
-    The shifts move only in the complement of the translations' image motion at the player's median position.
+    The shifts move only in the complement of the translations' image motion at the player's median position
+    (differentiated numerically with steps of ``step_m``).
     """
-    C = problem.C
-    seen = [c for c in range(C) if any(row[c] is not None for row in problem.views)]
+    n_cameras = problem.n_cameras
+    seen = [c for c in range(n_cameras) if any(row[c] is not None for row in problem.views)]
     if len(seen) < 2:
-        return np.zeros((2 * C, 0))
-    centre = np.median(X[:, :3], axis=0)
-    J = np.zeros((2 * C, 3))
+        return np.zeros((2 * n_cameras, 0))
+    centre = np.median(FrameStates(states).root_position, axis=0)
+    image_motion = np.zeros((2 * n_cameras, 3))  # pixels per metre of translation
     for c in seen:
         cam = next(row[c].camera for row in problem.views if row[c] is not None)
         base = cam.project(centre)
-        J[2 * c:2 * c + 2] = np.stack([(cam.project(centre + 1e-3 * np.eye(3)[k]) - base) / 1e-3 for k in range(3)], axis=1)
+        image_motion[2 * c:2 * c + 2] = np.stack([(cam.project(centre + step_m * np.eye(3)[k]) - base) / step_m
+                                                  for k in range(3)], axis=1)
     used = np.concatenate([[2 * c, 2 * c + 1] for c in seen])
-    u, _sv, _vt = np.linalg.svd(J[used], full_matrices=True)
-    complement = u[:, 3:]  # orthogonal to the columns of J
-    basis = np.zeros((2 * C, complement.shape[1]))
+    u, _sv, _vt = np.linalg.svd(image_motion[used], full_matrices=True)
+    complement = u[:, 3:]  # orthogonal to the columns of image_motion
+    basis = np.zeros((2 * n_cameras, complement.shape[1]))
     basis[used] = complement
     return basis
 
 
 def _lengths_from_groups(base: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``base`` lengths (..., 15) with each length group's segments set to the group's value (..., groups)."""
     out = np.array(base, dtype=np.float64, copy=True)
     for g, joints in enumerate(_LENGTH_GROUPS):
         out[..., joints] = values[..., g, None]
     return out
+
+
+def _length_group_values(lengths: np.ndarray) -> np.ndarray:
+    """(groups,) the length of each length group (its segments share it)."""
+    return np.array([lengths[joints[0]] for joints in _LENGTH_GROUPS])
 
 
 def robust_lengths(positions: np.ndarray, errors: np.ndarray | None = None) -> np.ndarray:
@@ -387,25 +465,114 @@ def robust_lengths(positions: np.ndarray, errors: np.ndarray | None = None) -> n
     return out
 
 
+# In a frame's Jacobian of the silhouette terms: the frame's own variables, then the shared ones.
+_OWN = slice(0, LOCAL)
+_SHARED = slice(LOCAL, None)
+
+
+@dataclass(frozen=True)
+class _StepLayout:
+    """Where the variables of a Levenberg-Marquardt step sit: every frame's LOCAL, then the shared ones (one length
+    per length group, then one coefficient per vector of the shift basis). In the normal equations the shared
+    variables are the block after the frames'."""
+
+    frames: int
+    length_groups: int  # 0 when the lengths are held
+    shift_modes: int  # 0 when the shifts are held
+
+    @property
+    def n_shared(self) -> int:
+        return self.length_groups + self.shift_modes
+
+    @property
+    def size(self) -> int:
+        return self.frames * LOCAL + self.n_shared
+
+    @property
+    def shared_block(self) -> int:
+        """The block row and column of the shared variables in the normal equations."""
+        return self.frames
+
+    def frame(self, t: int) -> slice:
+        return slice(t * LOCAL, (t + 1) * LOCAL)
+
+    @property
+    def all_frames(self) -> slice:
+        return slice(0, self.frames * LOCAL)
+
+    @property
+    def shared(self) -> slice:
+        return slice(self.frames * LOCAL, self.size)
+
+    @property
+    def lengths(self) -> slice:
+        """The length groups among the shared variables."""
+        return slice(0, self.length_groups)
+
+    @property
+    def shifts(self) -> slice:
+        """The shift modes among the shared variables."""
+        return slice(self.length_groups, self.n_shared)
+
+
+class _NormalEquations:
+    """J^T J (in blocks: frame and frame, frame and shared, shared and shared) and the gradient J^T r of a step."""
+
+    def __init__(self, layout: _StepLayout):
+        self.layout = layout
+        self.blocks: dict = {}  # (block row, block col) -> dense block
+        self.gradient = np.zeros(layout.size)
+
+    def add(self, i: int, j: int, block) -> None:
+        self.blocks[i, j] = self.blocks.get((i, j), 0.0) + block
+
+    def solve(self, damping: float) -> np.ndarray:
+        return _solve_banded_bordered(self.blocks, self.gradient, self.layout.frames, self.layout.n_shared, damping)
+
+
+def _repeated(a: np.ndarray, n: int) -> np.ndarray:
+    return np.repeat(a[None], n, axis=0)
+
+
+@dataclass(frozen=True)
+class _Step:
+    """A Levenberg-Marquardt step."""
+
+    states: np.ndarray  # (F, LOCAL)
+    length_groups: np.ndarray  # (groups,), empty when the lengths are held
+    shifts: np.ndarray  # (C, 2)
+
+
+def _numerical_jacobian(residuals, states: list, k: int, r0: np.ndarray) -> np.ndarray:
+    """(N, LOCAL, R) the forward-difference derivatives of ``residuals(states)`` (N, R), at r0, in the variables of
+    ``states[k]``."""
+    columns = []
+    for v in range(LOCAL):
+        moved = list(states)
+        moved[k] = states[k] + JACOBIAN_STEP * np.eye(LOCAL)[v]
+        columns.append((residuals(moved) - r0) / JACOBIAN_STEP)
+    return np.stack(columns, axis=1)
+
+
 class _Sequence:
     """The state of the optimisation and the energy of eq. 4 summed over the sequence."""
 
-    def __init__(self, problem: Problem, frames: np.ndarray, X: np.ndarray, lengths: np.ndarray, shifts: np.ndarray,
-                 fps: float = 25.0):
+    def __init__(self, problem: Problem, frames: np.ndarray, states: np.ndarray, lengths: np.ndarray,
+                 shifts: np.ndarray, fps: float = 25.0):
         from ..results.joints import frame_runs
 
-        self.p = problem
+        self.problem = problem
         self.time_scale = time_scale(fps)
-        self.F = len(X)
-        self.X = X
-        self.lengths = lengths
+        self.n_frames = len(states)
+        self.states = states  # (F, LOCAL)
+        self.lengths = lengths  # (15,)
         self.shifts = shifts  # (C, 2)
-        self.shift_basis = _shift_basis(problem, X)  # (2C, K): the shift changes a 3D translation cannot make
-        run_of = np.zeros(self.F, np.int64)
+        self.shift_basis = _shift_basis(problem, states)  # (2C, K): the shift changes a 3D translation cannot make
+        run_of = np.zeros(self.n_frames, np.int64)
         for k, run in enumerate(frame_runs(frames)):
             run_of[run] = k
         pairs = np.flatnonzero(run_of[1:] == run_of[:-1])  # pair k links frames k and k + 1
-        if problem.s.temporal == "acceleration":
+        if problem.settings.temporal == "acceleration":
             triples = pairs[np.isin(pairs + 1, pairs)]
             self.tuples = np.stack([triples, triples + 1, triples + 2], axis=1)
         else:
@@ -413,153 +580,166 @@ class _Sequence:
         # every tuple appears in the energy of each of its frames (eq. 7 and 8 are per frame)
         self.tuple_weight = float(self.tuples.shape[1]) if len(self.tuples) else 0.0
 
-    def energy(self, X=None, lengths=None, shifts=None, per_term: bool = False):
+    def energy(self, states=None, lengths=None, shifts=None, per_term: bool = False):
         """The sequence's energy (the sum over frames of eq. 4; a temporal pair appears in both its frames)."""
-        s = self.p.s
-        X = self.X if X is None else X
+        problem, s = self.problem, self.problem.settings
+        states = self.states if states is None else states
         lengths = self.lengths if lengths is None else lengths
         shifts = self.shifts if shifts is None else shifts
         acc = {"E_s": 0.0, "E_f": 0.0, "E_DB": 0.0, "E_rot": 0.0, "E_p": 0.0}
-        for t in range(self.F):
-            d = self.p.distances(t, X[t:t + 1], lengths, shifts)
+        for t in range(self.n_frames):
+            d = problem.distances(t, states[t:t + 1], lengths, shifts)
             acc["E_s"] += float(d["s"][0] @ d["s_w"])
             acc["E_f"] += float(d["f"][0] @ d["f_w"])
-        acc["E_DB"] = float(self.p.prior_distance(X)[0].sum())
+        acc["E_DB"] = float(problem.prior_distance(states)[0].sum())
         if len(self.tuples):
-            rot, move = temporal_terms(*(X[self.tuples[:, k]] for k in range(self.tuples.shape[1])),
-                                       scale=self.time_scale)
+            rot, move = temporal_terms(*(states[frames] for frames in self.tuples.T), scale=self.time_scale)
             acc["E_rot"] = self.tuple_weight * float(rot.sum())
             acc["E_p"] = self.tuple_weight * float(move.sum())
-        acc["E_l"] = self.F * float(((lengths - self.p.lengths0)[1:] ** 2).mean())
+        acc["E_l"] = self.n_frames * float(((lengths - problem.lengths0)[1:] ** 2).mean())
         total = (s.w_s * acc["E_s"] + s.w_f * acc["E_f"] + s.w_db * acc["E_DB"] + s.w_rot * acc["E_rot"]
                  + s.w_p * acc["E_p"] + s.w_l * acc["E_l"])
         if per_term:
-            return total, {k: round(v / max(self.F, 1), 6) for k, v in acc.items()}
+            return total, {k: round(v / max(self.n_frames, 1), 6) for k, v in acc.items()}
         return total
 
-    def step(self, damping: float):
-        """The Levenberg-Marquardt step (dX (F, 34), d_length_groups, d_shifts (C, 2)) at the current state."""
-        p, s = self.p, self.p.s
-        F, C = self.F, p.C
-        G_len = len(_LENGTH_GROUPS) if s.lengths else 0
-        G_sh = self.shift_basis.shape[1] if s.shifts else 0
-        G = G_len + G_sh
-        n = F * LOCAL + G
-        h = 1e-4
-        floor = s.irls_floor
-        group_values = np.array([self.lengths[j[0]] for j in _LENGTH_GROUPS])
-        A = {}  # (block row, block col) -> dense block; block F is the shared variables
-        g = np.zeros(n)
+    def step(self, damping: float) -> _Step:
+        """The Levenberg-Marquardt step at the current state."""
+        return self.solve(self.normal_equations(), damping)
 
-        def add(i, j, block):
-            A[i, j] = A.get((i, j), 0.0) + block
+    def normal_equations(self) -> _NormalEquations:
+        """Eq. 4 around the current state as a least-squares problem: the distance terms reweighted (IRLS), the
+        Jacobians numerical."""
+        s = self.problem.settings
+        normal = _NormalEquations(_StepLayout(self.n_frames, len(_LENGTH_GROUPS) if s.lengths else 0,
+                                              self.shift_basis.shape[1] if s.shifts else 0))
+        for t in range(self.n_frames):
+            self._add_silhouette_terms(normal, t)
+        self._add_prior_term(normal)
+        self._add_temporal_terms(normal)
+        self._add_length_term(normal)
+        return normal
 
-        for t in range(F):
-            base = self.X[t]
-            cands = [base] + [base + h * np.eye(LOCAL)[k] for k in range(LOCAL)]
-            lens = [self.lengths] * (1 + LOCAL)
-            shf = [self.shifts] * (1 + LOCAL)
-            for k in range(G_len):
-                cands.append(base)
-                lens.append(_lengths_from_groups(self.lengths, group_values + h * np.eye(G_len)[k]))
-                shf.append(self.shifts)
-            for k in range(G_sh):
-                cands.append(base)
-                lens.append(self.lengths)
-                shf.append(self.shifts + 1e-2 * self.shift_basis[:, k].reshape(C, 2))
-            d = p.distances(t, np.array(cands), np.array(lens), np.array(shf))
-            steps = np.r_[np.full(LOCAL, h), np.full(G_len, h), np.full(G_sh, 1e-2)]
-            rows = []
-            for key, weight in (("s", s.w_s), ("f", s.w_f)):
-                e = d[key]
-                if e.shape[1] == 0:
-                    continue
-                # IRLS: w * sum(e) ~ sum(w / max(e0, floor) * e^2) around the current e0
-                scale = np.sqrt(weight * d[key + "_w"] / np.maximum(e[0], floor))
-                rows.append(e * scale)
-            if not rows:
+    def solve(self, normal: _NormalEquations, damping: float) -> _Step:
+        """The step of the normal equations damped by ``damping``."""
+        layout = normal.layout
+        delta = normal.solve(damping)
+        shared = delta[layout.shared]
+        if layout.shift_modes:
+            shifts = (self.shift_basis @ shared[layout.shifts]).reshape(self.problem.n_cameras, 2)
+        else:
+            shifts = np.zeros((self.problem.n_cameras, 2))
+        return _Step(delta[layout.all_frames].reshape(self.n_frames, LOCAL), shared[layout.lengths], shifts)
+
+    def _jacobian_candidates(self, t: int, layout: _StepLayout):
+        """Frame t's state and after it one candidate per variable of the frame's Jacobian, that variable moved by
+        its step: the frame's own, the length groups, the shift modes. (states, lengths, shifts) of the candidates
+        and the steps."""
+        state, held = self.states[t], _repeated
+        n_lengths, n_shifts = layout.length_groups, layout.shift_modes
+        groups = _length_group_values(self.lengths)
+        states = np.concatenate([held(state, 1), state + JACOBIAN_STEP * np.eye(LOCAL), held(state, layout.n_shared)])
+        lengths = np.concatenate([held(self.lengths, 1 + LOCAL),
+                                  _lengths_from_groups(held(self.lengths, n_lengths),
+                                                       groups + JACOBIAN_STEP * np.eye(n_lengths, len(groups))),
+                                  held(self.lengths, n_shifts)])
+        modes = self.shift_basis[:, :n_shifts].T.reshape(n_shifts, self.problem.n_cameras, 2)
+        shifts = np.concatenate([held(self.shifts, 1 + LOCAL + n_lengths), self.shifts + SHIFT_JACOBIAN_STEP_PX * modes])
+        steps = np.r_[np.full(LOCAL + n_lengths, JACOBIAN_STEP), np.full(n_shifts, SHIFT_JACOBIAN_STEP_PX)]
+        return states, lengths, shifts, steps
+
+    def _add_silhouette_terms(self, normal: _NormalEquations, t: int) -> None:
+        """E_s and E_f of frame t in its own variables and the shared ones."""
+        s, layout = self.problem.settings, normal.layout
+        states, lengths, shifts, steps = self._jacobian_candidates(t, layout)
+        d = self.problem.distances(t, states, lengths, shifts)
+        rows = []
+        for key, weight in (("s", s.w_s), ("f", s.w_f)):
+            e = d[key]
+            if e.shape[1] == 0:
                 continue
-            r = np.concatenate(rows, axis=1)  # (1 + LOCAL + G, R)
-            J = (r[1:] - r[0]) / steps[:, None]  # (LOCAL + G, R)
-            r0 = r[0]
-            JJ = J @ J.T
-            Jr = J @ r0
-            add(t, t, JJ[:LOCAL, :LOCAL])
-            g[t * LOCAL:(t + 1) * LOCAL] += Jr[:LOCAL]
-            if G:
-                add(t, F, JJ[:LOCAL, LOCAL:])
-                add(F, t, JJ[LOCAL:, :LOCAL])
-                add(F, F, JJ[LOCAL:, LOCAL:])
-                g[F * LOCAL:] += Jr[LOCAL:]
-        # E_DB: w * d ~ w / max(d0, floor) * |swings - nearest|^2 (the nearest pose held)
-        d0, nearest = p.prior_distance(self.X)
-        wdb = s.w_db / np.maximum(d0, 0.05)
-        for t in range(F):
+            # IRLS: w * sum(e) ~ sum(w / max(e0, floor) * e^2) around the current e0
+            rows.append(e * np.sqrt(weight * d[key + "_w"] / np.maximum(e[0], s.irls_floor)))
+        if not rows:
+            return
+        residuals = np.concatenate(rows, axis=1)  # (1 + variables, R): at the state, then per candidate
+        jacobian = (residuals[1:] - residuals[0]) / steps[:, None]  # (variables, R)
+        jj, jr = jacobian @ jacobian.T, jacobian @ residuals[0]
+        normal.add(t, t, jj[_OWN, _OWN])
+        normal.gradient[layout.frame(t)] += jr[_OWN]
+        if layout.n_shared:
+            shared = layout.shared_block
+            normal.add(t, shared, jj[_OWN, _SHARED])
+            normal.add(shared, t, jj[_SHARED, _OWN])
+            normal.add(shared, shared, jj[_SHARED, _SHARED])
+            normal.gradient[layout.shared] += jr[_SHARED]
+
+    def _add_prior_term(self, normal: _NormalEquations) -> None:
+        """E_DB, reweighted: w * d ~ w / max(d0, floor) * |swings - nearest|^2 (the nearest database pose held)."""
+        distance, nearest = self.problem.prior_distance(self.states)
+        weight = self.problem.settings.w_db / np.maximum(distance, PRIOR_IRLS_FLOOR)
+        swings = FrameStates(self.states).swings
+        for t in range(self.n_frames):
             block = np.zeros((LOCAL, LOCAL))
-            block[6:, 6:] = np.eye(LOCAL - 6) * wdb[t]
-            add(t, t, block)
-            g[t * LOCAL + 6:(t + 1) * LOCAL] += wdb[t] * (self.X[t, 6:] - nearest[t])
-        # temporal tuples (each counted in every one of its frames' energies): numerical Jacobians of the
-        # E_rot and E_p residuals with respect to each frame of the tuple
-        if len(self.tuples):
-            tw = self.tuple_weight
-            frames_of = [self.tuples[:, k] for k in range(self.tuples.shape[1])]
-            xs = [self.X[f] for f in frames_of]
-            _rot0, move0 = temporal_terms(*xs, scale=self.time_scale)
-            norm = np.maximum(move0, 0.01)
-            rate = self.time_scale ** (len(xs) - 1)  # per frame to per reference frame time (squared for a change of change)
-            rot_scale = rate * np.sqrt(tw * s.w_rot / (2.0 * N_JOINTS))
+            block[SWINGS, SWINGS] = np.eye(swings.shape[1]) * weight[t]
+            normal.add(t, t, block)
+            FrameStates(normal.gradient[normal.layout.frame(t)]).swings += weight[t] * (swings[t] - nearest[t])
 
-            def residuals(states):
-                if len(states) == 2:
-                    dsw = states[1][:, 6:] - states[0][:, 6:]
-                    ang = _rotation_angles(states[0][:, 3:6], states[1][:, 3:6])
-                    move = states[1][:, :3] - states[0][:, :3]
-                else:
-                    dsw = states[0][:, 6:] - 2.0 * states[1][:, 6:] + states[2][:, 6:]
-                    ang = _rotation_change(states[0][:, 3:6], states[1][:, 3:6], states[2][:, 3:6])
-                    move = states[0][:, :3] - 2.0 * states[1][:, :3] + states[2][:, :3]
-                return np.concatenate([rot_scale * dsw, rot_scale * ang[:, None],
-                                       np.sqrt(tw * s.w_p * rate / norm)[:, None] * move], axis=1)
+    def _temporal_residuals(self, states: list):
+        """The E_rot and E_p residuals (N, R) of every tuple as a function of the tuples' states (one (N, LOCAL) array
+        per position in a tuple). Their squares sum to the tuple's weighted E_rot and to its E_p reweighted around
+        ``states``, both counted once per frame of the tuple."""
+        s, count = self.problem.settings, self.tuple_weight
+        rate = rate_factor(self.time_scale, len(states))
+        _rot, move = temporal_terms(*states, scale=self.time_scale)
+        rotation_scale = rate * np.sqrt(count * s.w_rot / (2.0 * N_JOINTS))
+        # IRLS on E_p. ``move`` is a rate already, so with ``rate`` beside it this models E_p / rate away from 25
+        # fps (E_p itself without it); kept so that the fits at other frame rates stay as they were
+        move_scale = np.sqrt(count * s.w_p * rate / np.maximum(move, MOVE_IRLS_FLOOR_M))[:, None]
 
-            r0 = residuals(xs)
-            jac = []
-            for k in range(len(xs)):
-                cols = []
-                for v in range(LOCAL):
-                    moved = list(xs)
-                    moved[k] = xs[k] + h * np.eye(LOCAL)[v]
-                    cols.append((residuals(moved) - r0) / h)
-                jac.append(np.stack(cols, axis=1))  # (N, LOCAL, R)
-            for n_ in range(len(r0)):
-                for ka, fa in enumerate(frames_of):
-                    ta = fa[n_]
-                    g[ta * LOCAL:(ta + 1) * LOCAL] += jac[ka][n_] @ r0[n_]
-                    for kb, fb in enumerate(frames_of):
-                        add(ta, fb[n_], jac[ka][n_] @ jac[kb][n_].T)
-        # E_l on the length groups: F * w_l * mean over the 14 segments of (l - l0)^2
-        if G_len:
-            counts = np.array([len(j) for j in _LENGTH_GROUPS], dtype=np.float64)
-            w = F * s.w_l * counts / (N_JOINTS - 1)
-            l0 = np.array([self.p.lengths0[j[0]] for j in _LENGTH_GROUPS])
-            block = np.zeros((G, G))
-            block[:G_len, :G_len] = np.diag(w)
-            add(F, F, block)
-            g[F * LOCAL:F * LOCAL + G_len] += w * (group_values - l0)
-        delta = _solve_banded_bordered(A, g, F, G, damping)
-        dX = delta[:F * LOCAL].reshape(F, LOCAL)
-        d_len = delta[F * LOCAL:F * LOCAL + G_len]
-        d_sh = (self.shift_basis @ delta[F * LOCAL + G_len:]).reshape(C, 2) if G_sh else np.zeros((C, 2))
-        return dX, d_len, d_sh
+        def residuals(tuple_states):
+            swings, turn, root_move = temporal_differences(tuple_states)
+            return np.concatenate([rotation_scale * swings, rotation_scale * turn[:, None], move_scale * root_move],
+                                  axis=1)
 
-    def apply(self, step):
-        dX, d_len, d_sh = step
-        X = self.X + dX
+        return residuals
+
+    def _add_temporal_terms(self, normal: _NormalEquations) -> None:
+        """E_rot and E_p of every tuple, in the own variables of each of the tuple's frames."""
+        if not len(self.tuples):
+            return
+        members = list(self.tuples.T)  # per position in the tuple, the frame of every tuple
+        states = [self.states[frames] for frames in members]
+        residuals = self._temporal_residuals(states)
+        r0 = residuals(states)
+        jacobians = [_numerical_jacobian(residuals, states, k, r0) for k in range(len(states))]  # (N, LOCAL, R) each
+        for n in range(len(r0)):
+            for ka, frames_a in enumerate(members):
+                ta = frames_a[n]
+                normal.gradient[normal.layout.frame(ta)] += jacobians[ka][n] @ r0[n]
+                for kb, frames_b in enumerate(members):
+                    normal.add(ta, frames_b[n], jacobians[ka][n] @ jacobians[kb][n].T)
+
+    def _add_length_term(self, normal: _NormalEquations) -> None:
+        """E_l on the length groups: F * w_l * mean over the 14 segments of (l - l0)^2."""
+        layout = normal.layout
+        if not layout.length_groups:
+            return
+        counts = np.array([len(joints) for joints in _LENGTH_GROUPS], dtype=np.float64)
+        weight = self.n_frames * self.problem.settings.w_l * counts / (N_JOINTS - 1)
+        block = np.zeros((layout.n_shared, layout.n_shared))
+        block[layout.lengths, layout.lengths] = np.diag(weight)
+        normal.add(layout.shared_block, layout.shared_block, block)
+        change = _length_group_values(self.lengths) - _length_group_values(self.problem.lengths0)
+        normal.gradient[layout.shared][layout.lengths] += weight * change
+
+    def apply(self, step: _Step):
+        """(states, lengths, shifts) after ``step``."""
         lengths = self.lengths
-        if len(d_len):
-            values = np.array([self.lengths[j[0]] for j in _LENGTH_GROUPS]) + d_len
-            lengths = _lengths_from_groups(self.lengths, np.maximum(values, 0.02))
-        return X, lengths, self.shifts + d_sh
+        if len(step.length_groups):
+            values = _length_group_values(self.lengths) + step.length_groups
+            lengths = _lengths_from_groups(self.lengths, np.maximum(values, MIN_BONE_LENGTH_M))
+        return self.states + step.states, lengths, self.shifts + step.shifts
 
 
 def _solve_banded_bordered(blocks: dict, g: np.ndarray, F: int, G: int, damping: float) -> np.ndarray:
@@ -591,9 +771,12 @@ def _solve_banded_bordered(blocks: dict, g: np.ndarray, F: int, G: int, damping:
             E[i * LOCAL:(i + 1) * LOCAL] += block
         elif j == F and i == F:
             D += block
+    # the damping scales the diagonal, floored so that it also holds a variable no term reaches; the ridge keeps
+    # the matrix positive definite
+    diagonal_floor, ridge = 1e-6, 1e-9
     diag = ab[u].copy()
-    ab[u] += damping * np.maximum(diag, 1e-6) + 1e-9
-    D = D + np.diag(damping * np.maximum(np.diag(D), 1e-6) + 1e-9)
+    ab[u] += damping * np.maximum(diag, diagonal_floor) + ridge
+    D = D + np.diag(damping * np.maximum(np.diag(D), diagonal_floor) + ridge)
     gl, gg = g[:n], g[n:]
     if G == 0:
         return -solveh_banded(ab, gl)
@@ -603,6 +786,18 @@ def _solve_banded_bordered(blocks: dict, g: np.ndarray, F: int, G: int, damping:
     dg = cho_solve(cho_factor(S), -(gg - E.T @ y))
     dl = -y - BE @ dg
     return np.concatenate([dl, dg])
+
+
+def _camera_shifts(views, shifts: np.ndarray, n_frames: int, n_cameras: int) -> tuple[np.ndarray, np.ndarray]:
+    """Which camera sees the player in which frame (F, C), and one shift per camera (C, 2): the median of the
+    per-frame ``shifts`` (F, C, 2) where it sees the player, zero where it never does."""
+    seen = np.array([[v is not None for v in row] for row in views]).reshape(n_frames, n_cameras)
+    shifts = np.nan_to_num(np.asarray(shifts, dtype=np.float64)).reshape(n_frames, n_cameras, 2)
+    camera_shifts = np.zeros((n_cameras, 2))
+    for c in range(n_cameras):
+        if seen[:, c].any():
+            camera_shifts[c] = np.median(shifts[seen[:, c], c], axis=0)
+    return seen, camera_shifts
 
 
 def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, views, prior_swings: np.ndarray,
@@ -631,39 +826,32 @@ def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, view
         lengths0 = robust_lengths(positions, errors)
     angles = FIT_SKELETON.inverse(positions).with_lengths(lengths0)
     problem = Problem(views, prior_swings, lengths0, settings)
-    C = problem.C
-    seen = np.array([[v is not None for v in row] for row in views]).reshape(F, C)
-    camera_shifts = np.zeros((C, 2))
-    shifts = np.nan_to_num(np.asarray(shifts, dtype=np.float64)).reshape(F, C, 2)
-    for c in range(C):
-        if seen[:, c].any():
-            camera_shifts[c] = np.median(shifts[seen[:, c], c], axis=0)
+    seen, camera_shifts = _camera_shifts(views, shifts, F, problem.n_cameras)
     seq = _Sequence(problem, np.asarray(frames), problem.pack(angles), lengths0.copy(), camera_shifts, fps)
     energy_before, terms_before = seq.energy(per_term=True)
     energy = energy_before
     damping = settings.damping
     done = 0
     for _ in range(settings.iterations):
-        step = seq.step(damping)
-        for _attempt in range(4):
-            X, lengths_new, shifts_new = seq.apply(step)
-            trial = seq.energy(X, lengths_new, shifts_new)
+        normal = seq.normal_equations()  # the state only changes when a step is kept: one linearisation per iteration
+        for _attempt in range(STEP_ATTEMPTS):
+            states, lengths_new, shifts_new = seq.apply(seq.solve(normal, damping))
+            trial = seq.energy(states, lengths_new, shifts_new)
             if trial < energy:
-                seq.X, seq.lengths, seq.shifts, energy = X, lengths_new, shifts_new, trial
-                damping = max(damping / 3.0, 1e-6)
+                seq.states, seq.lengths, seq.shifts, energy = states, lengths_new, shifts_new, trial
+                damping = max(damping / DAMPING_DOWN, MIN_DAMPING)
                 break
-            damping *= 8.0
-            step = seq.step(damping)
+            damping *= DAMPING_UP
         else:
             break  # no step lowers the energy: a minimum
         done += 1
         if on_iteration:
             on_iteration(done)
     energy_after, terms_after = seq.energy(per_term=True)
-    pose = problem.unpack(seq.X, seq.lengths)
+    pose = problem.unpack(seq.states, seq.lengths)
     final = FIT_SKELETON.forward(pose)
-    e_s = np.array([float(d["s"][0] @ d["s_w"]) for d in (problem.distances(t, seq.X[t:t + 1], seq.lengths, seq.shifts)
-                                                          for t in range(F))])
+    e_s = np.array([float(d["s"][0] @ d["s_w"])
+                    for d in (problem.distances(t, seq.states[t:t + 1], seq.lengths, seq.shifts) for t in range(F))])
     out_shifts = np.where(seen[..., None], seq.shifts[None], 0.0)
     return OptimiseResult(np.asarray(frames), final, FIT_SKELETON.inverse(final), seq.lengths, out_shifts,
                           energy_before / max(F, 1), energy_after / max(F, 1), time.perf_counter() - started,
@@ -678,22 +866,8 @@ def sequence_energy(frames, positions, shifts, views, prior_swings, settings: Op
     F = len(frames)
     lengths = robust_lengths(positions) if lengths is None else lengths
     problem = Problem(views, prior_swings, lengths, settings)
-    C = problem.C
-    seen = np.array([[v is not None for v in row] for row in views]).reshape(F, C)
-    shifts = np.nan_to_num(np.asarray(shifts, dtype=np.float64)).reshape(F, C, 2)
-    camera_shifts = np.array([np.median(shifts[seen[:, c], c], axis=0) if seen[:, c].any() else np.zeros(2)
-                              for c in range(C)])
+    _seen, camera_shifts = _camera_shifts(views, shifts, F, problem.n_cameras)
     seq = _Sequence(problem, np.asarray(frames), problem.pack(FIT_SKELETON.inverse(positions).with_lengths(lengths)),
                     np.asarray(lengths, dtype=np.float64), camera_shifts, fps)
     total, terms = seq.energy(per_term=True)
     return total / max(F, 1), terms
-
-
-def paper_settings() -> OptimiseSettings:
-    """Table I's weights on the paper's terms as printed: J+ for the filling, changes from frame to frame."""
-    return OptimiseSettings(w_s=9.0, w_f=15.0, w_db=0.05, w_rot=0.1, w_p=1.0, w_l=1.0, filling_points="joints+midpoints",
-                            temporal="velocity")
-
-
-def settings_dict(settings: OptimiseSettings) -> dict:
-    return asdict(settings)

@@ -10,7 +10,8 @@ A weight set (``weights.json``)::
 ``consistency`` are :class:`~addon.core.estimate.consistency.ConsistencyWeights` (dimensionless, each term divided by a
 typical size), ``optimise`` the weights of eq. 4 (:class:`~addon.core.estimate.optimise.OptimiseSettings`). "default" is
 the shipped set; "paper" is Table I (eq. 4 on the paper's own terms, eq. 2's lambda_DB = 0.15 and lambda_t = 0.3
-on the raw E_DB and E_t).
+on the raw E_DB and E_t). Both, and every weight's range, are those of
+:class:`~addon.core.estimate.settings.EstimateSettings`.
 
 Annotated 2D joints (``joints2d.json``, in a capture folder or given with ``--annotations``)::
 
@@ -31,7 +32,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -39,11 +40,10 @@ import numpy as np
 from .. import atomic
 from ..errors import SpacetimeError
 from ..skeleton import FIT_JOINTS
+from .settings import EstimateSettings, weight_spec
 
 WEIGHTS_FORMAT = "spacetime-weights/1"
 JOINTS2D_FORMAT = "spacetime-joints2d/1"
-CONSISTENCY_KEYS = ("t", "db", "motion", "heading", "flow")
-OPTIMISE_KEYS = ("w_s", "w_f", "w_db", "w_rot", "w_p", "w_l")
 
 
 @dataclass
@@ -52,15 +52,9 @@ class Weights:
     optimise: dict = field(default_factory=dict)
     tuned: dict = field(default_factory=dict)
 
-    def consistency_weights(self):
-        from .consistency import ConsistencyWeights
-
-        return ConsistencyWeights(**self.consistency)
-
-    def optimise_settings(self, base=None):
-        from .optimise import OptimiseSettings
-
-        return replace(base or OptimiseSettings(), **self.optimise)
+    def settings(self, base: EstimateSettings | None = None) -> EstimateSettings:
+        """``base`` (default: the shipped settings) with these weights."""
+        return (base or EstimateSettings()).with_weights(self)
 
     def to_dict(self) -> dict:
         out = {"format": WEIGHTS_FORMAT, "consistency": self.consistency, "optimise": self.optimise}
@@ -69,24 +63,22 @@ class Weights:
         return out
 
 
-def default_weights() -> Weights:
-    from .consistency import ConsistencyWeights
-    from .optimise import OptimiseSettings
+def weights_of(settings: EstimateSettings) -> Weights:
+    """The weight set of some settings."""
+    return Weights(settings.weights("consistency"), settings.weights("optimise"))
 
-    c, o = asdict(ConsistencyWeights()), asdict(OptimiseSettings())
-    return Weights({k: c[k] for k in CONSISTENCY_KEYS}, {k: o[k] for k in OPTIMISE_KEYS})
+
+def default_weights() -> Weights:
+    return weights_of(EstimateSettings())
 
 
 def paper_weights() -> Weights:
     """Table I: eq. 4's weights, and eq. 2's lambda_DB = 0.15, lambda_t = 0.3 on the raw E_DB and E_t."""
-    from .consistency import SCALE_DB, SCALE_T
-
-    return Weights({"t": 0.3 * SCALE_T, "db": 0.15 * SCALE_DB, "motion": 1.0, "heading": 0.0, "flow": 1.0},
-                   {"w_s": 9.0, "w_f": 15.0, "w_db": 0.05, "w_rot": 0.1, "w_p": 1.0, "w_l": 1.0})
+    return weights_of(EstimateSettings.paper())
 
 
 def load_weights(spec: str | Path) -> Weights:
-    """"default", "paper" or the path of a weights.json (validated: every weight a finite number >= 0)."""
+    """"default", "paper" or the path of a weights.json (validated: every weight in its range)."""
     if str(spec) == "default":
         return default_weights()
     if str(spec) == "paper":
@@ -100,16 +92,18 @@ def load_weights(spec: str | Path) -> Weights:
                              f"expected {WEIGHTS_FORMAT!r})")
     base = default_weights()
     out = Weights(dict(base.consistency), dict(base.optimise), data.get("tuned") or {})
-    for part, keys in (("consistency", CONSISTENCY_KEYS), ("optimise", OPTIMISE_KEYS)):
+    for part in ("consistency", "optimise"):
         given = data.get(part, {})
         if not isinstance(given, dict):
             raise SpacetimeError(f"{path}: '{part}' must be an object of weights")
-        unknown = set(given) - set(keys)
+        unknown = [k for k in given if weight_spec(part, k) is None]
         if unknown:
-            raise SpacetimeError(f"{path}: unknown {part} weight(s) {', '.join(sorted(unknown))} (known: {', '.join(keys)})")
+            raise SpacetimeError(f"{path}: unknown {part} weight(s) {', '.join(sorted(unknown))} "
+                                 f"(known: {', '.join(getattr(base, part))})")
         for k, v in given.items():
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or not 0 <= v <= 1e6:
-                raise SpacetimeError(f"{path}: {part} weight {k} must be a number from 0 to 1e6, not {v!r}")
+            problem = weight_spec(part, k).problem(v)
+            if problem is not None:
+                raise SpacetimeError(f"{path}: {part} weight {k} {problem}")
             getattr(out, part)[k] = float(v)
     return out
 
@@ -199,10 +193,12 @@ def projection_error(capture, frames: np.ndarray, positions: np.ndarray, shifts:
 class _Case:
     """One capture's fixed part of the pipeline (the initial stage, the views) and its annotations."""
 
-    def __init__(self, capture_path: Path, db, matcher, prior, annotations: Path | None = None):
+    def __init__(self, capture_path: Path, db, settings: EstimateSettings, matcher, prior,
+                 annotations: Path | None = None):
         from ..capture.format import Capture
-        from .initial import estimate_initial, observe
+        from .initial import observe
         from .optimise import prepare_views
+        from .pipeline import run_initial
 
         self.capture = Capture.open(capture_path)
         self.annotations = annotations_of(self.capture, annotations)
@@ -210,27 +206,31 @@ class _Case:
         obs = observe(self.capture, ids)
         self.players = {}
         for pid in ids:
-            init = estimate_initial(self.capture, db, pid, None, obs, matcher, prior)
+            init = run_initial(self.capture, db, pid, settings, obs, matcher, prior)
             if len(init.frames) == 0:
                 continue
-            views = prepare_views(self.capture, pid, init.frames, init.entries >= 0)
+            views = prepare_views(self.capture, pid, init.frames, init.entries >= 0, settings.cell_stride)
             self.players[str(pid)] = (init, views)
+        self.settings = settings
         self.prior = prior
         self.db = db
 
     def evaluate(self, weights: Weights) -> float:
+        """The objective of the later stages with these weights. Eq. 2 runs on E_t, E_DB and the motion alone
+        (no footage, no template): what a weight changes, not what the images add, is measured."""
         from .consistency import make_consistent
         from .optimise import optimise
         from .pipeline import chosen_errors, chosen_shifts
 
+        settings = weights.settings(self.settings)
         errs = []
         for pid, (init, views) in self.players.items():
             cons = make_consistent(init.frames, init.positions, init.error, self.capture.cameras, init.shifts,
                                    init.entries >= 0, None, self.prior, candidates=init.candidates,
-                                   candidate_error=init.candidate_error, weights=weights.consistency_weights(),
+                                   candidate_error=init.candidate_error, weights=settings.consistency_weights(),
                                    fps=self.capture.fps)
             fit = optimise(init.frames, cons.positions, chosen_shifts(init, cons), views,
-                           np.asarray(self.db.pose_swing)[:, 1:], weights.optimise_settings(),
+                           np.asarray(self.db.pose_swing)[:, 1:], settings.optimise_settings(),
                            errors=chosen_errors(init, cons), fps=self.capture.fps)
             errs.append(projection_error(self.capture, fit.frames, fit.positions, fit.shifts, self.annotations[pid]))
         return float(np.nanmean(errs)) if errs else float("nan")
@@ -243,7 +243,8 @@ def _objective(cases: list[_Case], weights: Weights) -> float:
 def search(cases: list[_Case], start: Weights, budget: int = 40, log=print, keys=None) -> tuple[Weights, float, list]:
     """Coordinate search in log space: each weight doubled and halved in turn, kept where the objective drops;
     the step shrinks to sqrt(2) once a round changes nothing. ``budget`` objective evaluations at most."""
-    keys = keys or [("consistency", k) for k in ("t", "db", "motion", "heading")] + [("optimise", k) for k in OPTIMISE_KEYS]
+    # the flow weight is left alone: it acts only with the flow evidence, which the objective does not use
+    keys = keys or [("consistency", k) for k in start.consistency if k != "flow"] + [("optimise", k) for k in start.optimise]
     best = Weights(dict(start.consistency), dict(start.optimise))
     best_value = _objective(cases, best)
     history = [(dict(best.consistency), dict(best.optimise), best_value)]
@@ -269,22 +270,25 @@ def search(cases: list[_Case], start: Weights, budget: int = 40, log=print, keys
     return best, best_value, history
 
 
-def tune(capture_paths: list[Path], db, folds: int = 0, budget: int = 40, start: Weights | None = None,
+def tune(capture_paths: list[Path], db, settings: EstimateSettings | None = None, folds: int = 0, budget: int = 40,
          annotations: dict | None = None, log=print) -> Weights:
-    """Tune eq. 2's and eq. 4's weights on the captures; with ``folds`` > 1 also cross-validate: tune on the
-    other folds, score the held-out one, and report both. The returned set is tuned on every capture."""
+    """Tune eq. 2's and eq. 4's weights on the captures, starting from those of ``settings`` (which also give the
+    initial stage and the optimisation's schedule); with ``folds`` > 1 also cross-validate: tune on the other
+    folds, score the held-out one, and report both. The returned set is tuned on every capture."""
     from .consistency import PosePrior
     from .matching import Matcher
 
     if not capture_paths:
         raise SpacetimeError("tune needs at least one capture with annotated 2D joints or a truth")
+    settings = (settings or EstimateSettings()).validate()
     started = time.perf_counter()
     matcher, prior = Matcher(db), PosePrior.from_database(db)
     cases = {}
     for path in capture_paths:
         log(f"{Path(path).name}: initial stage")
-        cases[Path(path).name] = _Case(Path(path), db, matcher, prior, (annotations or {}).get(Path(path).name))
-    start = start or default_weights()
+        cases[Path(path).name] = _Case(Path(path), db, settings, matcher, prior,
+                                       (annotations or {}).get(Path(path).name))
+    start = weights_of(settings)
     cross = []
     names = sorted(cases)
     if folds > 1:

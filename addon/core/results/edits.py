@@ -11,9 +11,10 @@ from pathlib import Path
 from ..capture.format import Capture
 from ..database.format import PoseDatabase
 from ..errors import SpacetimeError
-from ..estimate.initial import InitialResult, InitialSettings
+from ..estimate.initial import InitialResult
 from .joints import JointsFile, write_joints
 from ..estimate.pipeline import run_consistency, run_optimise, to_joints_file
+from ..estimate.settings import EstimateSettings
 
 
 def flip_in_result(path: Path, player: str, frame: int, arms: bool = False, legs: bool = False) -> Path:
@@ -133,10 +134,10 @@ def _stored_per_frame(joints: JointsFile, pid: str, key: str, fallback):
     return fallback
 
 
-def resume(capture_path: Path, previous: Path, out: Path, database: Path, players=None, stages=("optimise",),
-           frames_of: dict | None = None, optimise_settings=None, evidence: str = "temporal",
-           consistency_weights=None) -> JointsFile:
-    """Rerun later stages from a stored result: consistency and/or optimisation, without matching again.
+def resume(capture_path: Path, previous: Path, out: Path, database: Path, settings: EstimateSettings | None = None,
+           frames_of: dict | None = None) -> JointsFile:
+    """Rerun the later stages of ``settings.stages`` from a stored result: consistency and/or optimisation, without
+    matching again (the initial stage is the result's; default settings: the optimisation alone).
 
     The optimisation starts from the result's reported joints (so a flip fix is kept). ``frames_of`` limits
     it to some frames per player (the segment around a fix); the other frames keep their poses.
@@ -145,13 +146,13 @@ def resume(capture_path: Path, previous: Path, out: Path, database: Path, player
 
     from .joints import read_joints
 
-    if "initial" in stages:
-        raise SpacetimeError("to rerun the initial stage, run estimate without --resume")
+    settings = (settings or EstimateSettings(stages=("optimise",))).validate()
+    stages = [s for s in settings.stages if s != "initial"]
     started = time.perf_counter()
     capture = Capture.open(capture_path)
     db = PoseDatabase.load(database)
     joints = read_joints(previous)
-    ids = [str(p) for p in (players or list(joints.players))]
+    ids = [str(p) for p in (settings.players or list(joints.players))]
     if not ids:
         raise SpacetimeError(f"{previous} holds no player to resume")
     results = {}
@@ -168,8 +169,7 @@ def resume(capture_path: Path, previous: Path, out: Path, database: Path, player
             from ..estimate.consistency import PosePrior
             from ..database.template import template_from_database
 
-            cons = run_consistency(capture, init, template_from_database(db), PosePrior.from_database(db), evidence,
-                                   weights=consistency_weights)
+            cons = run_consistency(capture, init, settings, template_from_database(db), PosePrior.from_database(db))
             by_stage["consistency"] = cons
             start = cons.positions
         if "optimise" in stages:
@@ -179,7 +179,7 @@ def resume(capture_path: Path, previous: Path, out: Path, database: Path, player
             sub = InitialResult(pid, init.frames[keep], init.positions[keep], init.angles[keep], init.error[keep],
                                 init.cameras, init.entries[keep], init.shifts[keep], init.joints2d[keep])
             stored_lengths = joints.players[pid].extra.get("final", {}).get("bone_lengths")
-            part = run_optimise(capture, db, int(pid), sub, start[keep], optimise_settings,
+            part = run_optimise(capture, db, int(pid), sub, start[keep], settings,
                                 stored_lengths if (frames_of and pid in frames_of) else None)
             merged = start.copy()
             merged[keep] = part.positions
@@ -192,7 +192,9 @@ def resume(capture_path: Path, previous: Path, out: Path, database: Path, player
             part.frames, part.positions, part.shifts, part.silhouette_error = init.frames, merged, shifts, e_s
             by_stage["optimise"] = part
         results[pid] = by_stage
-    fresh = to_joints_file(results, InitialSettings(), database, time.perf_counter() - started, capture.fps)
+    fresh = to_joints_file(results, settings, database, time.perf_counter() - started, capture.fps)
+    if "settings" in joints.extra:  # the initial stage is the stored one: so are the settings it was fitted with
+        fresh.extra["settings"] = joints.extra["settings"]
     for pid, track in joints.players.items():  # players not rerun are kept as they were
         if pid not in fresh.players:
             fresh.players[pid] = track

@@ -34,8 +34,11 @@ def result_fps(joints: "JointsFile", default: float, where: str) -> float:
     fps = joints.extra.get("fps")
     if fps is None:
         return float(default)
-    if not isinstance(fps, (int, float)) or isinstance(fps, bool) or not np.isfinite(fps) or not 1 <= fps <= 1000:
-        raise CaptureError(f"{where}: fps must be a number from 1 to 1000, not {fps!r}")
+    # the range test first: it is exact for integers of any length, where np.isfinite overflows, and false for NaN
+    if not isinstance(fps, (int, float)) or isinstance(fps, bool) or not 1 <= fps <= 1000:
+        long_int = isinstance(fps, int) and abs(fps) >= 10 ** 12
+        shown = f"an integer of {len(str(abs(fps)))} digits" if long_int else repr(fps)
+        raise CaptureError(f"{where}: fps must be a number from 1 to 1000, not {shown[:40]}")
     return float(fps)
 
 
