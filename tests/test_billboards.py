@@ -29,7 +29,7 @@ def exported(tmp_path_factory, walks_db):
 def test_layout_and_parts(exported):
     _capture, out = exported
     index = read_index(out)
-    assert index["format"] == "spacetime-billboards/1" and len(index["cameras"]) == 2
+    assert index["format"] == "spacetime-billboards/2" and len(index["cameras"]) == 2
     frame = index["players"]["1"]["frames"]["2"]
     cam = frame["cameras"]["cam_left"]
     rgba = cv2.imread(str(out / cam["image"]), cv2.IMREAD_UNCHANGED)
@@ -40,6 +40,13 @@ def test_layout_and_parts(exported):
     present = set(cam["parts"])
     assert {"torso", "head", "l_upper_leg", "r_lower_leg"} <= present
     assert {PARTS[p][0] for p in present} <= set(np.unique(labels))
+    # the layers hold every part's own pixels, and behind the parts in front of it more of them, never off the mask
+    layers = cv2.imread(str(out / cam["layers_image"]), cv2.IMREAD_UNCHANGED)
+    assert layers.dtype == np.uint16 and layers.shape == labels.shape and not layers[labels == 0].any()
+    bits = [(layers >> (label - 1)) & 1 > 0 for label, *_rest in PARTS.values()]
+    for (label, *_rest), bit in zip(PARTS.values(), bits):
+        assert bit[labels == label].all()
+    assert (np.sum(bits, axis=0) > 1).sum() > 0.05 * (labels > 0).sum()  # overlaps: the limbs in front of the torso
 
 
 def test_quads_reproject_onto_their_parts_pixels(exported):
@@ -69,18 +76,17 @@ def test_an_existing_export_is_kept_not_half_overwritten(exported, walks_db):
 
 
 def test_a_novel_view_through_the_billboards_beats_one_flat_billboard(tmp_path, walks_db):
-    """A camera between two capture cameras, not in the capture: its true silhouette against the billboards'."""
+    """A camera between two capture cameras, not in the capture: its true render against the billboards', on a
+    body of varied proportions and build (where the billboards facing their source lost to one flat card)."""
     from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
-    from addon.core.results.billboards import export, render_novel_view
+    from addon.core.results.billboards import export, novel_view
     from addon.core.capture.camera import Camera
-    from addon.core.capture.format import Capture
+    from addon.core.capture.format import Capture, read_label_png
     from addon.core.results.joints import read_joints
     from addon.core.database.template import template_from_database
 
-    # the clip's own skeleton, unvaried: on bodies of varied proportions and builds the comparison swings both ways
-    # (articulated 0.56-0.60 against flat 0.58-0.65 over seeds 8-10; see the notes)
     full = generate_capture(CaptureSpec([PlayerSpec(1, "data/mocap/cmu_mb/02_01.bvh", heading_deg=40.0)], n_frames=3,
-                                        n_cameras=3, seed=8, footage=None, vary_bodies=False), tmp_path / "full")
+                                        n_cameras=3, seed=8, footage="images", vary_bodies=True), tmp_path / "full")
     truth = {c["name"]: c for c in json.loads((full / "truth_cameras.json").read_text())["cameras"]}
     held_out = Camera.from_dict({k: truth["cam_centre"][k] for k in ("name", "width", "height", "K", "dist", "R", "t")})
     # the capture the billboards come from has the two outer cameras only (exact calibration, to test rendering)
@@ -89,15 +95,21 @@ def test_a_novel_view_through_the_billboards_beats_one_flat_billboard(tmp_path, 
     (full / "capture.json").write_text(json.dumps(meta))
     gt = read_joints(full / "gt.json")
     out = export(Capture.open(full), gt, template_from_database(walks_db), tmp_path / "boards")
-    from addon.core.capture.format import read_label_png
-
     true_mask = read_label_png(full / "masks" / "cam_centre" / "000002.png") == 1
-    iou = {}
-    for flat in (False, True):
-        seen = render_novel_view(out, "1", 2, held_out, flat=flat)
-        iou[flat] = (seen & true_mask).sum() / (seen | true_mask).sum()
-    print(f"novel-view IoU: articulated {iou[False]:.3f}, one flat billboard {iou[True]:.3f}")
-    assert iou[False] > iou[True] and iou[False] > 0.5, iou
+    true_rgb = cv2.cvtColor(cv2.imread(str(full / "footage" / "cam_centre" / "000002.png")), cv2.COLOR_BGR2RGB)
+    iou, colour = {}, {}
+    for name, options in {"articulated": {}, "flat": {"flat": True}, "flat, 1 camera": {"flat": True, "sources": 1},
+                          "facing the source": {"sources": 1, "facing": "source", "hidden": False}}.items():
+        seen = novel_view(out, "1", 2, held_out, **options)
+        both = seen.mask & true_mask
+        iou[name] = both.sum() / (seen.mask | true_mask).sum()
+        colour[name] = np.abs(seen.rgb[both].astype(int) - true_rgb[both]).mean()
+    print("novel-view IoU", iou, "colour error", colour)
+    # measured: articulated 0.84, flat 0.58 (two cameras and one), the billboards before issue 24 0.56
+    assert iou["articulated"] > max(iou["flat"], iou["flat, 1 camera"], iou["facing the source"]) + 0.1, iou
+    assert iou["articulated"] > 0.7, iou
+    # measured: 14.7 against 20.4 and 22.8 (0-255 RGB, over the pixels both cover)
+    assert colour["articulated"] < min(colour["flat"], colour["flat, 1 camera"]) - 2, colour
 
 
 def test_blender_billboard_preview_renders_a_novel_view(blender, tmp_path):
@@ -139,4 +151,7 @@ def test_blender_billboard_preview_renders_a_novel_view(blender, tmp_path):
     bpy.ops.render.render(write_still=True)
     seen = cv2.imread(str(tmp_path / "novel.png"), cv2.IMREAD_UNCHANGED)[..., 3] > 127
     iou = (seen & true_mask).sum() / (seen | true_mask).sum()
-    assert iou > 0.45, iou  # measured 0.65: the billboards show the player where the held-out camera sees it
+    print(f"billboard preview novel-view IoU {iou:.3f}")
+    # measured 0.78: the billboards show the player where the held-out camera sees it (0.67 with the planes facing
+    # their capture camera instead of turning halfway to the render camera)
+    assert iou > 0.72, iou

@@ -1,13 +1,17 @@
 """Free-viewpoint preview inside Blender: articulated billboards on the player armatures.
 
 For each player armature and each capture camera, one plane per body part is
-parented to the part's bone, kept facing that camera by a Locked Track
-constraint about the bone's axis, and textured by projecting the camera's
+parented to the part's bone, turned about the bone's axis halfway between that
+camera and the render camera (a Locked Track to the capture camera, then one to
+the render camera at half influence), and textured by projecting the camera's
 footage onto it (UV Project modifier, the capture camera as projector); the
 alpha is the player's mask from the same camera. Rendering from a new camera
 shows the player from there: the billboard set of the capture camera nearest
 to the render camera's viewing direction is shown, the others hidden (the
 paper blends the two nearest; showing the nearest is what this preview does).
+A plane facing its capture camera looks narrower from a camera at an angle to
+it, by the cosine of that angle, and one facing the render camera wider by its
+inverse; halfway, a round limb keeps its width (``core.results.billboards``).
 """
 from __future__ import annotations
 
@@ -17,6 +21,7 @@ import numpy as np
 from . import armature
 
 COLLECTION = "Space-Time Pose Billboards"
+RENDER_TRACK = "Turn halfway to the render camera"
 # part -> (bone it rides on, length along the bone or None for the bone's length)
 _PART_BONES = {
     "torso": ("Spine", None), "head": ("Head", 0.22),
@@ -113,10 +118,15 @@ def build_preview(scene, capture) -> list:
                 plane.matrix_parent_inverse.identity()
                 # a bone-parented child sits at the bone's tail: move it back to the head
                 plane.location = (0.0, -bone_length, 0.0)
-                track = plane.constraints.new("LOCKED_TRACK")
-                track.target = cam_obj
-                track.lock_axis = "LOCK_Y"
-                track.track_axis = "TRACK_Z"
+                # without a render camera yet, the second track faces the capture camera too (show_nearest sets it)
+                for target, influence, name in ((cam_obj, 1.0, "Face the capture camera"),
+                                                (scene.camera or cam_obj, 0.5, RENDER_TRACK)):
+                    track = plane.constraints.new("LOCKED_TRACK")
+                    track.name = name
+                    track.target = target
+                    track.lock_axis = "LOCK_Y"
+                    track.track_axis = "TRACK_Z"
+                    track.influence = influence
                 proj = plane.modifiers.new("Project", "UV_PROJECT")
                 proj.uv_layer = "UVMap"
                 proj.projector_count = 1
@@ -155,5 +165,7 @@ def show_nearest(scene, render_camera, player_centre=None) -> str | None:
             hidden = obj["spacetime_billboard_camera"] != best
             obj.hide_render = hidden
             obj.hide_viewport = hidden
+            if RENDER_TRACK in obj.constraints:
+                obj.constraints[RENDER_TRACK].target = render_camera
     return best
 
