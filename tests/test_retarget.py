@@ -251,6 +251,15 @@ def test_in_place_keeps_the_root_over_its_rest(blender, walk):
     fitted = positions[::5, J["pelvis"]]
     assert np.abs(heads[:, :2]).max() < 0.08  # the pelvis sways about the rest, it does not walk off
     assert np.ptp(fitted[:, :2], axis=0).max() > 0.5
+    # without the floor: the point between the target's thighs at the fitted hip joints' height, scaled (the fitted
+    # pelvis joint sits about 12 cm higher, and the character used to float by as much)
+    action = retarget_ops.retarget(bpy.context.scene, obj, positions, frames, 25.0, bone_map,
+                                   rt.RetargetSettings(in_place=True, feet_on_floor=False, foot_lock=False), "free")
+    thighs = [bone_map["l_thigh"], bone_map["r_thigh"]]
+    between = np.array([np.mean([b[0] for b in _world_bones(bpy, obj, thighs, f).values()], axis=0) for f in frames[::5]])
+    fitted_hips = 0.5 * (positions[::5, J["l_hip"]] + positions[::5, J["r_hip"]])
+    assert np.abs(between[:, 2] - action["spacetime_scale"] * fitted_hips[:, 2]).max() < 0.01
+    assert np.abs(positions[::5, J["pelvis"], 2] - fitted_hips[:, 2]).mean() > 0.05  # the two points do differ
 
 
 def test_bone_names_of_the_common_rigs():

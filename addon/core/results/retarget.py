@@ -12,7 +12,7 @@ direction (:func:`solve`), so T-pose and A-pose rests both work: the rotation is
 rest orientation. The twist about the bone comes from a reference axis: the pelvis frame (hips to hips, pelvis to
 thorax) for the root, the shoulder line for the spine, the knee's bending plane for the legs; the neck, clavicles
 and arms take the least rotation from their parent's turned rest direction (the swing of the fitting skeleton's
-own angle space). The root moves with the fitted pelvis scaled by the ratio of leg lengths.
+own angle space). The root moves with the fitted point between the hips, scaled by the ratio of leg lengths.
 
 Foot contacts: a fitted ankle slower than ``contact_speed`` (m/s, with the capture's fps) and near its lowest
 height is planted; over a planted run the target's ankle is held at one position (the run's mean, put on the floor
@@ -411,18 +411,20 @@ def solve(positions: np.ndarray, fps: float, rest: RestRig, bone_map: dict, sett
         else:
             turned = np.einsum("fij,j->fi", rot[parent], rest_d)
             rot[role] = swing(turned, d) @ rot[parent]
-    # root path: the target's pelvis point (between its thighs) follows the fitted pelvis, scaled by leg length
+    # root path: the target's point between its thighs follows the fitted point between the hip joints, scaled by
+    # leg length (not the fitted pelvis joint, which sits some 12 cm higher: the character floated by as much)
     fit_leg = np.mean([np.linalg.norm(P[:, J[f"{s}_knee"]] - P[:, J[f"{s}_hip"]], axis=1).mean()
                        + np.linalg.norm(P[:, J[f"{s}_ankle"]] - P[:, J[f"{s}_knee"]], axis=1).mean() for s in "lr"])
     tgt_leg = np.mean([rest.length(f"{s}_thigh") + rest.length(f"{s}_shin") for s in "lr"])
     scale = float(tgt_leg / max(fit_leg, 1e-6))
     rest_pelvis = 0.5 * (rest.heads["l_thigh"] + rest.heads["r_thigh"])
     pelvis = np.empty((F, 3))
+    fit_between_hips = 0.5 * (P[:, J["l_hip"]] + P[:, J["r_hip"]])
     if settings.in_place:
         pelvis[:, :2] = rest_pelvis[:2]
     else:
-        pelvis[:, :2] = rest_pelvis[:2] + scale * (P[:, J["pelvis"], :2] - P[0, J["pelvis"], :2])
-    pelvis[:, 2] = scale * P[:, J["pelvis"], 2]
+        pelvis[:, :2] = rest_pelvis[:2] + scale * (fit_between_hips[:, :2] - fit_between_hips[0, :2])
+    pelvis[:, 2] = scale * fit_between_hips[:, 2]
     # hip joints of the target under this root (the pelvis region moves rigidly with the root)
     hips_of = {s: pelvis + np.einsum("fij,j->fi", rot["hips"], rest.heads[f"{s}_thigh"] - rest_pelvis) for s in "lr"}
     ankles, poles, runs = {}, {}, {}
