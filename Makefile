@@ -4,7 +4,7 @@ PYTHON := $(VENV)/bin/python
 # bpy writes its user configuration here instead of ~/.config/blender.
 export BLENDER_USER_RESOURCES ?= $(CURDIR)/.cache/blender-user
 
-.PHONY: setup test test-bpy5 demo extension database bench-database bench bench-quick bench-prepare bench-framerate bench-lab bench-real person-segmenter clean
+.PHONY: setup test test-bpy5 demo extension database bench-database bench bench-quick bench-prepare bench-framerate bench-lab bench-billboards bench-real readme-picture person-segmenter clean
 
 $(VENV)/.ready: requirements.txt packaging/setup.sh
 	bash packaging/setup.sh
@@ -54,10 +54,18 @@ bench-framerate: $(VENV)/.ready
 bench-lab: $(VENV)/.ready
 	$(PYTHON) -m bench.bench_lab
 
+# Articulated billboards against one flat card in a held-out camera, 10 seeds of varied bodies (bench/out/billboards.md).
+bench-billboards: $(VENV)/.ready
+	$(PYTHON) -m bench.bench_billboards
+
 # The real lab recording end to end as a user runs it (needs `make database`): players, unknown share, seconds,
 # the fitted joints on the person's silhouette per camera (bench/out/real.md).
 bench-real: $(VENV)/.ready person-segmenter
 	$(PYTHON) -m bench.bench_real
+
+# docs/retarget.png, the README's picture: the real recording's fit retargeted onto a Rigify character (needs `make database`).
+readme-picture: $(VENV)/.ready person-segmenter
+	$(PYTHON) -m bench.readme_picture
 
 # The optional person segmenter (prepare --segmenter person): MediaPipe 0.10.14, whose wheel carries BlazePose's models,
 # without its declared opencv-contrib-python (it would overwrite the venv's cv2), jax, matplotlib or sounddevice,
