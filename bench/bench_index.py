@@ -2,7 +2,7 @@
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_index.py [--database .cache/databases/default.stpdb]
         [--captures s02_walk_3cam,s02_jump_3cam,s09_run_3cam_exact] [--frames 40] [--window 5] [--clean]
-        [--occluder 8] [--cut 0]
+        [--occluder 8] [--cut 0] [--methods own,ivfflat,ivfpq,binary]
 
 faiss-cpu is not a dependency of the add-on; install it beside numpy 1.x for this benchmark only
 (``.venv/bin/python -m pip install --no-deps faiss-cpu==1.15.1``).
@@ -26,7 +26,8 @@ of it in each setting's top-2, over all frames, the clean and the occluded ones.
 thread (OPENBLAS_NUM_THREADS=1 and faiss.omp_set_num_threads(1), set here before numpy loads): candidate generation
 (the shortlists and the query's projection) and the whole ``candidates`` call; the build column is each faiss
 index's one-time construction (the own index is stored in the database). ``--cut N`` runs on the database's first
-~N entries (re-indexed) for development. Writes ``bench/out/index.md``.
+~N entries (re-indexed) for development; ``--methods own`` skips faiss (which is then not needed). Writes
+``bench/out/index.md``.
 """
 import argparse
 import os
@@ -50,6 +51,7 @@ from addon.core.estimate.matching import Matcher, Query  # noqa: E402
 
 OUT = REPO / "bench" / "out" / "index.md"
 CAPTURES = "s02_walk_3cam,s02_jump_3cam,s09_run_3cam_exact"
+METHODS = ("own", "ivfflat", "ivfpq", "binary")
 
 
 def queries(names: list[str], frames: int) -> list[Query]:
@@ -242,10 +244,15 @@ def main():
     parser.add_argument("--occluder", type=int, default=8, help="the occluder's width in grid cells (of 32; a "
                         "silhouette is about 15 wide)")
     parser.add_argument("--cut", type=int, default=0, help="use only the database's first ~N entries (development)")
+    parser.add_argument("--methods", default=",".join(METHODS), help="which of " + ", ".join(METHODS) + " to run")
     args = parser.parse_args()
-    import faiss
+    methods = args.methods.split(",")
+    if set(methods) - set(METHODS):
+        parser.error(f"unknown methods {sorted(set(methods) - set(METHODS))}; choose from {', '.join(METHODS)}")
+    if set(methods) - {"own"}:
+        import faiss
 
-    faiss.omp_set_num_threads(1)
+        faiss.omp_set_num_threads(1)
     tmp = tempfile.TemporaryDirectory()
     db = PoseDatabase.load(args.database, verify=False)
     if args.cut:
@@ -291,21 +298,22 @@ def main():
         print(" | ".join(rows[-1]), flush=True)
 
     defaults = (own.probe, own.shortlist)
-    for probe, shortlist in [defaults, (16, 768), (16, 384), (64, 768), (32, 1536)]:
+    for probe, shortlist in [defaults, (16, 768), (16, 384), (64, 768), (32, 1536)] if "own" in methods else []:
         own.probe, own.shortlist = min(probe, len(own.centroids)), shortlist
         default = " (default)" if (probe, shortlist) == defaults else ""
         measure("own index (numpy)", f"probe {probe}, shortlist {shortlist}{default}", "stored", own_shortlists)
     own.probe, own.shortlist = defaults
-    for rerank in (256, 512):
+    for rerank in (256, 512) if "own" in methods else []:
         measure("own index (numpy)", f"defaults, exact eq. 1 on the best {rerank} pre-ranked (not 128)", "stored",
                 own_shortlists, rerank=rerank)
-    measure("own index (numpy)", "defaults, exact eq. 1 on every candidate (no PCA pre-ranking)", "stored",
-            own_shortlists, rerank=1 << 30)
+    if "own" in methods:
+        measure("own index (numpy)", "defaults, exact eq. 1 on every candidate (no PCA pre-ranking)", "stored",
+                own_shortlists, rerank=1 << 30)
 
-    stand_ins = [("faiss IVFFlat, PCA coords, own clusters", lambda: build_ivf(db, own), search_ivf),
-                 ("faiss IVFPQ 32x8, PCA coords, own clusters", lambda: build_ivf(db, own, pq=32), search_ivf),
-                 ("faiss IndexBinaryIVF, Hamming on bits", lambda: build_binary(db, own), search_binary)]
-    for name, build, search in stand_ins:
+    stand_ins = [("ivfflat", "faiss IVFFlat, PCA coords, own clusters", lambda: build_ivf(db, own), search_ivf),
+                 ("ivfpq", "faiss IVFPQ 32x8, PCA coords, own clusters", lambda: build_ivf(db, own, pq=32), search_ivf),
+                 ("binary", "faiss IndexBinaryIVF, Hamming on bits", lambda: build_binary(db, own), search_binary)]
+    for name, build, search in [(n, b, s) for key, n, b, s in stand_ins if key in methods]:
         t0 = time.perf_counter()
         index = build()
         build_s = f"{time.perf_counter() - t0:.1f} s"

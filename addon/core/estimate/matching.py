@@ -24,9 +24,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..database.format import PoseDatabase
-from ..database.silhouette import GRID_CELLS, unpack
+from ..database.silhouette import GRID_CELLS, pack, unpack
 
 DEFAULT_WINDOW = 5
+_M1, _M2, _M4, _H01 = (np.uint64(m) for m in (0x5555555555555555, 0x3333333333333333, 0x0F0F0F0F0F0F0F0F,
+                                              0x0101010101010101))
 
 
 def window_offsets(window: int, frame_ratio: float = 1.0) -> np.ndarray:
@@ -83,9 +85,12 @@ class Matcher:
         self.nonempty = np.asarray(db.bits).any(axis=1)  # entries whose body left the render are never matched
         self.index = SilhouetteIndex.of(db)
         self.exhaustive = exhaustive  # scan every entry even where the database has an index
-        pose_of_clip = np.asarray(db.clip_of_pose)
-        self._pose_frame = np.asarray(db.frame_of_pose).astype(np.int64)
-        self._pose_len = np.asarray(db.clip_n_poses)[pose_of_clip].astype(np.int64)
+        # per entry, how many frames its clip has before and after it: whether a window neighbour exists
+        pose_frame = np.asarray(db.frame_of_pose).astype(np.int64)
+        pose_len = np.asarray(db.clip_n_poses)[np.asarray(db.clip_of_pose)].astype(np.int64)
+        self._frames_around = np.repeat(np.stack([pose_frame, pose_len - 1 - pose_frame]), db.n_views,
+                                        axis=1).astype(np.int32)  # (before, after) x entries
+        self._bits64 = np.ascontiguousarray(np.asarray(db.bits)).view(np.uint64)  # (E, 20) words of the silhouettes
 
     def _matrix(self, start: int) -> np.ndarray:
         if self._cache is not None and start in self._cache:
@@ -195,26 +200,20 @@ class Matcher:
             best_cost = np.concatenate([best_cost, np.take_along_axis(errors, part, axis=1)], axis=1)
         return _ranked(best_idx, best_cost, count)
 
-    def _row_errors(self, query: Query, rows: np.ndarray, frames: np.ndarray) -> np.ndarray:
-        """(len(frames), len(rows)) exact d_t(e) of the given entries against the given query frames
-        (NaN for an absent frame, +inf for an empty entry)."""
-        q = query.grids[frames].reshape(len(frames), GRID_CELLS).astype(np.float32)
-        v = query.valid[frames].reshape(len(frames), GRID_CELLS).astype(np.float32)
-        n_valid = v.sum(axis=1)
-        block = unpack(np.asarray(self.db.bits)[rows]).reshape(len(rows), GRID_CELLS).astype(np.float32)
-        out = (block @ (v - 2.0 * v * q).T).T + (v * q).sum(axis=1)[:, None]
-        usable = query.present[frames] & (n_valid > 0)
-        out[usable] /= n_valid[usable, None]
-        out[~usable] = np.nan
-        out[:, ~self.nonempty[rows]] = np.inf
-        return out
+    def _shifted(self, entries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(entries k frames on (same clip and view), whether they exist)."""
+        if k == 0:
+            return entries, np.ones(entries.shape, bool)
+        ok = self._frames_around[int(k > 0), entries] >= abs(k)
+        return entries + k * self.db.n_views, ok
 
     def _indexed_candidates(self, query: Query, window: int, count: int, frame_ratio: float, frame_block: int = 16,
                             rerank: int = 128, union: bool = True, neighbour_shortlist: int = 768):
         """Eq. 1 over the index's survivors (see :mod:`.index`).
 
         Candidates of frame t: every window frame's shortlist moved back to t. They are ranked by the windowed
-        PCA distance (a cheap stand-in for eq. 1), and the best ``rerank`` of them get the exact eq. 1.
+        PCA distance (a cheap stand-in for eq. 1), and the best ``rerank`` of them get the exact eq. 1. Frames go
+        ``frame_block`` at a time as the rows of padded (frames, candidates) arrays.
         """
         T = len(query.present)
         V = self.db.n_views
@@ -222,71 +221,119 @@ class Matcher:
         theta = gaussian_weights(window) if window > 1 else np.ones(1)
         offsets = np.arange(-half, half + 1)
         query_offsets = window_offsets(window, frame_ratio)  # capture frames of each window term
-        reach = int(np.abs(query_offsets).max())
-        pose_frame = self._pose_frame
-        pose_len = self._pose_len
         z = self.index.project(query.grids, query.valid)
         lists = self.index.shortlists(z, query.present)
         best_idx = np.full((T, count), -1, np.int64)
         best_cost = np.full((T, count), np.inf, np.float32)
+        lengths = np.array([len(s) for s in lists], np.int64)
+        if not lengths.any():
+            return best_idx, best_cost
+        S = int(lengths.max())
+        shortlists = np.zeros((T, S), np.int64)  # padded with entry 0, which ``lengths`` masks
+        for t, s in enumerate(lists):
+            shortlists[t, :len(s)] = s
+        # the window terms whose frames' survivors are candidates, and how many of each frame's survivors
+        parts = list(enumerate(offsets)) if union else [(half, 0)]
+        widths = [S if i == 0 else min(S, neighbour_shortlist) for _, i in parts]
+        present = np.flatnonzero(query.present)
+        grids, valid = (np.append(pack(a).view(np.uint64), np.zeros((1, GRID_CELLS // 64), np.uint64), axis=0)
+                        for a in (query.grids, query.valid))  # frame T: none
+        n_valid = np.append(query.valid.reshape(T, GRID_CELLS).sum(axis=1), 0).astype(np.float32)
+        frame_ok = np.append(query.present, False) & (n_valid > 0)  # frame T: no query frame
 
-        def shifted(entries, k):  # entries + k frames (same clip and view), and which exist
-            p = entries // V
-            ok = (pose_frame[p] + k >= 0) & (pose_frame[p] + k < pose_len[p])
-            return entries + k * V, ok
-
-        def window_sum(t, c, term):  # eq. 1's weighted mean over the window of term(query frame, entries)
-            total = np.zeros(len(c), np.float32)
-            weight = np.zeros(len(c), np.float32)
-            for k, i in enumerate(offsets):
-                s = t + query_offsets[k]
-                if not (0 <= s < T and query.present[s]):
-                    continue
-                fwd, ok = shifted(c, i)
-                e = term(s, np.where(ok, fwd, c))
-                use = ok & np.isfinite(e) & self.nonempty[np.where(ok, fwd, c)]
+        def window_mean(terms):  # eq. 1's weighted mean of the window terms (k, values); inf or NaN: no term
+            total = weight = None
+            for k, e in terms:
+                if total is None:
+                    total, weight = np.zeros(e.shape, np.float32), np.zeros(e.shape, np.float32)
+                use = np.isfinite(e)
                 total += np.where(use, e, 0.0) * theta[k]
                 weight += use * theta[k]
             with np.errstate(invalid="ignore", divide="ignore"):
                 return np.where(weight > 0, total / np.maximum(weight, 1e-12), np.inf)
 
-        for b0 in range(0, T, frame_block):
-            b1 = min(T, b0 + frame_block)
-            cands = {}
-            for t in range(b0, b1):
-                if not query.present[t]:
-                    continue
-                parts = []
-                for k, i in (enumerate(offsets) if union else [(half, 0)]):
-                    s = t + query_offsets[k]
-                    if 0 <= s < T and len(lists[s]):
-                        # the other frames' survivors, best first, moved back to frame t
-                        survivors = lists[s] if i == 0 else lists[s][:neighbour_shortlist]
-                        back, ok = shifted(survivors, -i)
-                        parts.append(back[ok])
-                if not parts:
-                    continue
-                c = np.unique(np.concatenate(parts))
-                if len(c) > rerank:
-                    approx = window_sum(t, c, lambda s, e: self.index.distances(z[s], e))
-                    c = np.sort(c[np.argpartition(approx, rerank - 1)[:rerank]])
-                cands[t] = c
-            if not cands:
-                continue
-            needed = []
-            for t, c in cands.items():
-                for i in offsets:
-                    fwd, ok = shifted(c, i)
-                    needed.append(fwd[ok])
-            rows = np.unique(np.concatenate(needed))
-            qf = np.arange(max(0, b0 - reach), min(T, b1 + reach))
-            errors = self._row_errors(query, rows, qf)  # (len(qf), len(rows))
-            for t, c in cands.items():
-                cost = window_sum(t, c, lambda s, e: errors[s - qf[0], np.searchsorted(rows, e).clip(0, len(rows) - 1)])
-                cost[~self.nonempty[c]] = np.inf
-                idx, cst = _ranked(c[None], cost[None].astype(np.float32), count)
-                best_idx[t, :idx.shape[1]] = idx[0]
-                best_cost[t, :idx.shape[1]] = cst[0]
+        def frames_of(rows, k):  # term k's query frames of frames ``rows``, T where there is none
+            s = rows + query_offsets[k]
+            inside = (s >= 0) & (s < T)
+            inside[inside] = query.present[s[inside]]
+            return np.where(inside, s, T)
+
+        pre_rank = sum(widths) > rerank
+        if pre_rank:
+            # Term k of a candidate that is part p's survivor y (of frame t + o_p, moved back by i_p) compares y
+            # moved by i_k - i_p with frame s = t + o_k: survivor y of frame s + o_p - o_k. Keyed by those two
+            # differences, one table of PCA distances serves every frame's candidates (neighbouring frames share
+            # most); +inf where y has no such neighbour, and in row T (no query frame).
+            keys = sorted({(query_offsets[p] - query_offsets[k], offsets[k] - i) for k in range(len(offsets))
+                           for p, i in parts})
+            key_of = {key: n for n, key in enumerate(keys)}
+            frames_on, moved = np.array(keys).T
+            moved = moved[:, None]
+            table = np.full((T + 1, len(keys) * S), np.inf, np.float32)
+            for s in present:
+                y = shortlists[np.clip(s + frames_on, 0, T - 1)]  # outside the sequence: no survivors, never read
+                exists = (self._frames_around[(moved > 0).astype(np.intp), y] >= np.abs(moved)).ravel()
+                d = self.index.distances(z[s], np.where(exists, (y + moved * V).ravel(), 0))
+                table[s] = np.where(exists, d, np.inf)
+            # term k's table column of each candidate column (the parts side by side)
+            columns = [np.concatenate([key_of[query_offsets[p] - query_offsets[k], offsets[k] - i] * S
+                                       + np.arange(width) for (p, i), width in zip(parts, widths)])
+                       for k in range(len(offsets))]
+
+        for b0 in range(0, len(present), frame_block):
+            rows = present[b0:b0 + frame_block]
+            cands, usable = [], []
+            for (p, i), width in zip(parts, widths):
+                s = rows + query_offsets[p]
+                inside = (s >= 0) & (s < T)
+                s = np.where(inside, s, 0)
+                # the other frames' survivors, best first, moved back to frame t
+                back, ok = self._shifted(shortlists[s, :width], -i)
+                cands.append(back)
+                usable.append(ok & inside[:, None] & (np.arange(width) < lengths[s, None]))
+            c, usable = np.concatenate(cands, axis=1), np.concatenate(usable, axis=1)
+            # np.unique per row: sorting (entry, column) in one int64 keeps where each candidate came from
+            bits = max(1, int(c.shape[1] - 1).bit_length())
+            key = np.where(usable, c, self.n_entries) << bits | np.arange(c.shape[1])
+            key.sort(axis=1)
+            c, order = key >> bits, key & ((1 << bits) - 1)
+            first = c < self.n_entries
+            first[:, 1:] &= c[:, 1:] != c[:, :-1]
+            n = first.sum(axis=1)
+            keep = first
+            if n.max(initial=0) > rerank:
+                # a repeated candidate has the same PCA cost; repeats count once (+inf)
+                approx = window_mean((k, table[frames_of(rows, k)[:, None], columns[k]]) for k in range(len(offsets)))
+                approx = np.where(first, np.take_along_axis(approx, order, axis=1), np.inf)
+                kth = np.partition(approx, rerank - 1, axis=1)[:, rerank - 1:rerank]
+                keep = first & ((approx <= kth) | (n <= rerank)[:, None])
+                # ties at the cut: the same partial sort of the same costs as a one-frame argpartition
+                for r in np.flatnonzero(keep.sum(axis=1) > rerank):
+                    unique = np.flatnonzero(first[r])
+                    keep[r] = False
+                    keep[r, unique[np.argpartition(approx[r, unique], rerank - 1)[:rerank]]] = True
+            c, n = _left_packed(c, keep)
+            padding = np.arange(c.shape[1]) >= n[:, None]
+
+            # the (window neighbour, query frame) pairs of every term; neighbouring frames' candidates share most
+            terms = []
+            for k, i in enumerate(offsets):
+                s = frames_of(rows, k)
+                fwd, ok = self._shifted(c, i)
+                e = np.where(ok, fwd, c)
+                terms.append(np.where(ok & frame_ok[s][:, None] & self.nonempty[e], e * (T + 1) + s[:, None], -1))
+            pairs, where_from = np.unique(np.stack(terms), return_inverse=True)
+            e, s = pairs // (T + 1), pairs % (T + 1)  # pair -1 (no term) is entry -1, frame T
+            # the mismatching valid cells as a popcount of the packed bits: an integer, as the dense product of
+            # _matrix rows is, so the division by |P_t| gives the very same float32
+            mismatched = _popcount64((self._bits64[e] ^ grids[s]) & valid[s]).sum(axis=-1).astype(np.float32)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                errors = np.where(pairs >= 0, mismatched / n_valid[s], np.inf)[where_from.reshape(len(terms), *c.shape)]
+            cost = window_mean(enumerate(errors))
+            cost[~self.nonempty[c] | padding] = np.inf
+            order = np.argsort(cost, axis=1, kind="stable")[:, :count]  # ties on the lower index: rows ascend
+            best_idx[rows, :order.shape[1]] = np.take_along_axis(c, order, axis=1)
+            best_cost[rows, :order.shape[1]] = np.take_along_axis(cost, order, axis=1)
         best_idx[~np.isfinite(best_cost)] = -1
         return best_idx, best_cost
 
@@ -299,6 +346,23 @@ class Matcher:
         inner = self.window_errors(padded[:, clip_lo - first:clip_hi - first], present, window, start=clip_lo, halo=0,
                                    frame_ratio=frame_ratio)
         return inner[:, start - clip_lo:start - clip_lo + (padded.shape[1] - 2 * halo)]
+
+
+def _left_packed(values: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each row's kept values moved to its front in order, zero padded: ((rows, most kept), kept per row)."""
+    n = keep.sum(axis=1)
+    out = np.zeros((len(values), n.max(initial=0)), values.dtype)
+    rows = np.nonzero(keep)[0]
+    out[rows, np.cumsum(keep, axis=1)[keep] - 1] = values[keep]
+    return out, n
+
+
+def _popcount64(x: np.ndarray) -> np.ndarray:
+    """Set bits of each element of a uint64 array (numpy 1.x has no bitwise_count)."""
+    x = x - ((x >> np.uint64(1)) & _M1)
+    x = (x & _M2) + ((x >> np.uint64(2)) & _M2)
+    x = (x + (x >> np.uint64(4))) & _M4
+    return (x * _H01) >> np.uint64(56)
 
 
 def _ranked(idx: np.ndarray, cost: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
