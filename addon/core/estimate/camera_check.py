@@ -8,13 +8,15 @@ triangulated player beside its image although its masks show the player in it.
 The camera to blame is the one without which the others agree (three or more cameras). Two cameras, or three whose
 error lies along their epipolar lines (then any two of them agree), cannot say which one is wrong: the warning names
 every camera that disagrees, the largest disagreement first. The check warns and does not stop the fit, and the
-warning says which calibration to fix.
+warning says which calibration to fix. A camera that has the player behind it is beyond warning: the capture is
+refused (:func:`check_in_front`).
 """
 from __future__ import annotations
 
 import numpy as np
 
 from ..capture.format import Capture
+from ..errors import SpacetimeError
 from .initial import InitialResult, InitialSettings, lift
 
 # Residuals are in units of the player's size in that camera (its 2D joints' extent), as a median over the frames
@@ -118,3 +120,16 @@ def to_blame(capture: Capture, init: InitialResult) -> str | None:
     agree = [name for c, name in enumerate(init.cameras)
              if (r := agreement_without(capture, init, c)) is not None and r <= AGREE]
     return agree[0] if len(agree) == 1 else None
+
+
+def check_in_front(capture: Capture, init: InitialResult) -> None:
+    """A calibration that puts the fitted player behind a camera that sees it is wrong (a flipped R, a sign of t)."""
+    pelvis = init.positions[:, 0]
+    for c, name in enumerate(init.cameras):
+        seen = init.entries[:, c] >= 0
+        if not seen.any():
+            continue
+        _uv, depth = capture.camera(name).project_with_depth(pelvis[seen])
+        if np.median(depth) <= 0:
+            raise SpacetimeError(f"camera {name!r} of {capture.root}: player {init.player} lies behind it, so its "
+                                 f"R and t cannot be right (R maps world to camera, x right, y down, z forward)")

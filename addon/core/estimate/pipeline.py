@@ -19,6 +19,7 @@ from typing import Callable
 from ..capture.format import Capture
 from ..database.format import PoseDatabase
 from ..errors import SpacetimeError
+from .camera_check import camera_warnings, check_in_front
 from .initial import InitialResult, estimate_initial, observe
 from ..results.joints import JointsFile, PlayerTrack, write_joints
 from .matching import Matcher
@@ -95,8 +96,6 @@ def estimate_steps(capture: Capture, db: PoseDatabase, settings: EstimateSetting
             yield done, total, f"{who}: not fitted"
             continue
         check_in_front(capture, init)
-        from .camera_check import camera_warnings
-
         warnings.extend(camera_warnings(capture, init))  # a camera that disagrees with the others is named
         fitted = {"initial": init}
         if last == "initial":
@@ -142,21 +141,6 @@ def estimate(capture: Capture, db: PoseDatabase, settings: EstimateSettings | No
             return finished.value
         if progress:
             progress(done, total, note)
-
-
-def check_in_front(capture: Capture, init: InitialResult) -> None:
-    """A calibration that puts the fitted player behind a camera that sees it is wrong (a flipped R, a sign of t)."""
-    import numpy as np
-
-    pelvis = init.positions[:, 0]
-    for c, name in enumerate(init.cameras):
-        seen = init.entries[:, c] >= 0
-        if not seen.any():
-            continue
-        _uv, depth = capture.camera(name).project_with_depth(pelvis[seen])
-        if np.median(depth) <= 0:
-            raise SpacetimeError(f"camera {name!r} of {capture.root}: player {init.player} lies behind it, so its "
-                                 f"R and t cannot be right (R maps world to camera, x right, y down, z forward)")
 
 
 def chosen_shifts(init: InitialResult, consistent=None):
