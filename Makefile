@@ -31,7 +31,7 @@ demo: $(VENV)/.ready
 database: $(VENV)/.ready
 	$(PYTHON) -m database_builder.build
 
-# Silhouettes per second through Blender on this machine.
+# Where a database build's time goes on this machine: per-frame phases, the plan, a projection of the default build.
 bench-database: $(VENV)/.ready
 	$(PYTHON) database_builder/bench_render.py
 

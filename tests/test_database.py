@@ -12,7 +12,7 @@ from addon.core.database.format import PoseDatabase
 from addon.core.errors import DatabaseError
 from addon.core.results.joints import read_joints
 from addon.core.database.silhouette import PACKED_BYTES, unpack
-from addon.core.skeleton import BVH_TO_WORLD, CMU_SKELETON, CMU_UNIT_METRES, FIT_JOINTS, cmu_to_fit
+from addon.core.skeleton import BVH_TO_WORLD, CMU_SKELETON, CMU_UNIT_METRES, FIT_JOINTS, FIT_SKELETON, cmu_to_fit
 
 CLIPS = [ROOT / "data" / "mocap" / "cmu_mb" / "09_03.bvh", ROOT / "data" / "mocap" / "cmu_daz" / "10_03.bvh"]
 
@@ -124,6 +124,55 @@ def test_rerendering_an_entry_reproduces_its_bits(small_db):
     mirror = int(np.flatnonzero(np.asarray(db.segment_mirrored) & (np.asarray(db.segment_source) == 0))[0])
     m_first = db.clip_first_pose[mirror]
     assert np.array_equal(again["mirror_bits"].reshape(-1, PACKED_BYTES), np.asarray(db.bits[m_first * 8:(m_first + n) * 8]))
+
+
+def test_the_fast_render_path_gives_the_reference_entries():
+    """The build's shortcuts change no entry: back faces culled against every face drawn, the views' cameras moved
+    with the pelvis against one camera per view, the grid fit of all views at once against one view at a time."""
+    from addon.blender.database_build import Engines
+    from addon.blender.engine import opencv_to_gl_projection
+    from addon.core.database.build_plan import BuildConfig, ViewRig, load_motion, view_camera
+    from addon.core.database.chunks import pose_entries
+    from addon.core.database.silhouette import fit_to_grid, pack
+
+    config = BuildConfig(clips=[], azimuths=8)
+    rig = ViewRig(config)
+    engines = Engines(config)
+    try:
+        engine = engines.get("heavy")
+        motion = load_motion(config, CLIPS[1], "heavy", engines.template)  # a kick: legs far from the body
+        on_cells = 0
+        for f in np.linspace(0, len(motion.fit) - 1, 6).astype(int):
+            pelvis = motion.fit[f, 0]
+            cams = [view_camera(config, az, el, pelvis) for az, el in config.views()]
+            assert np.allclose(rig.translations(pelvis), [c.t for c in cams], atol=1e-9)
+            assert np.allclose(rig.project(motion.fit[f], pelvis), [c.project(motion.fit[f]) for c in cams], atol=1e-6)
+            vertices = engine.posed_vertices(motion.rotations[f], motion.heads[f], motion.scales[f], 1.07)
+            projections = opencv_to_gl_projection(rig.K, rig.R, rig.translations(pelvis), rig.width, rig.height)
+            assert np.allclose(projections, [opencv_to_gl_projection(c.K, c.R, c.t, c.width, c.height) for c in cams])
+            culled = engine.renderer.render(vertices, engine.body_template.triangles, projections)
+            every_face = engine.renderer.render(vertices, engine.body_template.triangles, projections, cull=False)
+            assert culled.any(axis=(1, 2)).all() and np.array_equal(culled, every_face)
+            masks = np.concatenate([culled, np.zeros_like(culled[:1]), culled[:1, ::-1]])  # an empty view, a flip
+            uv = rig.project(motion.fit[f], pelvis)
+            uv = np.concatenate([uv, uv[:1], uv[:1]])
+            for flip in (False, True):
+                bits, joints2d = pose_entries(masks, uv, rig.width, flip)
+                for v, mask in enumerate(masks):
+                    fitted = fit_to_grid(mask[:, ::-1] if flip else mask)
+                    if fitted is None:
+                        assert not bits[v].any() and np.isnan(joints2d[v]).all()
+                        continue
+                    grid, _occluded, gfit = fitted
+                    on_cells += int(grid.sum())
+                    assert np.array_equal(bits[v], pack(grid))
+                    mine = uv[v][FIT_SKELETON.mirror] if flip else uv[v]
+                    if flip:
+                        mine = np.stack([rig.width - 1 - mine[:, 0], mine[:, 1]], axis=1)
+                    assert np.allclose(joints2d[v], gfit.image_to_grid(mine), atol=1e-4)
+        assert on_cells > 6 * 2 * 9 * 150  # real bodies, not empty grids
+    finally:
+        engines.close()
 
 
 def test_temporal_neighbour_lookup(small_db):

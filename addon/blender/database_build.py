@@ -22,9 +22,9 @@ from typing import Callable
 import numpy as np
 
 from ..core.database.assemble import append_chunks, assemble, result_sequences
-from ..core.database.build_plan import (BUILDS, ROOT, BuildConfig, Motion, appended_build, config_from_header,
-                                        donor_lengths, fitted_motion, load_motion, mirrored_fit, plan_build,
-                                        resolve_clip, view_camera)
+from ..core.database.build_plan import (BUILDS, ROOT, BuildConfig, Motion, ViewRig, appended_build,
+                                        config_from_header, donor_lengths, fitted_motion, load_motion, mirrored_fit,
+                                        plan_build, resolve_clip)
 from ..core.database.bvh import file_checksum
 from ..core.database.chunks import empty_chunk, lock_work_folder, make_chunk, pose_entries, read_chunk, write_chunk
 from ..core.database.format import PoseDatabase
@@ -61,7 +61,7 @@ def motion_steps(engines: Engines, config: BuildConfig, motion: Motion, keep: np
     """Generator over one clip's rendered frames; returns its chunk: the kept poses and kept mirrored poses."""
     from .engine import opencv_to_gl_projection
 
-    views = config.views()
+    rig = ViewRig(config)
     mirror_of = config.mirror_views()
     engine = engines.get(motion.build)
     width = BUILDS[motion.build][0]
@@ -70,21 +70,21 @@ def motion_steps(engines: Engines, config: BuildConfig, motion: Motion, keep: np
         scales = None if motion.scales is None else motion.scales[f]
         vertices = engine.posed_vertices(motion.rotations[f], motion.heads[f], scales, width)
         pelvis = motion.fit[f, 0]
-        cams = [view_camera(config, az, el, pelvis) for az, el in views]
         masks = engine.renderer.render(vertices, engine.body_template.triangles,
-                                       [opencv_to_gl_projection(c.K, c.R, c.t, c.width, c.height) for c in cams])
+                                       opencv_to_gl_projection(rig.K, rig.R, rig.translations(pelvis), rig.width, rig.height))
+        uv = rig.project(motion.fit[f], pelvis)
         if keep[f]:
-            bits, joints2d = pose_entries(masks, cams, motion.fit[f], False)
+            bits, joints2d = pose_entries(masks, uv, rig.width, False)
             rows["bits"].append(bits)
             rows["joints2d"].append(joints2d)
         if keep_mirror[f]:
-            bits, joints2d = pose_entries([masks[m] for m in mirror_of], [cams[m] for m in mirror_of], motion.fit[f], True)
+            bits, joints2d = pose_entries(masks[mirror_of], uv[mirror_of], rig.width, True)
             rows["mirror_bits"].append(bits)
             rows["mirror_joints2d"].append(joints2d)
         if progress:
             progress(1)
         yield
-    return make_chunk(rows, len(views), motion.fit, mirrored_fit(motion.fit), keep, keep_mirror)
+    return make_chunk(rows, len(rig.R), motion.fit, mirrored_fit(motion.fit), keep, keep_mirror)
 
 
 def render_clip(engines: Engines, config: BuildConfig, clip_path: Path, progress=None) -> dict:
@@ -199,6 +199,14 @@ def build_steps(config: BuildConfig, out: Path, work: Path | None = None, force:
     return db
 
 
+def worker_environment() -> dict:
+    """The environment of a build worker process, one of several sharing the cores: one BLAS thread, and one
+    thread for Mesa's software rasteriser besides the worker's own (measured on 2 cores, 2 workers: 65.6 s for
+    the 05_* clips against 74.0 s with Mesa's default of a thread per core and 69.0 s with none). A value the
+    user set is kept."""
+    return {**os.environ, "OPENBLAS_NUM_THREADS": "1", "LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS", "1")}
+
+
 def _render_parallel(config, clips, plan, todo, chunk_paths, frames_of, step, jobs, work: Path):
     """Render the clips ``todo`` in ``jobs`` worker processes, each a Python of its own with its own bpy.
 
@@ -226,7 +234,7 @@ def _render_parallel(config, clips, plan, todo, chunk_paths, frames_of, step, jo
             log = open(work / f"job-{w}.log", "w")
             code = f"import {package}.blender.database_build as b; b.render_chunks({str(job)!r})"
             procs.append((subprocess.Popen([sys.executable, "-c", code], cwd=str(ROOT.parent if package != "addon" else ROOT),
-                                           stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"}),
+                                           stdout=log, stderr=subprocess.STDOUT, env=worker_environment()),
                           log, mine, work / f"job-{w}.log"))
         reported = set()
         while True:

@@ -245,10 +245,12 @@ class Engine:
 
 
 class SilhouetteRenderer:
-    """Offscreen silhouettes of a triangle mesh through OpenCV-convention cameras.
+    """Offscreen silhouettes of a closed triangle mesh through OpenCV-convention cameras.
 
     All views of one call are drawn side by side into one framebuffer (a viewport per view) and read back once:
-    1.5x faster than a draw and a read per view (measured), with the same pixels.
+    1.5x faster than a draw and a read per view (measured), with the same pixels. Back faces are culled: Mesa's
+    software rasteriser is bound by triangles, and every ray into a closed mesh enters through a front face, so the
+    silhouette is the same (measured: no pixel differs over 3 clips x 75 frames x 32 views) in 2/3 of the time.
     """
 
     COLUMNS = 8
@@ -269,8 +271,9 @@ class SilhouetteRenderer:
             self._offscreens[rows] = gpu.types.GPUOffScreen(self.width * self.COLUMNS, self.height * rows)
         return self._offscreens[rows]
 
-    def render(self, vertices: np.ndarray, triangles: np.ndarray, projections: list[np.ndarray]) -> np.ndarray:
-        """(V, H, W) bool silhouettes; ``projections`` are 4x4 world-to-clip matrices (OpenGL clip space)."""
+    def render(self, vertices: np.ndarray, triangles: np.ndarray, projections, cull: bool = True) -> np.ndarray:
+        """(V, H, W) bool silhouettes; ``projections`` (V, 4, 4) are world-to-clip matrices (OpenGL clip space).
+        ``cull``: draw front faces only (triangles wound counter-clockwise seen from outside), for closed meshes."""
         import gpu
         from gpu_extras.batch import batch_for_shader
 
@@ -284,6 +287,7 @@ class SilhouetteRenderer:
             with offscreen.bind():
                 fb = gpu.state.active_framebuffer_get()
                 fb.clear(color=(0.0, 0.0, 0.0, 0.0), depth=1.0)
+                gpu.state.face_culling_set("BACK" if cull else "NONE")
                 for k, proj in enumerate(group):
                     r, c = divmod(k, cols)
                     gpu.state.viewport_set(c * W, r * H, W, H)
@@ -292,12 +296,12 @@ class SilhouetteRenderer:
                         gpu.matrix.load_projection_matrix(mathutils.Matrix(proj.tolist()))
                         self.shader.uniform_float("color", (1.0, 1.0, 1.0, 1.0))
                         batch.draw(self.shader)
+                gpu.state.face_culling_set("NONE")  # the gpu state is global: leave it as Blender expects it
                 buf = fb.read_color(0, 0, W * cols, H * rows, 1, 0, "UBYTE")
                 buf.dimensions = W * cols * H * rows
                 img = np.frombuffer(bytes(buf), dtype=np.uint8).reshape(H * rows, W * cols)
-            for k in range(len(group)):
-                r, c = divmod(k, cols)
-                out[first + k] = img[r * H:(r + 1) * H, c * W:(c + 1) * W][::-1] > 127  # OpenGL rows run bottom-up
+            tiles = img.reshape(rows, H, cols, W).transpose(0, 2, 1, 3).reshape(rows * cols, H, W)
+            out[first:first + len(group)] = tiles[:len(group), ::-1] > 127  # OpenGL rows run bottom-up
         return out
 
     def free(self):
@@ -393,12 +397,16 @@ def _warm_up_gpu() -> None:
 
 def opencv_to_gl_projection(K: np.ndarray, R: np.ndarray, t: np.ndarray, width: int, height: int,
                             near: float = 0.1, far: float = 1000.0) -> np.ndarray:
-    """4x4 world-to-clip matrix drawing exactly what an OpenCV camera sees (pixel centres at integers)."""
+    """4x4 world-to-clip matrix drawing exactly what an OpenCV camera sees (pixel centres at integers); ``R``
+    (..., 3, 3) and ``t`` (..., 3) may hold many cameras of one ``K``, giving (..., 4, 4)."""
     fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
     # camera coords: x right, y down, z forward -> GL: x right, y up, z backward
-    view = np.eye(4)
-    view[:3, :3] = np.diag([1.0, -1.0, -1.0]) @ R
-    view[:3, 3] = np.diag([1.0, -1.0, -1.0]) @ t
+    flip = np.array([1.0, -1.0, -1.0])
+    view = np.zeros(R.shape[:-2] + (4, 4))
+    view[..., :3, :3] = flip[:, None] * R
+    view[..., :3, 3] = flip * t
+    view[..., 3, 3] = 1.0
     W, H = width, height
     proj = np.zeros((4, 4))
     proj[0, 0] = 2 * fx / W

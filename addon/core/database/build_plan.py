@@ -123,6 +123,32 @@ def view_camera(config: BuildConfig, azimuth: float, elevation: float, target: n
     return look_at("view", centre, target, config.render_size, config.render_size, config.focal_px)
 
 
+class ViewRig:
+    """The build's views of one pose, all at once: every view looks at the pelvis from the same offset, so a frame's
+    cameras are the views' cameras around the origin moved with the pelvis (built once, not 32 cameras a frame)."""
+
+    def __init__(self, config: BuildConfig):
+        self.config = config
+        self.offsets = np.array([config.distance_m * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+                                 for a, e in np.radians(config.views())])
+        origin = [view_camera(config, az, el, np.zeros(3)) for az, el in config.views()]
+        self.K = origin[0].K
+        self.R = np.stack([c.R for c in origin])  # (V, 3, 3): a view's rotation does not depend on where it looks
+        self.width = self.height = config.render_size
+
+    def translations(self, pelvis: np.ndarray) -> np.ndarray:
+        """(V, 3) the views' camera translations looking at ``pelvis``, as :func:`view_camera` makes them."""
+        centres = np.asarray(pelvis, np.float64) + self.offsets
+        return -np.einsum("vij,vj->vi", self.R, centres)
+
+    def project(self, points: np.ndarray, pelvis: np.ndarray) -> np.ndarray:
+        """(V, N, 2) pixels of world points (N, 3) in every view looking at ``pelvis`` (pinhole views)."""
+        cam = np.einsum("vij,nj->vni", self.R, np.asarray(points, np.float64)) + self.translations(pelvis)[:, None]
+        xy = cam[..., :2] / cam[..., 2:]
+        K = self.K
+        return np.stack([K[0, 0] * xy[..., 0] + K[0, 1] * xy[..., 1] + K[0, 2], K[1, 1] * xy[..., 1] + K[1, 2]], axis=-1)
+
+
 # --------------------------------------------------------------------------- #
 # Motions and their poses
 # --------------------------------------------------------------------------- #

@@ -11,34 +11,25 @@ from pathlib import Path
 
 import numpy as np
 
-from ..capture.camera import Camera
 from ..errors import DatabaseError
 from ..skeleton import FIT_JOINTS, FIT_SKELETON
-from .silhouette import PACKED_BYTES, fit_to_grid, pack
+from .silhouette import PACKED_BYTES, fit_many_to_grid, pack
 
 CHUNK_KEYS = ("bits", "joints2d", "mirror_bits", "mirror_joints2d", "fit", "mirror_fit", "frames", "mirror_frames")
 
 
-def view_entry(mask: np.ndarray, cam: Camera, joints3d: np.ndarray, flip: bool) -> tuple[np.ndarray, np.ndarray]:
-    """(bits (PACKED_BYTES,), joints2d (15, 2)) of one rendered view; flipped left to right for a mirrored pose."""
-    uv = cam.project(joints3d)
+def pose_entries(masks: np.ndarray, uv: np.ndarray, width: int, flip: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(bits (V, PACKED_BYTES), joints2d (V, 15, 2)) of one pose: ``masks`` (V, H, W) its rendered views, ``uv``
+    (V, 15, 2) its joints' pixels in them (:meth:`~.build_plan.ViewRig.project`); flipped left to right for a
+    mirrored pose. A view the body left is an empty entry, never matched."""
     if flip:
-        mask = mask[:, ::-1]
-        uv = uv.copy()
-        uv[:, 0] = cam.width - 1 - uv[:, 0]
-        uv = uv[FIT_SKELETON.mirror]
-    fitted = fit_to_grid(mask)
-    if fitted is None:  # the body left the render: an empty entry, never matched
-        return np.zeros(PACKED_BYTES, np.uint8), np.full((len(FIT_JOINTS), 2), np.nan, np.float32)
-    grid, _occ, gfit = fitted
-    return pack(grid), gfit.image_to_grid(uv).astype(np.float32)
-
-
-def pose_entries(masks: list[np.ndarray], cams: list[Camera], joints3d: np.ndarray,
-                 flip: bool) -> tuple[np.ndarray, np.ndarray]:
-    """(bits (V, PACKED_BYTES), joints2d (V, 15, 2)) of one pose, one rendered mask and camera per view."""
-    rows = [view_entry(mask, cam, joints3d, flip) for mask, cam in zip(masks, cams)]
-    return np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
+        masks = masks[:, :, ::-1]
+        uv = uv[:, FIT_SKELETON.mirror].copy()
+        uv[..., 0] = width - 1 - uv[..., 0]
+    grids, origins, scales, present = fit_many_to_grid(masks)
+    joints2d = ((uv + 0.5 - origins[:, None]) / scales[:, None]).astype(np.float32)  # GridFit.image_to_grid
+    joints2d[~present] = np.nan
+    return pack(grids), joints2d
 
 
 def empty_chunk(n_views: int) -> dict:

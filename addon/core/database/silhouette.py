@@ -41,29 +41,54 @@ def bounding_box(mask: np.ndarray) -> tuple[int, int, int, int] | None:
     return int(cols[0]), int(rows[0]), int(cols[-1]), int(rows[-1])
 
 
-def fit_to_grid(mask: np.ndarray, occluders: np.ndarray | None = None, bbox=None):
-    """(silhouette grid (40, 32) bool, occluded grid (40, 32) bool, GridFit), or None for an empty mask."""
+def grid_boxes(x0, y0, x1, y1) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(ox, oy, crop_w, crop_h) integer arrays: the crop each inclusive bounding box (any shape) is fitted into, its
+    aspect kept and centred, that the grid divides into 40 x 32 cells."""
+    x0, y0, x1, y1 = (np.asarray(v, np.int64) for v in (x0, y0, x1, y1))
+    s = np.maximum((y1 - y0 + 1) / GRID_H, (x1 - x0 + 1) / GRID_W)
+    crop_w = np.maximum(1, np.ceil(GRID_W * s).astype(np.int64))
+    crop_h = np.maximum(1, np.ceil(GRID_H * s).astype(np.int64))
+    ox = np.floor((x0 + x1 + 1) / 2.0 - crop_w / 2.0).astype(np.int64)
+    oy = np.floor((y0 + y1 + 1) / 2.0 - crop_h / 2.0).astype(np.int64)
+    return ox, oy, crop_w, crop_h
+
+
+def _cells(image: np.ndarray, ox: int, oy: int, crop_w: int, crop_h: int, threshold: float) -> np.ndarray:
+    """(40, 32) bool: the crop's area-averaged cells above ``threshold``."""
     import cv2
 
+    crop = _crop(image, ox, oy, crop_w, crop_h).astype(np.float32)
+    return cv2.resize(crop, (GRID_W, GRID_H), interpolation=cv2.INTER_AREA) > threshold
+
+
+def fit_to_grid(mask: np.ndarray, occluders: np.ndarray | None = None, bbox=None):
+    """(silhouette grid (40, 32) bool, occluded grid (40, 32) bool, GridFit), or None for an empty mask."""
     bbox = bbox or bounding_box(mask)
     if bbox is None:
         return None
-    x0, y0, x1, y1 = bbox
-    w, h = x1 - x0 + 1, y1 - y0 + 1
-    s = max(h / GRID_H, w / GRID_W)
-    crop_w, crop_h = max(1, int(np.ceil(GRID_W * s))), max(1, int(np.ceil(GRID_H * s)))
-    ox = int(np.floor((x0 + x1 + 1) / 2.0 - crop_w / 2.0))
-    oy = int(np.floor((y0 + y1 + 1) / 2.0 - crop_h / 2.0))
+    ox, oy, crop_w, crop_h = (int(v) for v in grid_boxes(*bbox))
     fit = GridFit(np.array([ox, oy], dtype=np.float64), np.array([crop_w / GRID_W, crop_h / GRID_H]))
-
-    def cells(image, threshold):
-        crop = _crop(image, ox, oy, crop_w, crop_h).astype(np.float32)
-        small = cv2.resize(crop, (GRID_W, GRID_H), interpolation=cv2.INTER_AREA)
-        return small > threshold
-
-    grid = cells(mask, 0.5)
-    occluded = cells(occluders, 1e-6) if occluders is not None else np.zeros_like(grid)
+    grid = _cells(mask, ox, oy, crop_w, crop_h, 0.5)
+    occluded = _cells(occluders, ox, oy, crop_w, crop_h, 1e-6) if occluders is not None else np.zeros_like(grid)
     return grid, occluded, fit
+
+
+def fit_many_to_grid(masks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`fit_to_grid` of many masks (N, H, W) at once, the same cells: (grids (N, 40, 32) bool, origins (N, 2),
+    scales (N, 2) as :class:`GridFit` holds them, present (N,) bool; an empty mask gets an empty grid)."""
+    masks = np.asarray(masks, bool)
+    N, H, W = masks.shape
+    rows, cols = masks.any(axis=2), masks.any(axis=1)
+    present = rows.any(axis=1)
+    y0, y1 = rows.argmax(axis=1), H - 1 - rows[:, ::-1].argmax(axis=1)
+    x0, x1 = cols.argmax(axis=1), W - 1 - cols[:, ::-1].argmax(axis=1)
+    ox, oy, crop_w, crop_h = grid_boxes(x0, y0, x1, y1)
+    grids = np.zeros((N, GRID_H, GRID_W), bool)
+    for n in np.flatnonzero(present):
+        grids[n] = _cells(masks[n], int(ox[n]), int(oy[n]), int(crop_w[n]), int(crop_h[n]), 0.5)
+    origins = np.stack([ox, oy], axis=1).astype(np.float64)
+    scales = np.stack([crop_w / GRID_W, crop_h / GRID_H], axis=1)
+    return grids, origins, scales, present
 
 
 def _crop(image: np.ndarray, x: int, y: int, w: int, h: int) -> np.ndarray:
