@@ -109,6 +109,33 @@ def interrupts_between_steps():
         raise KeyboardInterrupt
 
 
+def blender_layer_call(module: str, function: str, *args):
+    """``addon.blender.<module>.<function>(*args)`` in this process: a Dask task of the Blender layer.
+
+    The task names this bpy-free module, so that unpickling it on a worker imports no bpy; bpy is imported here,
+    after its private configuration folder is set (a remote worker's environment need not set it). A worker runs
+    tasks in a thread of its own, where Python cannot touch signal handlers: no Ctrl-C games here.
+    """
+    import importlib
+    import sys
+
+    if "bpy" not in sys.modules:
+        # A LocalCluster's workers are spawned with their parent's sys.path: when the parent had imported bpy, that
+        # holds Blender's own script folders (<bpy>/4.5/scripts/modules first), where `import bpy` finds Blender's
+        # inner bpy package instead of the module and fails (no _bpy). bpy puts them back as it starts.
+        sys.path[:] = [p for p in sys.path if not _in_blender_scripts(Path(p))]
+    use_private_blender_config()
+    return getattr(importlib.import_module(f"{__package__}.blender.{module}"), function)(*args)
+
+
+def _in_blender_scripts(path: Path) -> bool:
+    """Whether a folder lies in a Blender scripts tree (``.../4.5/scripts/...``, the bundled one or the user's)."""
+    import re
+
+    parts = path.parts
+    return any(p == "scripts" and k and re.fullmatch(r"\d+\.\d+", parts[k - 1]) for k, p in enumerate(parts))
+
+
 def import_blender_layer(module: str):
     """A module of the Blender layer (``addon.blender.<module>``) for a headless command, bpy first
     (:func:`import_bpy`), with Ctrl-C noted while they load and raised once they have: an interrupt that lands in an

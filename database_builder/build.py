@@ -3,6 +3,7 @@
     .venv/bin/python -m database_builder.build                       # the default database
     .venv/bin/python -m database_builder.build --clips 'data/mocap/cmu_mb/*.bvh' --exclude '09_*' --out bench.stpdb
     .venv/bin/python -m database_builder.build --add-poses result.json --players 1 --out bench.stpdb
+    .venv/bin/python -m database_builder.build --scheduler tcp://HOST:8786     # clips as Dask tasks on a cluster
 
 Resumable: an interrupted build (Ctrl-C) keeps the finished clips and
 continues from there; an up-to-date database is left alone. Progress and ETA
@@ -26,7 +27,6 @@ from addon.blender_env import use_private_blender_config  # noqa: E402
 
 use_private_blender_config()  # before the engine imports bpy
 
-from addon.blender.database_build import append_result, build_database  # noqa: E402
 from addon.core.database.build_plan import BUILDS, DEFAULT_CLIPS, BuildConfig  # noqa: E402
 from addon.core.database.format import DEFAULT_DATABASE  # noqa: E402
 from addon.core.errors import SpacetimeError  # noqa: E402
@@ -48,7 +48,15 @@ def main(argv=None) -> int:
                         help=f"body builds, one per clip in turn (of {', '.join(BUILDS)})")
     parser.add_argument("--prune-mm", type=float, default=BuildConfig.prune_mm,
                         help="leave out poses within this RMS joint distance of a pose kept elsewhere (0: keep all)")
-    parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="render clips in this many processes")
+    parser.add_argument("--jobs", type=int, default=None,
+                        help="render clips in this many processes on this machine (default: one per core)")
+    parser.add_argument("--scheduler", default=None, metavar="local:N|tcp://HOST:PORT",
+                        help="instead of --jobs: render clips as Dask tasks, one per clip, on a LocalCluster of N "
+                             "worker processes or a Dask scheduler. The chunks come back here (workers need no "
+                             "shared file system), but the scheduler and every worker need this checkout importable "
+                             "as `addon` (clips relative to it, the same template), the workers one thread each: "
+                             "PYTHONPATH=CHECKOUT dask scheduler; PYTHONPATH=CHECKOUT dask worker tcp://HOST:PORT "
+                             "--nthreads 1. Needs dask[distributed]")
     parser.add_argument("--out", type=Path, default=None, help="default: .cache/databases/default.stpdb")
     parser.add_argument("--work", type=Path, default=None)
     parser.add_argument("--force", action="store_true", help="rebuild even when up to date")
@@ -56,6 +64,15 @@ def main(argv=None) -> int:
                         help="instead of building: add the fitted players of a result.json to the database --out")
     parser.add_argument("--players", default=None, help="with --add-poses: comma-separated player ids (default: all)")
     args = parser.parse_args(argv)
+    if args.scheduler is not None and (args.jobs or 1) > 1:
+        print(f"error: --scheduler and --jobs {args.jobs} are exclusive: a cluster's workers are its processes",
+              file=sys.stderr)
+        return 2
+    jobs = 1 if args.scheduler is not None else (args.jobs if args.jobs is not None else os.cpu_count() or 1)
+    # bpy is imported here, not with the module: a LocalCluster's worker processes (--scheduler local:N) import the
+    # main module again as they start, and must not start Blender there
+    from addon.blender.database_build import append_result, build_database
+
     if args.add_poses:
         out = args.out or DEFAULT_DATABASE
         try:
@@ -80,7 +97,7 @@ def main(argv=None) -> int:
     out = args.out or DEFAULT_DATABASE
     try:
         build_database(config, out, args.work, args.force, progress=TextProgress(f"building {out.name}"),
-                       log=lambda line: print(line, file=sys.stderr), jobs=args.jobs)
+                       log=lambda line: print(line, file=sys.stderr), jobs=jobs, scheduler=args.scheduler)
     except SpacetimeError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

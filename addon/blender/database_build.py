@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import threading
 import time
 from pathlib import Path
 from typing import Callable
@@ -29,7 +30,7 @@ from ..core.database.bvh import file_checksum
 from ..core.database.chunks import empty_chunk, lock_work_folder, make_chunk, pose_entries, read_chunk, write_chunk
 from ..core.database.format import PoseDatabase
 from ..core.database.template import load_template
-from ..core.errors import DatabaseError
+from ..core.errors import DatabaseError, SpacetimeError
 
 
 class Engines:
@@ -117,15 +118,61 @@ def render_chunks(job_path: Path) -> None:
         engines.close()
 
 
+# A worker process of a build on Dask keeps its Blender bodies from task to task: the Engines of the build config
+# it last rendered for (keyed by the config's digest), and renders one clip at a time (one bpy per process).
+_WORKER_ENGINES: dict[str, Engines] = {}
+_WORKER_LOCK = threading.Lock()
+
+
+def render_task(config: dict, digest: str, clip: str, sha256: str, build: str, donor, keep: np.ndarray,
+                keep_mirror: np.ndarray) -> dict:
+    """A Dask task of a build on a cluster (see :func:`_render_on_dask`): one clip's chunk, rendered in this worker
+    process and returned to the client, which writes it. ``config`` is :func:`dataclasses.asdict` of the build's
+    config, ``digest`` its digest on the client, ``donor`` None or (name, segment lengths) as :func:`load_motion`
+    takes it. A worker whose checkout renders otherwise (another template or builder version, another copy of the
+    clip) refuses the task."""
+    import socket
+
+    config = BuildConfig.from_dict(config)
+    path = resolve_clip(clip)
+    with _WORKER_LOCK:
+        engines = _WORKER_ENGINES.get(digest)
+        if engines is None:
+            if config.digest() != digest:
+                raise DatabaseError(f"the checkout on {socket.gethostname()} differs from the client's (the template "
+                                    f"or the builder version): it would render other silhouettes")
+            for old in _WORKER_ENGINES.values():
+                old.close()
+            _WORKER_ENGINES.clear()
+            engines = _WORKER_ENGINES[digest] = Engines(config)
+        if not path.is_file():
+            raise DatabaseError(f"no such clip on {socket.gethostname()}: {path} (workers need the same checkout)")
+        if file_checksum(path) != sha256:
+            raise DatabaseError(f"{path} on {socket.gethostname()} differs from the client's copy")
+        motion = load_motion(config, path, build, engines.template, donor)
+        return run_to_end(motion_steps(engines, config, motion, np.asarray(keep, bool), np.asarray(keep_mirror, bool)))
+
+
 def build_steps(config: BuildConfig, out: Path, work: Path | None = None, force: bool = False,
                 progress: Callable[[int, int], None] | None = None, log: Callable[[str], None] = print,
-                jobs: int = 1):
-    """The build as a generator: yields after every frame (after every clip with ``jobs`` > 1); returns the database.
+                jobs: int = 1, scheduler: str | None = None):
+    """The build as a generator: yields after every frame (after every clip with ``jobs`` > 1 or a ``scheduler``);
+    returns the database.
 
     Closing the generator early (a cancelled operator, Ctrl-C) keeps the finished clips' chunks, so the next
-    build continues from there. ``jobs`` > 1 renders clips in that many processes (headless builds).
+    build continues from there. ``jobs`` > 1 renders clips in that many processes (headless builds); a
+    ``scheduler`` (``local:N`` or ``tcp://HOST:PORT``) renders them as Dask tasks, one per clip, on a cluster.
     """
     config.check()
+    if scheduler is not None:
+        from ..core.estimate.chunked import parse_scheduler
+
+        if jobs > 1:
+            raise DatabaseError(f"a build runs on a Dask scheduler or in {jobs} worker processes (jobs), not both")
+        try:
+            parse_scheduler(scheduler)  # a bad spec or a missing Dask fails now, not after the planning
+        except SpacetimeError as exc:
+            raise DatabaseError(str(exc)) from None
     out = Path(out)
     clips = [resolve_clip(c) for c in config.clips]
     missing = [str(c) for c in clips if not c.is_file()]
@@ -172,7 +219,14 @@ def build_steps(config: BuildConfig, out: Path, work: Path | None = None, force:
                 todo.append(i)
             else:
                 chunks[i] = empty_chunk(len(config.views()))
-        if jobs > 1 and len(todo) > 1:
+        if scheduler is not None and todo:
+            def finished(i, chunk):
+                write_chunk(chunk_paths[i], chunk)
+                chunks[i] = chunk
+                step(frames_of[i])
+
+            yield from _render_on_dask(config, digest, clips, plan, todo, frames_of, finished, scheduler, log)
+        elif jobs > 1 and len(todo) > 1:
             yield from _render_parallel(config, clips, plan, todo, chunk_paths, frames_of, step, jobs, work)
             for i in todo:
                 chunks[i] = read_chunk(chunk_paths[i])
@@ -268,6 +322,61 @@ def _render_parallel(config, clips, plan, todo, chunk_paths, frames_of, step, jo
             log.close()
 
 
+def _render_on_dask(config, digest, clips, plan, todo, frames_of, finished, scheduler: str, log):
+    """Render the clips ``todo`` as Dask tasks on ``scheduler``, one per clip (:func:`render_task`), longest first.
+
+    A task returns its chunk to this process, where ``finished(i, chunk)`` writes it: the workers need no shared
+    file system, only the same checkout. Yields while it waits. On an error, a cancel or Ctrl-C the outstanding
+    tasks are cancelled and the client closed (with a ``local:N`` cluster's worker processes); finished chunks stay.
+    """
+    import uuid
+    from dataclasses import asdict
+
+    from distributed import as_completed
+
+    from ..blender_env import blender_layer_call
+    from ..core.estimate.chunked import close_client, local_client
+
+    donors = dict(donor_lengths(config, clips)) if any(plan.donors[i] for i in todo) else {}
+    payload = asdict(config)
+    if scheduler.startswith("local:"):  # the LocalCluster's workers inherit it: see worker_environment
+        os.environ.setdefault("LP_NUM_THREADS", "1")
+    client = local_client(scheduler, quiet_logs=True)  # a task's error comes back as one line, below
+    futures = {}
+    try:
+        if scheduler.startswith(("tcp://", "tls://")) and client.dashboard_link:
+            log(f"Dask dashboard: {client.dashboard_link}")
+        for i in sorted(todo, key=lambda i: -frames_of[i]):  # the longest first: no long clip left for the end
+            donor = plan.donors[i]
+            future = client.submit(blender_layer_call, "database_build", "render_task", payload, digest,
+                                   config.clips[i], config.sources[i]["sha256"], plan.builds[i],
+                                   (donor, donors[donor]) if donor else None, plan.keep[i], plan.keep_mirror[i],
+                                   pure=False, key=f"render-{clips[i].stem}-{uuid.uuid4().hex[:8]}")
+            futures[future] = i
+        pending = as_completed(list(futures))
+        while not pending.is_empty():
+            for future in pending.next_batch(block=False):
+                i = futures.pop(future)
+                if future.status != "finished":
+                    exc = future.exception() if future.status == "error" else f"the task was {future.status}"
+                    text = " ".join(str(exc).split()) or type(exc).__name__
+                    if not isinstance(exc, (str, DatabaseError)):
+                        text = f"{type(exc).__name__}: {text}"
+                    raise DatabaseError(f"rendering {clips[i].name} on {scheduler} failed: {text}")
+                finished(i, future.result())
+                future.release()
+            if futures:
+                time.sleep(0.2)
+                yield
+    finally:
+        if futures:
+            try:
+                client.cancel(list(futures))
+            except Exception:  # the scheduler is gone: nothing left to cancel
+                pass
+        close_client(client)
+
+
 def run_to_end(steps):
     """Drive a build generator to its end and return its value."""
     while True:
@@ -279,8 +388,8 @@ def run_to_end(steps):
 
 def build_database(config: BuildConfig, out: Path, work: Path | None = None, force: bool = False,
                    progress: Callable[[int, int], None] | None = None, log: Callable[[str], None] = print,
-                   jobs: int = 1) -> PoseDatabase:
-    return run_to_end(build_steps(config, out, work, force, progress, log, jobs))
+                   jobs: int = 1, scheduler: str | None = None) -> PoseDatabase:
+    return run_to_end(build_steps(config, out, work, force, progress, log, jobs, scheduler))
 
 
 # --------------------------------------------------------------------------- #

@@ -464,23 +464,60 @@ def quiet_workers() -> None:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
-def local_client(spec: str):
-    """A dask.distributed Client for ``local:N`` (a LocalCluster of N single-threaded worker processes) or a
-    scheduler address (``tcp://HOST:PORT``). Dask is an optional extra: a clear message when it is missing."""
+def parse_scheduler(spec: str) -> tuple[str, int | str]:
+    """``("local", N)`` for ``local:N`` or ``("address", spec)`` for ``tcp://HOST:PORT`` (``tls://``), checked before
+    anything starts; a clear one-line error for another spec, and when Dask (an optional extra) is missing."""
     try:
-        from distributed import Client, LocalCluster
+        import distributed  # noqa: F401
     except ImportError:
         raise SpacetimeError("--scheduler needs Dask: pip install 'dask[distributed]' (the add-on itself never does)") from None
-    quiet_workers()
     if spec.startswith("local:"):
         n = spec.split(":", 1)[1]
         if not n.isdigit() or not 1 <= int(n) <= 512:
             raise SpacetimeError(f"--scheduler local:N takes 1 to 512 workers, not {spec!r}")
-        cluster = LocalCluster(n_workers=int(n), threads_per_worker=1, processes=True, dashboard_address=":0")
-        return Client(cluster)
+        return "local", int(n)
     if spec.startswith(("tcp://", "tls://")):
-        try:
-            return Client(spec, timeout="20s")
-        except OSError as exc:
-            raise SpacetimeError(f"cannot reach the Dask scheduler at {spec}: {exc}") from None
+        return "address", spec
     raise SpacetimeError(f"--scheduler takes local:N or tcp://HOST:PORT, not {spec!r}")
+
+
+def local_client(spec: str, quiet_logs: bool = False):
+    """A dask.distributed Client for ``local:N`` (a LocalCluster of N single-threaded worker processes) or a
+    scheduler address (``tcp://HOST:PORT``). Dask is an optional extra: a clear message when it is missing.
+    ``quiet_logs``: a LocalCluster logs nothing to stderr (the caller reports its tasks' errors itself, and its
+    workers stopped at Ctrl-C or a cancel would log their cancelled tasks)."""
+    import logging
+
+    kind, value = parse_scheduler(spec)
+    from distributed import Client, LocalCluster
+
+    quiet_workers()
+    if kind == "local":
+        cluster = LocalCluster(n_workers=value, threads_per_worker=1, processes=True, dashboard_address=":0",
+                               silence_logs=logging.CRITICAL if quiet_logs else logging.WARN)
+        return Client(cluster)
+    try:
+        return Client(value, timeout="20s")
+    except OSError as exc:
+        raise SpacetimeError(f"cannot reach the Dask scheduler at {spec}: {exc}") from None
+
+
+def close_client(client) -> None:
+    """Close a client of :func:`local_client` and, for ``local:N``, its LocalCluster: its worker processes stop
+    within half a second, a busy one killed (Dask would give it 4 s; what its task did is lost, and a resumable
+    run does it again)."""
+    import asyncio
+
+    cluster = getattr(client, "cluster", None)
+    client.close()
+    if cluster is None:
+        return
+
+    async def stop(nannies):
+        await asyncio.gather(*(n.close(timeout=0.5) for n in nannies), return_exceptions=True)
+
+    try:
+        cluster.sync(stop, list(cluster.workers.values()))
+    except Exception:  # noqa: BLE001 - the cluster's own close below still stops them, only slower
+        pass
+    cluster.close()
