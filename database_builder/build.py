@@ -3,6 +3,7 @@
     .venv/bin/python -m database_builder.build                       # the default database
     .venv/bin/python -m database_builder.build --clips 'data/mocap/cmu_mb/*.bvh' --exclude '09_*' --out bench.stpdb
     .venv/bin/python -m database_builder.build --add-poses result.json --players 1 --out bench.stpdb
+    .venv/bin/python -m database_builder.build --from .cache/databases/default.stpdb --exclude '05_*' --out no05.stpdb
     .venv/bin/python -m database_builder.build --scheduler tcp://HOST:8786     # clips as Dask tasks on a cluster
 
 Resumable: an interrupted build (Ctrl-C) keeps the finished clips and
@@ -63,7 +64,22 @@ def main(argv=None) -> int:
     parser.add_argument("--add-poses", type=Path, metavar="RESULT_JSON",
                         help="instead of building: add the fitted players of a result.json to the database --out")
     parser.add_argument("--players", default=None, help="with --add-poses: comma-separated player ids (default: all)")
+    parser.add_argument("--from", dest="source", type=Path, metavar="DATABASE",
+                        help="instead of rendering: a copy of DATABASE without the --exclude clips (and the Daz clips "
+                             "on a held-out subject's proportions), in seconds; for held-out evaluations")
     args = parser.parse_args(argv)
+    if args.source:
+        from addon.core.database.assemble import hold_out
+
+        if not args.exclude or not args.out:
+            print("error: --from needs --exclude (the clips to hold out) and --out", file=sys.stderr)
+            return 2
+        try:
+            hold_out(args.source, args.exclude, args.out, log=lambda line: print(line, file=sys.stderr))
+        except SpacetimeError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        return 0
     if args.scheduler is not None and (args.jobs or 1) > 1:
         print(f"error: --scheduler and --jobs {args.jobs} are exclusive: a cluster's workers are its processes",
               file=sys.stderr)

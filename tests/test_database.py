@@ -175,6 +175,27 @@ def test_the_fast_render_path_gives_the_reference_entries():
         engines.close()
 
 
+def test_a_held_out_copy_drops_the_subject_and_the_clips_on_its_proportions(small_db, tmp_path):
+    from addon.core.database.assemble import hold_out
+
+    db, _ = small_db
+    assert db.header["donors"] == {"10_03": "09"}  # the Daz kick was given subject 9's proportions
+    source = np.asarray(db.segment_source)
+    copy = hold_out(db.path, ["10_*"], tmp_path / "no10.stpdb", log=lambda _line: None)
+    kept = np.flatnonzero(source == 0)
+    first, n = np.asarray(db.clip_first_pose)[kept], np.asarray(db.clip_n_poses)[kept]
+    entries = np.concatenate([np.arange(f * 8, (f + k) * 8) for f, k in zip(first, n)])
+    assert copy.n_entries == len(entries) < db.n_entries
+    assert np.array_equal(np.asarray(copy.bits), np.asarray(db.bits)[entries])
+    assert copy.header["held_out"]["clips"] == ["10_03"] and copy.header["config_hash"] != db.header["config_hash"]
+    with pytest.raises(DatabaseError, match="no poses"):  # subject 9 out takes the kick on its proportions too
+        hold_out(db.path, ["09_*"], tmp_path / "no09.stpdb")
+    with pytest.raises(DatabaseError, match="no clip matching"):
+        hold_out(db.path, ["77_*"], tmp_path / "no77.stpdb")
+    with pytest.raises(DatabaseError, match="another folder"):
+        hold_out(db.path, ["10_*"], db.path)
+
+
 def test_temporal_neighbour_lookup(small_db):
     db, _ = small_db
     clip1_first = int(db.clip_first_pose[1])

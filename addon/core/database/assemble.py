@@ -149,6 +149,44 @@ def append_chunks(db_path: Path, new: list[tuple[str, dict]], source_sha256: str
     return result
 
 
+def hold_out(db_path: Path, patterns: list[str], out: Path, log=print) -> PoseDatabase:
+    """A copy of a database at ``out`` without the clips whose names match ``patterns`` (``fnmatch``, e.g. ``05_*``),
+    nor the Daz clips that were given a held-out subject's proportions: a held-out database in seconds, without
+    rendering. It is a little harder than a database built without those clips: the pruning was decided with them
+    present, so the near-duplicates of their poses that other clips lost stay lost."""
+    import fnmatch
+    import hashlib
+
+    if Path(out).resolve() == Path(db_path).resolve():
+        raise DatabaseError(f"a held-out copy needs another folder than {db_path}")
+    db = PoseDatabase.load(db_path)
+    clips = list(db.header.get("clips", []))
+    donors = db.header.get("donors", {})
+    dropped = {c for c in clips if any(fnmatch.fnmatch(c, pat) for pat in patterns)}
+    subjects = {c.split("_")[0] for c in dropped if c not in donors}
+    dropped |= {c for c, subject in donors.items() if subject in subjects}
+    if not dropped:
+        raise DatabaseError(f"{db_path} has no clip matching {' '.join(patterns)}")
+    keep = [s for s in database_segments(db) if s.source >= len(clips) or clips[s.source] not in dropped]
+    if not keep:
+        raise DatabaseError(f"holding out {', '.join(sorted(dropped))} leaves no poses in {db_path}")
+    template = {k: np.array(v) for k, v in db.arrays.items() if k.startswith("template_")}
+    views = np.stack([np.asarray(db.view_azimuth), np.asarray(db.view_elevation)], axis=1)
+    arrays = database_arrays(keep, views, template)
+    header = {k: v for k, v in db.header.items() if k not in ("arrays", "counts", "format", "version", "grid")}
+    header["held_out"] = {"patterns": list(patterns), "clips": sorted(dropped), "from": str(db_path),
+                          "from_config_hash": db.header.get("config_hash", "")}
+    # never mistaken for the database it came from (a build compares this hash to decide it is up to date)
+    header["config_hash"] = hashlib.sha256((header["held_out"]["from_config_hash"] + " ".join(sorted(dropped))).encode()).hexdigest()
+    header["created"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+    n_before = db.n_entries
+    del db
+    result = save_database(Path(out), header, arrays)
+    write_contact_sheet(result, Path(out) / "contact_sheet.png")
+    log(f"{out}: {result.n_entries} of {n_before} entries, without {len(dropped)} clips ({', '.join(sorted(dropped))})")
+    return result
+
+
 def result_sequences(result_path: Path, players: list[str] | None = None) -> list[tuple[str, np.ndarray]]:
     """The fitted pose sequences of a result.json: one per player and run of consecutive frames."""
     from ..results.joints import read_joints
