@@ -81,8 +81,9 @@ def main(argv=None) -> int:
     return 0
 
 
-def perturbed_copy(truth, target: Path, how: str) -> dict:
-    """A copy of a capture whose player silhouettes are all eroded or dilated by one pixel."""
+def perturbed_copy(truth, target: Path, how: str, share: float = 1.0, seed: int = 0) -> dict:
+    """A copy of a capture whose player silhouettes are eroded or dilated by one pixel (``how``: "erode", "dilate",
+    or "either" for a coin toss per camera-frame), in a random ``share`` of the camera-frames (all by default)."""
     import shutil
 
     import cv2
@@ -90,19 +91,25 @@ def perturbed_copy(truth, target: Path, how: str) -> dict:
     shutil.copytree(truth.root, target, ignore=shutil.ignore_patterns("masks"))
     copy = Capture.open(target, check=False)
     kernel = np.ones((3, 3), np.uint8)
+    rng = np.random.default_rng(seed)
+    changed = 0
     for cam in truth.camera_names:
         (target / "masks" / cam).mkdir(parents=True)
         for f in truth.frames:
             labels = truth.read_mask(cam, f)
             out = labels.copy()
-            for p in truth.players:
-                mine = (labels == p.id).astype(np.uint8)
-                if how == "erode":
-                    out[(mine > 0) & (cv2.erode(mine, kernel) == 0)] = 0
-                else:
-                    out[(cv2.dilate(mine, kernel) > 0) & (labels == 0)] = p.id
+            pick, toss = rng.random(), rng.random()
+            if pick < share:
+                changed += 1
+                way = how if how != "either" else ("erode" if toss < 0.5 else "dilate")
+                for p in truth.players:
+                    mine = (labels == p.id).astype(np.uint8)
+                    if way == "erode":
+                        out[(mine > 0) & (cv2.erode(mine, kernel) == 0)] = 0
+                    else:
+                        out[(cv2.dilate(mine, kernel) > 0) & (labels == 0)] = p.id
             copy.write_mask(cam, f, out)
-    return {"frames": len(truth.frames)}
+    return {"frames": len(truth.frames), "camera_frames_changed": changed}
 
 
 def compare_estimates(truth, prepared, database: Path, match: dict) -> dict:
