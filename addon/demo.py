@@ -1,8 +1,8 @@
 """`make demo`: the main job end to end on the embedded default capture.
 
-What runs: the demo's pose database is built when missing (every shipped clip but the motion the demo scores:
-subject 2 and 07_04, so that the demo measures new motion, not a lookup of its own; about ten minutes on two
-cores the first time, then reused), the embedded default capture (two
+What runs: the demo's pose database is built when missing (:data:`DEMO_CLIPS`, the locomotion around the demo's
+walks, never the motion the demo scores: subject 2 and 07_04, so that the demo measures new motion, not a lookup of
+its own; under two minutes on two cores the first time, then reused), the embedded default capture (two
 players, three cameras, generated once into ``demo/capture``) is read and checked, imported into a
 Blender scene through the add-on's own operator (cameras with their exact
 calibration, footage and masks as camera backgrounds, players), and saved as
@@ -27,6 +27,41 @@ REPO = Path(__file__).resolve().parent.parent
 SHARED_SAMPLE = REPO.parent / "shared" / "samples" / "s02_walk_3cam"  # the independent sample, beside a CI checkout
 # the motion the demo scores (its capture's two clips, and the independent sample's subject), held out of its database
 DEMO_HELD_OUT = ("02_*", "07_04")
+# The demo database's clips: what a walking or jogging player does and the motion around it, from other subjects
+# (and subject 7's other clips), so that the demo's two walks (02_01, 07_04) and the sample's (02_01) are new to it.
+# A first `make demo` has to finish within minutes on two cores (issue 23): these 35 of the 92 shipped clips render
+# 4,501 poses from the default 32 views (285,600 entries) in 80-110 s on two cores, where every clip but the held-out
+# ones renders 17,469 (1,113,312 entries) in 310 s, and both score the demo's captures alike (final MPJPE /
+# root-relative when chosen: demo capture 48.1 / 36.6 mm against 48.5 / 37.5, shared walk sample 93.2 / 37.5 against
+# 97.5 / 42.5).
+# Left out: playground climbing (01_*), dance (05_02+), jumps (13_*, 14_*), martial arts, the dribbles in place and
+# the shots (06_13-06_15).
+DEMO_CLIPS = (
+    "05_01", "06_01", "07_01", "08_01",  # walks of four subjects
+    "07_12",  # a brisk walk (subject 7's slow walk, 07_04, is player 2's motion: held out)
+    "08_07",  # a walk with an exaggerated stride
+    "03_01", "03_02", "03_03", "03_04",  # walks on uneven terrain: short and long strides, steps up and down
+    "09_12",  # walking forward, backward and sideways
+    "09_01", "09_02", "09_03", "09_04", "09_05", "09_06", "09_07", "09_08", "09_09", "09_10", "09_11",  # runs
+    "06_02", "06_03", "06_04", "06_05",  # basketball dribbles forward: a jog leaning forward, an arm held out
+    "06_06", "06_07", "06_08", "06_09",  # ... backward, and sideways
+    "06_10", "06_11", "06_12",  # ... with 90-degree turns left and right
+    "10_01", "10_03",  # soccer kicks: a footballer's swing of the leg between strides
+)
+
+
+def demo_clips() -> list[str]:
+    """The demo database's clip paths (:data:`DEMO_CLIPS` among the shipped clips, in their order); none held out."""
+    import fnmatch
+
+    from .core.database.build_plan import DEFAULT_CLIPS
+
+    clips = [c for c in DEFAULT_CLIPS if Path(c).stem in DEMO_CLIPS]
+    missing = sorted(set(DEMO_CLIPS) - {Path(c).stem for c in clips})
+    held = [c for c in clips if any(fnmatch.fnmatch(Path(c).stem, pat) for pat in DEMO_HELD_OUT)]
+    if missing or held:  # a renamed clip, or the demo's own motion in its database: the demo would mislead
+        raise RuntimeError(f"demo clips missing: {missing}; held-out motion in the demo's database: {held}")
+    return clips
 
 
 def demo_database_path() -> Path:
@@ -36,7 +71,7 @@ def demo_database_path() -> Path:
 
 
 def demo_capture(out: Path) -> Path:
-    """The embedded default: two players (a walk crossing a jog), three broadcast cameras, loose calibration,
+    """The embedded default: two players (a walk crossing a slow walk), three broadcast cameras, loose calibration,
     generated once with the add-on's capture synthesiser (:mod:`.synthesis`) and kept in ``out/capture``."""
     path = out / "capture"
     if (path / "capture.json").is_file():
@@ -52,14 +87,13 @@ def demo_capture(out: Path) -> Path:
 
 
 def run_demo(out: Path, capture_path: Path | None = None) -> int:
-    import fnmatch
-
     out = Path(out).resolve()  # the .blend keeps paths relative to itself: they must start absolute
     out.mkdir(parents=True, exist_ok=True)
     db_path = demo_database_path()
     if not (db_path / "header.json").is_file() or not (out / "capture" / "capture.json").is_file():
-        print("First run: rendering the demo capture (about a minute) and building the demo's pose database from every "
-              "shipped clip but the demo's own motion (about ten minutes on two cores); later runs reuse both.")
+        print(f"First run: rendering the demo capture (about half a minute) and building the demo's pose database from "
+              f"{len(DEMO_CLIPS)} locomotion clips, none of the demo's own motion (under two minutes on two cores): "
+              f"about three minutes in all; later runs reuse both and take about one.")
     capture_path = Path(capture_path).resolve() if capture_path else demo_capture(out)
     capture = Capture.open(capture_path)
     seen = capture.validate()
@@ -78,13 +112,19 @@ def run_demo(out: Path, capture_path: Path | None = None) -> int:
     from .core.progress import TextProgress
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    clips = [c for c in DEFAULT_CLIPS if not any(fnmatch.fnmatch(Path(c).stem, pat) for pat in DEMO_HELD_OUT)]
-    db = build_database(BuildConfig(clips=clips), db_path, progress=TextProgress(f"building {db_path.name}"),
-                        jobs=os.cpu_count() or 1)
+    clips = demo_clips()
+    config = BuildConfig(clips=clips)
+    db = build_database(config, db_path, progress=TextProgress(f"building {db_path.name}"), jobs=os.cpu_count() or 1)
     print(f"pose database {db_path}: {db.n_entries} entries ({db.n_poses} poses x {db.n_views} views, "
           f"{len(db.header.get('clips', []))} clips); contact sheet {db_path / 'contact_sheet.png'}")
-    held = (f"Database `{db_path}`: every shipped clip but {', '.join(DEMO_HELD_OUT)} ({len(clips)} of "
-            f"{len(DEFAULT_CLIPS)} clips), so the demo's motion is new to it.")
+    held = (f"Database `{db_path}`: {len(clips)} of the {len(DEFAULT_CLIPS)} shipped clips, the locomotion around the "
+            f"demo's walks (walks, a brisk walk, walks on uneven terrain, walking backward and sideways, runs, "
+            f"basketball dribbles forward, backward, sideways and turning, two kicks: "
+            f"{', '.join(sorted(Path(c).stem for c in clips))}); {db.n_entries:,} entries ({db.n_poses} poses x {db.n_views} "
+            f"views: {config.azimuths} azimuths x {len(config.elevations)} elevations, "
+            f"{' and '.join(f'{e:g}' for e in config.elevations)} degrees). Held out: {', '.join(DEMO_HELD_OUT)} "
+            f"(all of subject 2, whose walk 02_01 is player 1 and the independent sample, and 07_04, player 2's slow "
+            f"walk), so everything the demo scores is motion new to its database.")
     lines = [held, ""] + footage_lines + _estimate_and_report(capture_path, out, db_path, "result.json")
     if SHARED_SAMPLE.is_dir() and SHARED_SAMPLE != capture_path:  # the independent check, where shared/ is beside
         lines += _estimate_and_report(SHARED_SAMPLE, out, db_path, "result_sample.json")
@@ -157,9 +197,6 @@ def _overlays(capture: Capture, out: Path) -> None:
 
 
 def _estimate_and_report(capture_path: Path, out: Path, db_path: Path, result_name: str) -> list[str]:
-    import time
-
-    from .core import atomic
     from .core.results.joints import read_joints
     from .core.results.metrics import score
     from .core.estimate.pipeline import run

@@ -95,3 +95,14 @@ def test_no_clip_of_a_kept_out_subject_is_in_the_repository_or_the_default_datab
     assert DEFAULT_CLIPS and not [c for c in DEFAULT_CLIPS if subject(c) in KEPT_OUT_SUBJECTS]
     # the test can tell: the names it reads are CMU trials
     assert subject("data/mocap/cmu_mb/131_04.bvh") == 131 and subject(DEFAULT_CLIPS[0]) is not None
+
+
+def test_the_demo_database_holds_none_of_the_motion_the_demo_scores():
+    import fnmatch
+
+    from addon.demo import DEMO_CLIPS, DEMO_HELD_OUT, demo_clips
+
+    stems = [os.path.basename(c)[:-4] for c in demo_clips()]
+    assert sorted(stems) == sorted(DEMO_CLIPS)  # every listed clip is shipped
+    assert not [s for s in stems if any(fnmatch.fnmatch(s, pat) for pat in DEMO_HELD_OUT)]
+    assert "02_01" not in stems and "07_04" not in stems  # the demo capture's two players' clips
