@@ -4,7 +4,7 @@ PYTHON := $(VENV)/bin/python
 # bpy writes its user configuration here instead of ~/.config/blender.
 export BLENDER_USER_RESOURCES ?= $(CURDIR)/.cache/blender-user
 
-.PHONY: setup test test-bpy5 demo extension database bench-database bench bench-quick bench-prepare bench-framerate bench-lab bench-billboards bench-real readme-picture person-segmenter clean
+.PHONY: setup test test-bpy5 demo extension database bench-database bench bench-quick bench-heldout bench-stability bench-prepare bench-framerate bench-lab bench-billboards bench-real readme-picture person-segmenter clean
 
 $(VENV)/.ready: requirements.txt packaging/setup.sh
 	bash packaging/setup.sh
@@ -42,6 +42,11 @@ bench: $(VENV)/.ready
 bench-quick: $(VENV)/.ready
 	$(PYTHON) -m bench.run --quick
 
+# Leave-one-subject-out (bench/out/heldout.md): 8 subjects, 24 captures on unlike bodies, each estimated with a copy of
+# the default database without its subject (needs `make database`; about 15 minutes on 2 cores, ~400 MB per copy).
+bench-heldout: $(VENV)/.ready
+	$(PYTHON) -m bench.heldout
+
 # prepare (footage to masks and identities) on the development set beside a checkout: IoU, players, swaps, speed.
 bench-prepare: $(VENV)/.ready
 	$(PYTHON) -m bench.bench_prepare ../shared/samples/s0*
@@ -53,6 +58,11 @@ bench-framerate: $(VENV)/.ready
 # A lab-like synthetic capture (portrait, distorted, close cameras, 60 fps) beside a broadcast one of the same clip.
 bench-lab: $(VENV)/.ready
 	$(PYTHON) -m bench.bench_lab
+
+# How far a 1-px erosion or dilation of the masks moves the fit, on the development set (bench/out/stability.md).
+bench-stability: $(VENV)/.ready
+	[ -f bench/out/dev_heldout.stpdb/header.json ] || $(PYTHON) -m database_builder.build --from .cache/databases/default.stpdb --exclude '02_*' '09_*' --out bench/out/dev_heldout.stpdb
+	$(PYTHON) -m bench.bench_stability --database bench/out/dev_heldout.stpdb
 
 # Articulated billboards against one flat card in a held-out camera, 10 seeds of varied bodies (bench/out/billboards.md).
 bench-billboards: $(VENV)/.ready

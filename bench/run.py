@@ -269,6 +269,8 @@ def main(argv=None) -> int:
     parser.add_argument("--suite", choices=list(SUITES), default="full")
     parser.add_argument("--quick", action="store_true", help="the quick suite")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "out")
+    parser.add_argument("--no-heldout", action="store_true",
+                        help="skip the leave-one-subject-out suite that ends the full run (bench.heldout)")
     args = parser.parse_args(argv)
     suite = "quick" if args.quick else args.suite
     out = args.out
@@ -302,6 +304,11 @@ def main(argv=None) -> int:
                                                  indent=1, default=float))
     text = report(results, out, db, seconds, peak_mb, names, dev, dev_note, ablation)
     print(text)
+    if suite == "full" and not args.no_heldout:
+        from bench import heldout
+
+        del db  # its memory maps; the held-out suite loads a database per subject
+        return heldout.main([])  # bench/out/heldout.md
     return 0
 
 

@@ -1,0 +1,73 @@
+"""The leave-one-subject-out benchmark (bench.heldout): its suite holds what issue 22 asks, and its held-out
+databases (when they have been made) drop exactly the subject's clips and the Daz clips given its proportions."""
+import fnmatch
+import json
+
+import numpy as np
+import pytest
+
+from bench import heldout
+from addon.core.database.bvh import resampled_frame_count
+
+
+def _all_entries():
+    return [(subject, entry, seed) for subject, (_p, entries) in heldout.suite(heldout.DEFAULT_SUBJECTS).items()
+            for entry, seed in entries]
+
+
+def test_suite_covers_the_issue():
+    rows = _all_entries()
+    assert len(heldout.DEFAULT_SUBJECTS) >= 6 and len(rows) >= 20
+    assert {e[4] for _s, e, _seed in rows} == {2, 3}
+    assert {e[5] for _s, e, _seed in rows} == {True, False}
+    assert sum(e[6] for _s, e, _seed in rows) > len(rows) / 2  # mask noise on in most
+    assert len({seed for *_x, seed in rows}) == len(rows)  # a body and kit of its own per capture
+    motions = " ".join(e[7] for _s, e, _seed in rows)
+    for word in ("hop", "kick", "crouch", "turn", "jump", "stop"):
+        assert word in motions, word
+
+
+def test_every_capture_is_its_subjects_and_fits_its_clip():
+    for subject, entry, _seed in _all_entries():
+        assert subject not in heldout.NEVER
+        patterns = heldout.SUBJECTS[subject][0]
+        assert any(fnmatch.fnmatch(entry[1], p) for p in patterns), entry
+        assert 40 <= entry[3] <= 75
+        n = resampled_frame_count(heldout.REPO / heldout.clip_path(entry[1]), 25.0)
+        assert round(entry[2] * 25) + entry[3] <= n, entry
+
+
+def test_bodies_are_unlike_the_template():
+    specs = [heldout.capture_spec(e, s) for _sub, e, s in _all_entries()]
+    widths = [sp.players[0].width for sp in specs]
+    inflations = [sp.players[0].inflate_m for sp in specs]
+    assert min(widths) < 0.94 and max(widths) > 1.07  # beyond the database's slim and heavy builds
+    assert min(inflations) < 0.006 and max(inflations) > 0.026
+    assert max(abs(v - 1) for sp in specs for v in sp.players[0].proportions.values()) > 0.08
+    assert heldout.capture_spec(*_all_entries()[0][1:]) == specs[0]  # fixed seeds
+
+
+@pytest.mark.parametrize("subject", heldout.DEFAULT_SUBJECTS)
+def test_cached_held_out_database_drops_exactly_the_subject(subject):
+    path = heldout.OUT / f"without_{subject}.stpdb"
+    source = heldout.SOURCE_DB
+    if not (path / "header.json").is_file() or not (source / "header.json").is_file():
+        pytest.skip("held-out database not made (python -m bench.heldout --stage databases)")
+    src = json.loads((source / "header.json").read_text())
+    held = json.loads((path / "header.json").read_text())
+    patterns = heldout.SUBJECTS[subject][0]
+    own = {c for c in src["clips"] if any(fnmatch.fnmatch(c, p) for p in patterns)}
+    real = {c.split("_")[0] for c in own if c not in src.get("donors", {})}
+    donors = {c for c, d in src.get("donors", {}).items() if d in real}
+    assert set(held["held_out"]["clips"]) == own | donors
+    # every kept pose is one of the source's, and none of a dropped clip's
+    a = np.load(path / "fit_positions.npy", mmap_mode="r")
+    b = np.load(source / "fit_positions.npy", mmap_mode="r")
+    assert 0 < len(a) < len(b)
+    key = lambda x: np.ascontiguousarray(np.asarray(x, np.float32).reshape(len(x), -1)).view(  # noqa: E731
+        np.dtype((np.void, 45 * 4))).ravel()
+    assert np.isin(key(a), key(b)).all()
+    src_clip = np.asarray(src["clips"])[np.load(source / "segment_source.npy")][np.load(source / "clip_of_pose.npy")]
+    dropped = np.isin(src_clip, sorted(own | donors))
+    assert dropped.any()
+    assert len(a) == int((~dropped).sum())
