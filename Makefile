@@ -4,7 +4,7 @@ PYTHON := $(VENV)/bin/python
 # bpy writes its user configuration here instead of ~/.config/blender.
 export BLENDER_USER_RESOURCES ?= $(CURDIR)/.cache/blender-user
 
-.PHONY: setup test test-bpy5 demo extension database bench-database bench bench-quick bench-heldout bench-stability bench-prepare bench-framerate bench-lab bench-billboards bench-real readme-picture person-segmenter clean
+.PHONY: setup test test-bpy5 demo extension database bench-database bench bench-quick bench-heldout bench-stability bench-prepare bench-framerate bench-speed bench-lab bench-billboards bench-real readme-picture person-segmenter clean
 
 $(VENV)/.ready: requirements.txt packaging/setup.sh
 	bash packaging/setup.sh
@@ -54,6 +54,11 @@ bench-prepare: $(VENV)/.ready
 # One motion at 23.976-120 fps on a 25 fps database, and seconds per player-frame (bench/out/framerate.md).
 bench-framerate: $(VENV)/.ready
 	$(PYTHON) -m bench.bench_framerate
+
+# Seconds per player-frame of the whole estimate on one core, by stage, with a profile (bench/out/speed.md): a
+# 2-camera broadcast capture of held-out motion against a database of the default's size (issue 23, item 4).
+bench-speed: $(VENV)/.ready
+	$(PYTHON) -m bench.bench_speed
 
 # A lab-like synthetic capture (portrait, distorted, close cameras, 60 fps) beside a broadcast one of the same clip.
 bench-lab: $(VENV)/.ready

@@ -74,13 +74,10 @@ def _png_size(head: bytes) -> tuple[int, int] | None:
     return height, width
 
 
-def _load_png(path: Path, flags, expected_shape: tuple[int, int] | None, what: str) -> np.ndarray | None:
-    """The decoded image, or None for an empty or undecodable file. A PNG whose header claims another size than
+def _png_data(path: Path, expected_shape: tuple[int, int] | None, what: str) -> np.ndarray | None:
+    """The bytes of an image file, or None for an empty one. A PNG whose header claims another size than
     ``expected_shape`` (or an image beyond MAX_IMAGE_SIDE) is refused before decoding: a header claiming a huge
     image would otherwise have OpenCV allocate it, or fail an assertion. ``what`` names the file in that error."""
-    import cv2  # imported here: the rest of the core does not need OpenCV
-
-    cv2.setLogLevel(2)  # errors only: a damaged PNG is reported once, by us, not also as an OpenCV warning
     data = np.fromfile(str(path), dtype=np.uint8)  # also handles non-ASCII paths
     if data.size == 0:
         return None
@@ -89,14 +86,121 @@ def _load_png(path: Path, flags, expected_shape: tuple[int, int] | None, what: s
         expected = f", the camera is {expected_shape[1]}x{expected_shape[0]}" if expected_shape else \
             f", more than {MAX_IMAGE_SIDE} pixels a side"
         raise CaptureError(f"{what} {path} is {size[1]}x{size[0]}{expected}")
+    return data
+
+
+def _decode(data: np.ndarray, flags) -> np.ndarray | None:
+    import cv2  # imported here: the rest of the core does not need OpenCV
+
+    cv2.setLogLevel(2)  # errors only: a damaged PNG is reported once, by us, not also as an OpenCV warning
     try:
         return cv2.imdecode(data, flags)
     except cv2.error:  # a header OpenCV's decoders refuse (beyond their pixel limit): a damaged file
         return None
 
 
+def _load_png(path: Path, flags, expected_shape: tuple[int, int] | None, what: str) -> np.ndarray | None:
+    """The decoded image, or None for an empty or undecodable file (sizes checked as :func:`_png_data` does)."""
+    data = _png_data(path, expected_shape, what)
+    return None if data is None else _decode(data, flags)
+
+
+def _png_chunk(kind: bytes, body: bytes) -> bytes:
+    import zlib
+
+    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body) & 0xFFFFFFFF)
+
+
+def _grey_png_band(data: bytes) -> tuple[np.ndarray, int, tuple[int, int]] | None:
+    """A greyscale PNG decoded where it is not zero: (the rows that may hold non-zero pixels, decoded (n, W) uint8
+    or uint16, the first of them, the image's (height, width)); every other row is zero. None for any PNG this
+    does not read exactly as OpenCV does (another colour type, interlaced, a chunk it does not know, a bad
+    checksum or stream): OpenCV decodes those.
+
+    A label mask is mostly zero. Its scanlines are inflated here (zlib), and a row whose filtered bytes are all zero
+    decodes to zero unless its filter (Up, Average, Paeth) carries the row above into it: only the span from the
+    first row that may not be zero to the last is decoded, by OpenCV, as a PNG of its own (the row above its first
+    is zero, as above an image's first); a span whose rows are all filtered None or Sub (what OpenCV writes for a
+    mask) is undone here, a running sum along each row. About half the time of decoding the whole image.
+    """
+    import zlib
+
+    if len(data) < 33 or data[:8] != PNG_SIGNATURE:
+        return None
+    pos, idat, header = 8, [], None
+    while pos + 12 <= len(data):
+        n = struct.unpack(">I", data[pos:pos + 4])[0]
+        kind = data[pos + 4:pos + 8]
+        end = pos + 12 + n
+        if end > len(data) or zlib.crc32(data[pos + 4:end - 4]) & 0xFFFFFFFF != struct.unpack(">I", data[end - 4:end])[0]:
+            return None
+        body = data[pos + 8:end - 4]
+        if kind == b"IHDR":
+            header = body
+        elif kind == b"IDAT":
+            idat.append(body)
+        elif kind == b"IEND":
+            break
+        elif kind not in (b"tEXt", b"zTXt", b"iTXt", b"tIME", b"pHYs"):  # nothing else may change the pixels
+            return None
+        pos = end
+    else:
+        return None
+    if header is None or len(header) != 13 or not idat:
+        return None
+    width, height, depth, colour, compression, filtering, interlace = struct.unpack(">IIBBBBB", header)
+    if colour != 0 or depth not in (8, 16) or compression or filtering or interlace or not width or not height:
+        return None
+    stride = width * depth // 8
+    try:
+        raw = zlib.decompress(b"".join(idat), bufsize=height * (stride + 1))
+    except zlib.error:
+        return None
+    if len(raw) != height * (stride + 1):
+        return None
+    rows = np.frombuffer(raw, np.uint8).reshape(height, stride + 1)
+    kind = rows[:, 0]
+    if kind.max() > 4:
+        return None
+    busy = rows[:, 1:].max(axis=1) > 0
+    carried = kind >= 2  # Up, Average, Paeth: a zero row takes something of the row above
+    # a row may be non-zero when the last row at or before it that does not merely carry the one above has bytes
+    decisive = np.where(busy | ~carried, np.arange(height), -1)
+    last = np.maximum.accumulate(decisive)
+    maybe = np.flatnonzero((last >= 0) & busy[np.maximum(last, 0)])
+    dtype = np.uint16 if depth == 16 else np.uint8
+    if len(maybe) == 0:
+        return np.zeros((0, width), dtype), 0, (height, width)
+    lo, hi = int(maybe[0]), int(maybe[-1]) + 1
+    if kind[lo:hi].max() <= 1:  # None and Sub: each row on its own, a byte plus the byte one pixel before it
+        step = depth // 8
+        band = rows[lo:hi, 1:].reshape(hi - lo, width, step)
+        band = np.where((kind[lo:hi] == 1)[:, None, None], np.cumsum(band, axis=1, dtype=np.uint8), band)
+        band = band.reshape(hi - lo, stride)
+        return (band.view(">u2").astype(np.uint16) if depth == 16 else band), lo, (height, width)
+    part = PNG_SIGNATURE + _png_chunk(b"IHDR", struct.pack(">IIBBBBB", width, hi - lo, depth, 0, 0, 0, 0)) \
+        + _png_chunk(b"IDAT", zlib.compress(raw[lo * (stride + 1):hi * (stride + 1)], 0)) + _png_chunk(b"IEND", b"")
+    band = _decode(np.frombuffer(part, np.uint8), -1)  # cv2.IMREAD_UNCHANGED
+    if band is None or band.shape != (hi - lo, width) or band.dtype != dtype:
+        return None
+    return band, lo, (height, width)
+
+
 def read_label_png(path: Path, expected_shape: tuple[int, int] | None = None, where: str = "") -> np.ndarray:
     """A label mask as uint16 with 0 background, player ids, and UNKNOWN_LABEL for unknown foreground."""
+    rows, first, shape = read_label_rows(path, expected_shape, where)
+    if len(rows) == shape[0]:
+        return rows
+    out = np.zeros(shape, np.uint16)
+    out[first:first + len(rows)] = rows
+    return out
+
+
+def read_label_rows(path: Path, expected_shape: tuple[int, int] | None = None,
+                    where: str = "") -> tuple[np.ndarray, int, tuple[int, int]]:
+    """:func:`read_label_png` as (the rows (n, W) uint16 that may hold labels, the first of them, the mask's
+    (height, width)): every other row is 0. A player covers a tenth of a broadcast frame's rows, so the work on
+    the labels can skip the rest."""
     import cv2
 
     if not path.is_file():
@@ -111,7 +215,15 @@ def read_label_png(path: Path, expected_shape: tuple[int, int] | None = None, wh
         raise CaptureError(f"{where}mask {path} is a {bit_depth}-bit PNG: label masks must be 8- or 16-bit")
     if colour_type == 3:
         raise CaptureError(f"{where}mask {path} is a palette PNG: label masks must be greyscale, one label per pixel")
-    labels = _load_png(path, cv2.IMREAD_UNCHANGED, expected_shape, f"{where}mask")
+    data = _png_data(path, expected_shape, f"{where}mask")
+    band = _grey_png_band(data.tobytes()) if data is not None and colour_type == 0 else None
+    if band is not None:  # the same labels, decoded where the mask is not zero
+        rows, first, shape = band
+        out = rows.astype(np.uint16)
+        if rows.dtype == np.uint8:
+            out[rows == 255] = UNKNOWN_LABEL
+        return out, first, shape
+    labels = None if data is None else _decode(data, cv2.IMREAD_UNCHANGED)
     if labels is None:
         raise CaptureError(f"{where}cannot read mask {path} (a damaged PNG?)")
     if labels.ndim != 2:
@@ -123,7 +235,7 @@ def read_label_png(path: Path, expected_shape: tuple[int, int] | None = None, wh
         out = labels
     else:
         raise CaptureError(f"{where}mask {path} must be 8- or 16-bit, it is {labels.dtype}")
-    return out
+    return out, 0, out.shape
 
 
 def encode_label_png(labels: np.ndarray) -> bytes:
@@ -344,6 +456,14 @@ class Capture:
         self._check_frame(frame)
         cam = self.camera(camera)
         return read_label_png(self.mask_path(camera, frame), (cam.height, cam.width), where=f"camera {camera!r}: ")
+
+    def read_mask_rows(self, camera: str, frame: int) -> tuple[np.ndarray, int]:
+        """:meth:`read_mask` as (the rows that may hold labels (n, W), the first of them): the others are 0."""
+        self._check_frame(frame)
+        cam = self.camera(camera)
+        rows, first, _shape = read_label_rows(self.mask_path(camera, frame), (cam.height, cam.width),
+                                              where=f"camera {camera!r}: ")
+        return rows, first
 
     def footage_kind(self, camera: str) -> str | None:
         """'video', 'images' or None (no colour footage for that camera)."""

@@ -159,19 +159,21 @@ class PosePrior:
         self.swings = flat
         self.points = flat.astype(np.float32)
         self.sq = (self.points ** 2).sum(axis=1)
+        self._twice = np.ascontiguousarray(2.0 * self.points.T)  # (28, P): doubling is exact
 
     @classmethod
     def from_database(cls, db) -> "PosePrior":
         return cls(np.asarray(db.pose_swing, dtype=np.float64)[:, 1:])
 
-    def nearest(self, swings: np.ndarray, block: int = 2048) -> tuple[np.ndarray, np.ndarray]:
+    def nearest(self, swings: np.ndarray, block: int = 256) -> tuple[np.ndarray, np.ndarray]:
         """(distances (N,), indices (N,)) of the nearest database swings to ``swings`` (N, 28)."""
         q = np.asarray(swings, dtype=np.float64).reshape(len(swings), -1)
         dist = np.empty(len(q))
         idx = np.empty(len(q), np.int64)
-        for start in range(0, len(q), block):
+        for start in range(0, len(q), block):  # blocks of (block, P) float32 that stay in the cache
             part = q[start:start + block].astype(np.float32)
-            d2 = self.sq[None] - 2.0 * part @ self.points.T  # |q|^2 added after the minimum
+            d2 = part @ self._twice
+            np.subtract(self.sq[None], d2, out=d2)  # |p|^2 - 2 q.p; |q|^2 added after the minimum
             k = np.argmin(d2, axis=1)
             idx[start:start + len(part)] = k
             # the exact distance of the winner, in float64
@@ -366,15 +368,34 @@ def _motion_costs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return rel + root
 
 
+def candidate_prior_distances(candidates: np.ndarray, errors: np.ndarray, prior: "PosePrior") -> np.ndarray:
+    """(F, M * L) E_DB of every candidate (F, M, 15, 3) under every labelling of :data:`LABELLINGS`, the unary term
+    :func:`choose_sequence` spends most of its time on (the initial stage keeps it for the consistency stage)."""
+    flat, _valid, safe = _labelled_candidates(candidates, errors)
+    F, ML = flat.shape[:2]
+    return prior.distance(safe.reshape(-1, 15, 3)).reshape(F, ML)
+
+
+def _labelled_candidates(candidates: np.ndarray, errors: np.ndarray):
+    """(every candidate under every labelling (F, M * L, 15, 3), which are valid (F, M * L), the same with the invalid
+    ones zeroed)."""
+    M = errors.shape[1]
+    L = len(LABELLINGS)
+    flat = np.stack([relabel(candidates[:, m], *lab) for m in range(M) for lab in LABELLINGS], axis=1)  # (F, M*L, 15, 3)
+    valid = np.repeat(np.isfinite(errors), L, axis=1) & np.all(np.isfinite(flat), axis=(2, 3))
+    return flat, valid, np.where(valid[..., None, None], flat, 0.0)
+
+
 def choose_sequence(frames, candidates: np.ndarray, errors: np.ndarray, prior: "PosePrior", weights: ConsistencyWeights,
-                    fps: float = 25.0, pair_costs=None):
+                    fps: float = 25.0, pair_costs=None, prior_distances: np.ndarray | None = None):
     """Per frame the candidate combination and the labelling (arms, legs swapped) that together minimise, over
     each segment (Viterbi), the unary terms (E_t, E_DB, heading) plus the motion between frames.
 
     ``candidates`` (F, M, 15, 3) and ``errors`` (F, M) come from the initial stage (NaN / +inf: no candidate).
     ``pair_costs`` optionally add flow evidence per frame pair and relative flip. Returns (choice (F,),
     states (F, 3) bool: torso, arms, legs swapped (:data:`LABELLINGS`), how (F,) the evidence that linked each
-    frame to the previous one).
+    frame to the previous one). ``prior_distances`` (:func:`candidate_prior_distances` of the same candidates)
+    spare computing E_DB again.
     """
     F, M = errors.shape
     L = len(LABELLINGS)
@@ -383,11 +404,12 @@ def choose_sequence(frames, candidates: np.ndarray, errors: np.ndarray, prior: "
     how = ["temporal"] * F
     if F == 0:
         return choice, states, how
-    flat = np.stack([relabel(candidates[:, m], *lab) for m in range(M) for lab in LABELLINGS], axis=1)  # (F, M*L, 15, 3)
-    valid = np.repeat(np.isfinite(errors), L, axis=1) & np.all(np.isfinite(flat), axis=(2, 3))
+    flat, valid, safe = _labelled_candidates(candidates, errors)
     e_t = np.repeat(np.where(np.isfinite(errors), errors, 0.0), L, axis=1)
-    safe = np.where(valid[..., None, None], flat, 0.0)
-    e_db = prior.distance(safe.reshape(-1, 15, 3)).reshape(F, M * L)
+    if prior_distances is not None and np.shape(prior_distances) == (F, M * L):
+        e_db = np.asarray(prior_distances)
+    else:
+        e_db = prior.distance(safe.reshape(-1, 15, 3)).reshape(F, M * L)
     best = np.where(np.isfinite(errors[:, 0])[:, None, None], candidates[:, 0], 0.0)
     travel = travel_directions(np.asarray(frames), best[:, 0], fps)
     heading = 1.0 - np.einsum("fsk,fk->fs", facing(safe), travel)
@@ -427,7 +449,7 @@ def make_consistent(frames: np.ndarray, positions: np.ndarray, error: np.ndarray
                     lambda_db: float = LAMBDA_DB, lambda_t: float = LAMBDA_T, evidence: str = "temporal",
                     lambda_flow: float = 0.3, candidates: np.ndarray | None = None,
                     candidate_error: np.ndarray | None = None, weights: ConsistencyWeights | None = None,
-                    fps: float = 25.0) -> ConsistencyResult:
+                    fps: float = 25.0, candidate_prior: np.ndarray | None = None) -> ConsistencyResult:
     """Consistent left/right labelling of one player's initial poses.
 
     With ``candidates`` (the initial stage's best combinations per frame, (F, M, 15, 3), and their E_t) the
@@ -441,7 +463,8 @@ def make_consistent(frames: np.ndarray, positions: np.ndarray, error: np.ndarray
     (see the notes): on the independent sample, whose kit is one dark colour,
     the flow votes on the thin arms mislead, so "temporal" is the default.
     ``shifts`` (F, C, 2) are the initial stage's camera shifts and ``seen``
-    (F, C) says which cameras saw the player in each frame.
+    (F, C) says which cameras saw the player in each frame. ``candidate_prior`` is the candidates' E_DB when the
+    initial stage kept it (:func:`candidate_prior_distances`).
     """
     if evidence not in ("flow", "temporal"):
         raise ValueError(f"evidence must be 'flow' or 'temporal', not {evidence!r}")
@@ -453,7 +476,7 @@ def make_consistent(frames: np.ndarray, positions: np.ndarray, error: np.ndarray
     chosen = np.zeros(len(frames), np.int64)
     if with_candidates:
         chosen, states, how = choose_sequence(frames, candidates, candidate_error, prior, weights or ConsistencyWeights(),
-                                              fps, pair_costs)
+                                              fps, pair_costs, candidate_prior)
         base = candidates[np.arange(len(frames)), chosen]
         error = candidate_error[np.arange(len(frames)), chosen]
     else:

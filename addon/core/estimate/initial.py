@@ -30,7 +30,7 @@ from ..capture.camera import Camera
 from ..capture.format import Capture, player_silhouette
 from ..database.format import PoseDatabase
 from .matching import DEFAULT_WINDOW, Matcher, Query, frame_ratio, top_hypotheses
-from ..database.silhouette import GRID_H, GRID_W, fit_to_grid
+from ..database.silhouette import GRID_H, GRID_W, GridFit, bounding_box, fit_to_grid
 from ..skeleton import FIT_JOINTS, FIT_SKELETON, AnglePose
 
 MIN_PIXELS = 20  # fewer visible pixels than this: the player counts as absent in that camera
@@ -47,6 +47,8 @@ class Observations:
     query: Query
     fits: list  # GridFit or None per frame
     heights: np.ndarray  # (T,) silhouette bounding-box height in pixels (0 where absent)
+    # per frame the optimisation's SilhouetteCrop (None where absent or past CROP_BUDGET_BYTES); None: not kept
+    crops: list | None = None
 
 
 @dataclass
@@ -78,6 +80,9 @@ class InitialResult:
     candidate_error: np.ndarray | None = None  # (F, M) their E_t (+inf: none)
     candidate_shifts: np.ndarray | None = None  # (F, M, C, 2)
     candidate_entries: np.ndarray | None = None  # (F, M, C) database entry per camera (-1: camera not used)
+    # (F, M * 8) E_DB of every candidate under every 3D labelling (consistency.candidate_prior_distances), which the
+    # initial stage's choice computes and the consistency stage's needs again; None: not kept
+    candidate_prior: np.ndarray | None = None
 
     def extra(self) -> dict:
         """The per-camera details written beside the joints in result.json."""
@@ -180,31 +185,46 @@ def camera_distances(capture: Capture, observations: dict, player: int) -> np.nd
     return out
 
 
-def observe(capture: Capture, player_ids: list[int], frames: range | None = None) -> dict:
-    """{(player, camera): Observations}, reading every mask once for all players."""
+# The masks' crops kept for the optimisation (Observations.crops) stop at this many bytes; the frames past it are
+# read again there. A broadcast player's crop takes a few hundred bytes, a 1,500 px person's some 50 kB.
+CROP_BUDGET_BYTES = 256 << 20
+
+
+def observe(capture: Capture, player_ids: list[int], frames: range | None = None, keep_crops: bool = True) -> dict:
+    """{(player, camera): Observations}, reading every mask once for all players; with ``keep_crops`` each
+    camera-frame's SilhouetteCrop is kept too, so that the optimisation need not read the mask again."""
+    from .optimise import SilhouetteCrop
+
     frames = frames or capture.frames
     T = len(frames)
     out = {}
     buffers = {}
+    kept_bytes = 0
     for cam in capture.cameras:
         for pid in player_ids:
             buffers[pid, cam.name] = (np.zeros((T, GRID_H, GRID_W), bool), np.zeros((T, GRID_H, GRID_W), bool),
-                                      np.zeros(T, bool), [None] * T, np.zeros(T))
+                                      np.zeros(T, bool), [None] * T, np.zeros(T), [None] * T)
         for t, frame in enumerate(frames):
-            labels = capture.read_mask(cam.name, frame)
+            # the mask's rows that may hold labels: the others are empty, and the grid fit pads with empty rows
+            labels, first = capture.read_mask_rows(cam.name, frame)
             for pid in player_ids:
                 mine, others = player_silhouette(labels, pid)
-                if mine.sum() < MIN_PIXELS:
+                if np.count_nonzero(mine) < MIN_PIXELS:
                     continue
-                fitted = fit_to_grid(mine, others)
-                grids, valid, present, fits, heights = buffers[pid, cam.name]
-                grids[t], occluded, fits[t] = fitted
+                box = bounding_box(mine)
+                grid, occluded, fit = fit_to_grid(mine, others, box)
+                bbox = (box[0], box[1] + first, box[2], box[3] + first)  # in the image
+                grids, valid, present, fits, heights, crops = buffers[pid, cam.name]
+                grids[t], fits[t] = grid, GridFit(fit.origin + np.array([0.0, first]), fit.scale)
                 valid[t] = ~occluded
                 present[t] = valid[t].any()
-                rows = np.flatnonzero(mine.any(axis=1))
-                heights[t] = rows[-1] - rows[0] + 1
-    for (pid, name), (grids, valid, present, fits, heights) in buffers.items():
-        out[pid, name] = Observations(capture.camera(name), np.array(list(frames)), Query(grids, valid, present), fits, heights)
+                heights[t] = bbox[3] - bbox[1] + 1
+                if keep_crops and kept_bytes < CROP_BUDGET_BYTES:
+                    crops[t] = SilhouetteCrop.of(cam.width, cam.height, mine, others, bbox, first)
+                    kept_bytes += crops[t].packed.nbytes + 200
+    for (pid, name), (grids, valid, present, fits, heights, crops) in buffers.items():
+        out[pid, name] = Observations(capture.camera(name), np.array(list(frames)), Query(grids, valid, present), fits,
+                                      heights, crops if keep_crops else None)
     return out
 
 
@@ -227,9 +247,9 @@ def _translation_jacobian(camera: Camera, point: np.ndarray, eps: float = 1e-3) 
 def lift(cameras: list[Camera], uv: np.ndarray, heights: np.ndarray, settings: InitialSettings):
     """Triangulate joints seen in C cameras with camera shifts, for N combinations at once.
 
-    ``uv`` (C, 15, 2) or (N, C, 15, 2); ``heights`` (C,) the silhouette heights in pixels. Cameras with lens
-    distortion work, at the cost of undistorting every ray; :func:`lift_frame` passes pinhole cameras and
-    undistorted pixels instead.
+    ``uv`` (C, 15, 2) or (N, C, 15, 2); ``heights`` (C,) the silhouette heights in pixels, or (N, C) one row per
+    combination (combinations of several frames lifted at once). Cameras with lens distortion work, at the cost of
+    undistorting every ray; :func:`lift_frame` passes pinhole cameras and undistorted pixels instead.
     Returns (points (..., 15, 3), shifts (..., C, 2), E_t (...)).
     """
     uv = np.asarray(uv, dtype=np.float64)
@@ -259,7 +279,9 @@ def lift(cameras: list[Camera], uv: np.ndarray, heights: np.ndarray, settings: I
     X = solve(shifts)
     reproj = np.stack([np.linalg.norm(cam.project(X) + shifts[:, c, None, :] - uv[:, c], axis=-1)
                        for c, cam in enumerate(cameras)], axis=1)  # (N, C, 15)
-    error = reproj.mean(axis=(1, 2)) / max(float(np.mean(heights)), 1.0)
+    heights = np.asarray(heights, dtype=np.float64)
+    size = np.maximum(heights.mean(axis=-1), 1.0) if heights.ndim == 2 else max(float(np.mean(heights)), 1.0)
+    error = reproj.mean(axis=(1, 2)) / size
     if single:
         return X[0], shifts[0], float(error[0])
     return X, shifts, error
@@ -333,6 +355,36 @@ def lift_frame(cams: list[Camera], options: list[list[tuple]], heights: np.ndarr
     notes warn about): of each such pair only the one with fewer swapped cameras is kept (the consistency
     stage decides the labels). Returns (order of the kept combinations, combos (N, C), X, shifts, E_t, swaps).
     """
+    combined = _frame_combinations(cams, options, heights, settings)
+    if len(combined.keep) == 0:
+        return combined.keep, combined.combos, None, None, None, None
+    return combined.best_first(*lift(combined.cameras, combined.uv, heights, settings))
+
+
+@dataclass
+class _Combinations:
+    """One frame's combinations to lift (what :func:`lift_frame` does before and after the lift)."""
+
+    cameras: list  # the frame's cameras without lens distortion
+    options: list
+    combos: np.ndarray  # (N, C) one option per camera
+    labels: np.ndarray  # (N, C, 3) their labellings
+    counts: np.ndarray  # (N, 3) cameras swapped per part
+    keep: np.ndarray  # the combinations lifted (canonical, finite)
+    uv: np.ndarray  # (len(keep), C, 15, 2) their undistorted joints
+
+    def best_first(self, X, shifts, error):
+        """lift_frame's result from the lift of ``uv``: the kept combinations best first."""
+        C = len(self.cameras)
+        costs = [np.array([o[1] for o in self.options[c]]) for c in range(C)]
+        match = sum(costs[c][self.combos[self.keep, c]] for c in range(C))
+        swaps = self.counts[self.keep].sum(axis=1)
+        order = np.lexsort((self.keep, np.round(match, 9), swaps, np.round(error, 9)))  # deterministic, never float noise
+        return self.keep[order], self.combos, X[order], shifts[order], error[order], self.labels
+
+
+def _frame_combinations(cams: list[Camera], options: list[list[tuple]], heights: np.ndarray,
+                        settings: InitialSettings) -> _Combinations:
     C = len(cams)
     # lens distortion removed once per option, not once per combination and shift iteration: the lifting then
     # works on pinhole cameras (identical where a camera has no distortion; the shifts act on undistorted pixels)
@@ -347,14 +399,50 @@ def lift_frame(cams: list[Camera], options: list[list[tuple]], heights: np.ndarr
     canonical = np.all((2 * counts < C) | ((2 * counts == C) & ~labels[:, 0, :]), axis=1)
     finite = np.all(np.isfinite(uv), axis=(1, 2, 3))
     keep = np.flatnonzero(canonical & finite)
-    if len(keep) == 0:
-        return keep, combos, None, None, None, None
-    X, shifts, error = lift(cams, uv[keep], heights, settings)
-    costs = [np.array([o[1] for o in options[c]]) for c in range(C)]
-    match = sum(costs[c][combos[keep, c]] for c in range(C))
-    swaps = counts[keep].sum(axis=1)
-    order = np.lexsort((keep, np.round(match, 9), swaps, np.round(error, 9)))  # deterministic, never float noise
-    return keep[order], combos, X[order], shifts[order], error[order], labels
+    return _Combinations(cams, options, combos, labels, counts, keep, uv[keep])
+
+
+# Consecutive frames are lifted together, up to about this many combinations in one call per set of cameras
+# (each combination's numbers are its own: lifted together or apart, they are the same)
+LIFT_BATCH = 8192
+
+
+def _lift_frames(frames, settings: InitialSettings):
+    """lift_frame of every frame of ``frames`` (an iterable of (key, seen cameras (tuple), cameras, options,
+    heights)), as (key, lift_frame's result) in order. Frames go in batches of about LIFT_BATCH combinations, so
+    that memory stays bounded whatever the length of the sequence."""
+    pending, rows = [], 0
+    for item in frames:
+        combined = _frame_combinations(*item[2:], settings)
+        pending.append((item, combined))
+        rows += len(combined.keep)
+        if rows >= LIFT_BATCH:
+            yield from _lift_pending(pending, settings)
+            pending, rows = [], 0
+    yield from _lift_pending(pending, settings)
+
+
+def _lift_pending(pending: list, settings: InitialSettings) -> list:
+    """[(key, lift_frame's result)] of pending (item, _Combinations), one lift per set of cameras."""
+    results = [None] * len(pending)
+    groups = {}  # seen cameras -> indices in pending
+    for i, (item, combined) in enumerate(pending):
+        if len(combined.keep) == 0:
+            results[i] = (item[0], (combined.keep, combined.combos, None, None, None, None))
+        else:
+            groups.setdefault(item[1], []).append(i)
+    for batch in groups.values():
+        uv = np.concatenate([pending[i][1].uv for i in batch])
+        heights = np.concatenate([np.repeat(np.asarray(pending[i][0][4], np.float64)[None], len(pending[i][1].keep),
+                                            axis=0) for i in batch])
+        X, S, E = lift(pending[batch[0]][1].cameras, uv, heights, settings)
+        start = 0
+        for i in batch:
+            item, combined = pending[i]
+            n = len(combined.keep)
+            results[i] = (item[0], combined.best_first(X[start:start + n], S[start:start + n], E[start:start + n]))
+            start += n
+    return results
 
 
 def estimate_initial(capture: Capture, db: PoseDatabase, player: int, settings: InitialSettings | None = None,
@@ -393,24 +481,28 @@ def estimate_initial(capture: Capture, db: PoseDatabase, player: int, settings: 
     C = len(cams)
     J = len(FIT_JOINTS)
     fitted_frames, cand_pos, cand_err, cand_shift, cand_entries, cand_uv, cand_flips = [], [], [], [], [], [], []
-    for t in range(T):
-        seen = [c for c, cam in enumerate(cams)
-                if observations[player, cam.name].query.present[t] and hyps[cam.name][0][t, 0] >= 0]
-        if len(seen) < 2:
-            continue  # one camera gives no 3D pose: not fitted, never made up
-        options = []
-        for c in seen:
-            obs = observations[player, cams[c].name]
-            entries_t, costs_t = hyps[cams[c].name][0][t], hyps[cams[c].name][1][t]
-            row = []
-            for j, (e, cost) in enumerate(zip(entries_t, costs_t)):
-                if e < 0:
-                    continue
-                uv = obs.fits[t].grid_to_image(joints2d_grid[e] + offsets[cams[c].name][t, j])
-                row += [(int(e), float(cost), lab, relabel_2d(uv, *lab)) for lab in labellings]
-            options.append(row)
-        heights = np.array([observations[player, cams[c].name].heights[t] for c in seen])
-        order, combos, X, S, err, labels = lift_frame([cams[c] for c in seen], options, heights, settings)
+
+    def frames_to_lift():  # per frame seen by two cameras: ((t, seen, options), seen, cameras, options, heights)
+        for t in range(T):
+            seen = [c for c, cam in enumerate(cams)
+                    if observations[player, cam.name].query.present[t] and hyps[cam.name][0][t, 0] >= 0]
+            if len(seen) < 2:
+                continue  # one camera gives no 3D pose: not fitted, never made up
+            options = []
+            for c in seen:
+                obs = observations[player, cams[c].name]
+                entries_t, costs_t = hyps[cams[c].name][0][t], hyps[cams[c].name][1][t]
+                row = []
+                for j, (e, cost) in enumerate(zip(entries_t, costs_t)):
+                    if e < 0:
+                        continue
+                    uv = obs.fits[t].grid_to_image(joints2d_grid[e] + offsets[cams[c].name][t, j])
+                    row += [(int(e), float(cost), lab, relabel_2d(uv, *lab)) for lab in labellings]
+                options.append(row)
+            heights = np.array([observations[player, cams[c].name].heights[t] for c in seen])
+            yield (t, seen, options), tuple(seen), [cams[c] for c in seen], options, heights
+
+    for (t, seen, options), (order, combos, X, S, err, labels) in _lift_frames(frames_to_lift(), settings):
         if len(order) == 0:
             continue
         m = min(M, len(order))
@@ -441,12 +533,15 @@ def estimate_initial(capture: Capture, db: PoseDatabase, player: int, settings: 
     cand_flips = np.array(cand_flips, bool).reshape(F, M, C, 3)
     chosen = np.zeros(F, np.int64)
     states = np.zeros((F, 3), bool)
+    candidate_prior = None
     if F and settings.prior_weight > 0:
-        from .consistency import ConsistencyWeights, PosePrior, choose_sequence
+        from .consistency import ConsistencyWeights, PosePrior, candidate_prior_distances, choose_sequence
 
         prior = prior or PosePrior.from_database(db)
         weights = ConsistencyWeights(t=1.0, db=settings.prior_weight, motion=0.0, heading=0.0)
-        chosen, states, _how = choose_sequence(np.arange(F) * 2, cand_pos, cand_err, prior, weights)  # no two frames linked
+        candidate_prior = candidate_prior_distances(cand_pos, cand_err, prior)
+        chosen, states, _how = choose_sequence(np.arange(F) * 2, cand_pos, cand_err, prior, weights,  # no two frames linked
+                                               prior_distances=candidate_prior)
     rows = np.arange(F)
     positions = np.stack([_relabel_3d(cand_pos[f, chosen[f]], states[f]) for f in range(F)]) if F else np.zeros((0, J, 3))
     joints2d = np.stack([relabel_2d(cand_uv[f, chosen[f]], *states[f]) for f in range(F)]) if F else np.zeros((0, C, J, 2))
@@ -459,7 +554,7 @@ def estimate_initial(capture: Capture, db: PoseDatabase, player: int, settings: 
         entries=cand_entries[rows, chosen], shifts=cand_shift[rows, chosen], joints2d=joints2d,
         timings={"observe_s": t1 - t0, "match_s": t2 - t1, "lift_s": t3 - t2, "frames": T},
         flips=flips, candidates=cand_pos, candidate_error=cand_err, candidate_shifts=cand_shift,
-        candidate_entries=cand_entries,
+        candidate_entries=cand_entries, candidate_prior=candidate_prior,
     )
 
 

@@ -44,7 +44,7 @@ from scipy.spatial.transform import Rotation
 
 from ..capture.camera import Camera
 from ..capture.format import Capture, player_silhouette
-from ..database.silhouette import fit_to_grid
+from ..database.silhouette import bounding_box, fit_to_grid
 from ..skeleton import FIT_SKELETON, AnglePose
 
 N_JOINTS = FIT_SKELETON.n_joints
@@ -143,14 +143,28 @@ class OptimiseResult:
                 "iterations": self.iterations, "shifts": np.round(self.shifts, 3).tolist()}
 
 
-def prepare_views(capture: Capture, player: int, frames: np.ndarray, seen: np.ndarray, cell_stride: int = 3):
-    """views[t][c]: View or None, from the masks (one decode per camera-frame)."""
+def prepare_views(capture: Capture, player: int, frames: np.ndarray, seen: np.ndarray, cell_stride: int = 3,
+                  observations: dict | None = None):
+    """views[t][c]: View or None, from the masks (one decode per camera-frame). ``observations`` (the initial
+    stage's :func:`~.initial.observe`, which keeps each camera-frame's :class:`SilhouetteCrop`) spare the masks a
+    second decode: the views made from them are the same."""
     views = []
+    kept = {}
+    for cam in capture.cameras:
+        obs = (observations or {}).get((player, cam.name))
+        if obs is not None and obs.crops is not None:
+            kept[cam.name] = (obs, {int(f): t for t, f in enumerate(obs.frames)})
     for t, frame in enumerate(frames):
         row = []
         for c, cam in enumerate(capture.cameras):
             if not seen[t, c]:
                 row.append(None)
+                continue
+            obs, index = kept.get(cam.name, (None, {}))
+            k = index.get(int(frame))
+            if k is not None and obs.crops[k] is not None:
+                fitted = (obs.query.grids[k], ~obs.query.valid[k], obs.fits[k])
+                row.append(view_from_crop(cam, obs.crops[k], fitted, cell_stride))
                 continue
             mine, others = player_silhouette(capture.read_mask(cam.name, int(frame)), player)
             row.append(view_of(cam, mine, others, cell_stride))
@@ -158,21 +172,70 @@ def prepare_views(capture: Capture, player: int, frames: np.ndarray, seen: np.nd
     return views
 
 
+@dataclass
+class SilhouetteCrop:
+    """What a View needs of a camera-frame's mask beside its grid fit: the silhouette's bounding box and, over the
+    crop around it (the box grown by its larger side each way, within the image), the silhouette and the pixels
+    that may occlude it. Kept bit-packed, only over the part of the crop they cover (a few hundred bytes for a
+    broadcast player), so that the initial stage can keep one per camera-frame for the optimisation."""
+
+    bbox: tuple[int, int, int, int]  # (x0, y0, x1, y1) inclusive, of the silhouette
+    origin: tuple[int, int]  # the crop's top-left pixel
+    shape: tuple[int, int]  # the crop's (height, width)
+    part: tuple[int, int, int, int]  # (row, col, height, width) in the crop of the packed part; the rest is empty
+    packed: np.ndarray  # np.packbits of that part
+
+    @classmethod
+    def of(cls, width: int, height: int, mine: np.ndarray, others: np.ndarray | None = None,
+           bbox: tuple[int, int, int, int] | None = None, first_row: int = 0) -> "SilhouetteCrop | None":
+        """The crop of a silhouette ``mine`` (bool image, ``bbox`` its bounding box when known) in a ``width`` x
+        ``height`` camera, with ``others`` the pixels that may occlude it; None for an empty silhouette. ``mine``
+        and ``others`` may be the image's rows from ``first_row`` on only (the rest empty); ``bbox`` is in the
+        image's pixels."""
+        if bbox is None:
+            box = bounding_box(mine)
+            if box is None:
+                return None
+            bbox = (box[0], box[1] + first_row, box[2], box[3] + first_row)
+        x0, y0, x1, y1 = (int(v) for v in bbox)
+        margin = max(x1 - x0 + 1, y1 - y0 + 1)
+        cx0, cy0 = max(0, x0 - margin), max(0, y0 - margin)
+        cx1, cy1 = min(width, x1 + margin + 1), min(height, y1 + margin + 1)
+        r0 = max(cy0, first_row)
+        r1 = max(r0, min(cy1, first_row + len(mine)))  # the crop's rows that mine and others hold
+        inside = mine[r0 - first_row:r1 - first_row, cx0:cx1]
+        if others is not None:  # a point on another player may be this one, hidden
+            inside = inside | others[r0 - first_row:r1 - first_row, cx0:cx1]
+        cover = bounding_box(inside) or (0, 0, -1, -1)
+        part = inside[cover[1]:cover[3] + 1, cover[0]:cover[2] + 1]
+        return cls((x0, y0, x1, y1), (cx0, cy0), (cy1 - cy0, cx1 - cx0), (r0 - cy0 + cover[1], cover[0]) + part.shape,
+                   np.packbits(part, axis=None))
+
+    def inside(self) -> np.ndarray:
+        """(h, w) bool over the crop: the silhouette or a possible occluder."""
+        out = np.zeros(self.shape, bool)
+        r, c, h, w = self.part
+        if h and w:
+            out[r:r + h, c:c + w] = np.unpackbits(self.packed, count=h * w).reshape(h, w).astype(bool)
+        return out
+
+
 def view_of(cam: Camera, mine: np.ndarray, others: np.ndarray | None = None, cell_stride: int = 3) -> View | None:
     """The View of a silhouette ``mine`` (bool image) with ``others`` the pixels that may occlude it."""
+    bbox = bounding_box(mine)
+    if bbox is None:
+        return None
+    return view_from_crop(cam, SilhouetteCrop.of(cam.width, cam.height, mine, others, bbox),
+                          fit_to_grid(mine, others, bbox), cell_stride)
+
+
+def view_from_crop(cam: Camera, crop: SilhouetteCrop, fitted: tuple, cell_stride: int = 3) -> View:
+    """The View of a silhouette's crop and its grid fit (``fit_to_grid``'s grid, occluded cells and GridFit)."""
     import cv2
 
-    ys, xs = np.nonzero(mine)
-    if len(xs) == 0:
-        return None
-    x0, y0, x1, y1 = xs.min(), ys.min(), xs.max(), ys.max()
+    x0, y0, x1, y1 = crop.bbox
     size = float(max(x1 - x0 + 1, y1 - y0 + 1))
-    margin = int(size)
-    cx0, cy0 = max(0, x0 - margin), max(0, y0 - margin)
-    cx1, cy1 = min(cam.width, x1 + margin + 1), min(cam.height, y1 + margin + 1)
-    inside = mine[cy0:cy1, cx0:cx1]
-    if others is not None:  # a point on another player may be this one, hidden
-        inside = inside | others[cy0:cy1, cx0:cx1]
+    inside = crop.inside()
     # E_s is in units of the box side, so a silhouette taller than DT_SIDE_PX loses nothing when its distance
     # transform is computed scaled down to that size: a 1,500 px person costs what a broadcast player costs
     scale = min(1.0, DT_SIDE_PX / size)
@@ -183,11 +246,11 @@ def view_of(cam: Camera, mine: np.ndarray, others: np.ndarray | None = None, cel
         scale = small.shape[1] / inside.shape[1]
         inside = small
     dt = cv2.distanceTransform((~inside).astype(np.uint8), cv2.DIST_L2, 5).astype(np.float32) / scale
-    grid, occluded, fit = fit_to_grid(mine, others)
+    grid, occluded, fit = fitted
     rr, cc = np.nonzero(grid & ~occluded)
     pick = slice(None, None, max(1, cell_stride))
     cells = fit.grid_to_image(np.stack([cc[pick] + 0.5, rr[pick] + 0.5], axis=-1))
-    return View(cam, dt, (cx0, cy0), size, cells, *_ray_directions(cam, cells), scale=scale)
+    return View(cam, dt, crop.origin, size, cells, *_ray_directions(cam, cells), scale=scale)
 
 
 def _ray_directions(cam: Camera, cells: np.ndarray, eps: float = 0.5):
@@ -237,28 +300,99 @@ _BONE_RADII = np.array([_RADII[FIT_SKELETON.joints[j]] for _p, j in _BONES] + [0
 SKULL_M = 0.18
 
 
-def _ray_to_bones(origin: np.ndarray, dirs: np.ndarray, positions: np.ndarray) -> np.ndarray:
-    """(N, M) distance from each ray (unit ``dirs`` (N, M, 3) from ``origin``) to the body of poses (N, 15, 3): to
-    the nearest bone, less that bone's radius (zero inside)."""
-    a = positions[:, [p for p, _j in _BONES]]
-    b = positions[:, [j for _p, j in _BONES]]
+_BONE_FROM = [p for p, _j in _BONES]
+_BONE_TO = [j for _p, j in _BONES]
+
+
+def _bone_segments(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(starts, ends) (N, S, 3) of the body's segments for poses (N, 15, 3): the bones, and the skull above the head."""
+    a = positions[:, _BONE_FROM]
+    b = positions[:, _BONE_TO]
     head, thorax = positions[:, FIT_SKELETON.index("head")], positions[:, FIT_SKELETON.index("thorax")]
     up = head - thorax
     up /= np.maximum(np.linalg.norm(up, axis=-1, keepdims=True), 1e-9)
-    a = np.concatenate([a, head[:, None]], axis=1)
-    b = np.concatenate([b, (head + SKULL_M * up)[:, None]], axis=1)  # (N, S, 3)
+    return np.concatenate([a, head[:, None]], axis=1), np.concatenate([b, (head + SKULL_M * up)[:, None]], axis=1)
+
+
+def _ray_to_bones(origin: np.ndarray, dirs: np.ndarray, positions: np.ndarray,
+                  ray_of: np.ndarray | None = None) -> np.ndarray:
+    """(N, M) distance from each ray (unit ``dirs`` (K, M, 3) from ``origin``) to the body of poses (N, 15, 3): to
+    the nearest bone, less that bone's radius (zero inside). Candidate n's rays are ``dirs[ray_of[n]]`` (by
+    default ``dirs[n]``).
+
+    The candidates of a numerical Jacobian each move one variable, so most of their bones, and their rays, are
+    those of candidate 0: only the (candidate, bone) pairs whose bone or rays differ from candidate 0's are
+    computed, the others take candidate 0's distances (the same numbers, computed once)."""
+    a, b = _bone_segments(positions)  # (N, S, 3)
+    N, S = a.shape[:2]
+    M = dirs.shape[1]
+    ray_of = np.arange(N) if ray_of is None else np.asarray(ray_of)
     w0 = a - origin  # (N, S, 3)
     u0 = b - a
-    # components perpendicular to each ray: w = w0 - (w0.d) d, u = u0 - (u0.d) d
-    wd = np.einsum("nsk,nmk->nms", w0, dirs)
-    ud = np.einsum("nsk,nmk->nms", u0, dirs)
-    ww = (w0 ** 2).sum(-1)[:, None, :] - wd ** 2
-    uu = (u0 ** 2).sum(-1)[:, None, :] - ud ** 2
-    wu = np.einsum("nsk,nsk->ns", w0, u0)[:, None, :] - wd * ud
-    s_star = np.clip(-wu / np.maximum(uu, 1e-12), 0.0, 1.0)
-    dist2 = ww + 2.0 * s_star * wu + s_star ** 2 * uu
-    dist = np.sqrt(np.maximum(dist2, 0.0)) - _BONE_RADII
-    return np.maximum(dist.min(axis=2), 0.0)
+    ww0 = (w0 ** 2).sum(-1)
+    uu0 = (u0 ** 2).sum(-1)
+    wu0 = np.einsum("nsk,nsk->ns", w0, u0)
+    fresh = ~((a == a[:1]).all(axis=2) & (b == b[:1]).all(axis=2))  # (N, S): the bone is not candidate 0's
+    fresh[0] = True
+    fresh[ray_of != ray_of[0]] = True  # other rays: every bone
+    n_idx, s_idx = np.nonzero(fresh)  # candidate 0's bones first, in order
+    rays = ray_of[n_idx]
+    dist = np.empty((len(n_idx), M))
+    for k in np.unique(rays):
+        sel = np.flatnonzero(rays == k)
+        pn, ps = n_idx[sel], s_idx[sel]
+        # components perpendicular to each ray: w = w0 - (w0.d) d, u = u0 - (u0.d) d
+        wd = np.einsum("pk,mk->pm", w0[pn, ps], dirs[k])
+        ud = np.einsum("pk,mk->pm", u0[pn, ps], dirs[k])
+        dist[sel] = _segment_distances(wd, ud, ww0[pn, ps, None], uu0[pn, ps, None], wu0[pn, ps, None],
+                                       _BONE_RADII[ps, None])
+    every = np.empty((N, S, M))
+    every[:] = dist[:S]
+    every[n_idx, s_idx] = dist
+    return np.maximum(every.min(axis=1), 0.0)
+
+
+_FRAME_BLOCK = 16  # frames per block of Problem.frame_terms's filling term
+
+
+def _cell_rays_to_bones(origin: np.ndarray, dirs: np.ndarray, positions: np.ndarray, frame_of: np.ndarray) -> np.ndarray:
+    """(M,) :func:`_ray_to_bones` of rays of several frames: ray m (unit ``dirs[m]`` from ``origin``) to the body of
+    the pose ``positions[frame_of[m]]`` (poses (G, 15, 3))."""
+    a, b = _bone_segments(positions)  # (G, S, 3)
+    w0 = a - origin
+    u0 = b - a
+    ww0 = (w0 ** 2).sum(-1)
+    uu0 = (u0 ** 2).sum(-1)
+    wu0 = np.einsum("nsk,nsk->ns", w0, u0)
+    wd = np.einsum("msk,mk->ms", w0[frame_of], dirs)  # (M, S)
+    ud = np.einsum("msk,mk->ms", u0[frame_of], dirs)
+    dist = _segment_distances(wd, ud, ww0[frame_of], uu0[frame_of], wu0[frame_of], _BONE_RADII)
+    return np.maximum(dist.min(axis=1), 0.0)
+
+
+def _segment_distances(wd, ud, ww0, uu0, wu0, radii) -> np.ndarray:
+    """Distances from rays to segments, less the segments' radii, from the rays' dot products with the segments'
+    start (``wd``, from the ray's origin) and direction (``ud``) and the segments' own products (|w0|^2 ``ww0``,
+    |u0|^2 ``uu0``, w0.u0 ``wu0``, broadcast to them): the closest point of the segment at s* in [0, 1].
+    Computed in place in ``wd`` and ``ud`` (what ww0 - wd^2 + 2 s* wu + s*^2 uu is, operation by operation)."""
+    ww = np.subtract(ww0, np.square(wd))  # components perpendicular to the ray: w = w0 - (w0.d) d, u = u0 - (u0.d) d
+    uu = np.subtract(uu0, np.square(ud))
+    wu = np.multiply(wd, ud)
+    np.subtract(wu0, wu, out=wu)
+    s_star = np.maximum(uu, 1e-12, out=wd)
+    np.divide(wu, s_star, out=s_star)
+    np.negative(s_star, out=s_star)
+    np.clip(s_star, 0.0, 1.0, out=s_star)
+    term = np.multiply(s_star, 2.0, out=ud)
+    term *= wu
+    ww += term  # ww + 2 s* wu
+    np.square(s_star, out=term)
+    term *= uu
+    ww += term  # + s*^2 uu
+    np.maximum(ww, 0.0, out=ww)
+    np.sqrt(ww, out=ww)
+    ww -= radii
+    return ww
 
 
 def _state_part(part: slice, doc: str) -> property:
@@ -343,13 +477,19 @@ class Problem:
             s_parts.append(_sample(view.dt, view.origin, uv, view.scale) / view.size)
             s_w.append(np.full(points.shape[1], 1.0 / (len(used) * points.shape[1])))
             if len(view.cells):
-                dirs = view.base_dirs[None] + np.einsum("nk,kd->nd", shifts[:, c], view.shift_dirs)[:, None]
-                dirs = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)  # (N, M, 3)
+                # the rays of each distinct shift once (the candidates of a Jacobian share candidate 0's but those
+                # that move a shift); candidate n's are dirs[ray_of[n]]
+                shift = shifts[:, c]
+                other = np.flatnonzero((shift != shift[0]).any(axis=1))
+                ray_of = np.zeros(n, np.int64)
+                ray_of[other] = np.arange(1, len(other) + 1)
+                dirs = view.base_dirs[None] + np.einsum("nk,kd->nd", shift[np.r_[0, other]], view.shift_dirs)[:, None]
+                dirs = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)  # (K, M, 3)
                 if self.settings.filling_points == "bones":
-                    metres = _ray_to_bones(cam.centre, dirs, positions)
+                    metres = _ray_to_bones(cam.centre, dirs, positions, ray_of)
                 else:
                     rel = targets - cam.centre
-                    along = np.einsum("nmk,njk->nmj", dirs, rel)
+                    along = np.einsum("nmk,njk->nmj", dirs[ray_of], rel)
                     dist2 = (rel ** 2).sum(-1)[:, None, :] - along ** 2
                     metres = np.sqrt(np.maximum(dist2.min(axis=2), 0.0))
                 depth = cam.to_camera(positions[:, 0])[:, 2]
@@ -359,6 +499,71 @@ class Problem:
         return {"s": np.concatenate(s_parts, axis=1) if s_parts else empty,
                 "f": np.concatenate(f_parts, axis=1) if f_parts else empty,
                 "s_w": np.concatenate(s_w) if s_w else np.zeros(0), "f_w": np.concatenate(f_w) if f_w else np.zeros(0)}
+
+    def frame_terms(self, x: np.ndarray, lengths: np.ndarray, shifts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(E_s (F,), E_f (F,)) of every frame at once, frame t in state ``x[t]`` (F, LOCAL), on ``lengths`` (15,)
+        and ``shifts`` (C, 2): the sums of :meth:`distances` (frame t, state ``x[t:t + 1]``) weighted, the same
+        numbers. The kinematics and the filling term's rays go for all frames of a camera together."""
+        F = len(x)
+        positions = FIT_SKELETON.forward(self.unpack(x, lengths))
+        points = _points_plus(positions)
+        targets = points if self.settings.filling_points == "joints+midpoints" else positions
+        shifts = np.asarray(shifts, dtype=np.float64).reshape(self.n_cameras, 2)
+        s_parts = [dict() for _ in range(F)]
+        f_parts = [dict() for _ in range(F)]
+        for c in range(self.n_cameras):
+            groups = {}  # the frames that camera c sees, by camera (a sequence's views share one)
+            for t in range(F):
+                if self.views[t][c] is not None:
+                    groups.setdefault(id(self.views[t][c].camera), []).append(t)
+            for group in groups.values():
+                cam = self.views[group[0]][c].camera
+                uv = cam.project(points[group]) + shifts[c]
+                for k, t in enumerate(group):
+                    view = self.views[t][c]
+                    s_parts[t][c] = _sample(view.dt, view.origin, uv[k:k + 1], view.scale) / view.size
+                filled = [t for t in group if len(self.views[t][c].cells)]
+                if not filled:
+                    continue
+                dirs = np.concatenate([self.views[t][c].base_dirs[None]
+                                       + np.einsum("nk,kd->nd", shifts[None, c], self.views[t][c].shift_dirs)[:, None]
+                                       for t in filled], axis=1)[0]
+                dirs = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)  # (cells of every frame, 3)
+                counts = [len(self.views[t][c].cells) for t in filled]
+                frame_of = np.repeat(np.arange(len(filled)), counts)
+                metres = np.empty(len(dirs))
+                bounds = np.r_[0, np.cumsum(counts)]
+                for b0 in range(0, len(filled), _FRAME_BLOCK):  # blocks of frames whose arrays stay in the cache
+                    b1 = min(len(filled), b0 + _FRAME_BLOCK)
+                    rays, frames = slice(bounds[b0], bounds[b1]), filled[b0:b1]
+                    if self.settings.filling_points == "bones":
+                        metres[rays] = _cell_rays_to_bones(cam.centre, dirs[rays], positions[frames], frame_of[rays] - b0)
+                    else:
+                        rel = targets[frames][frame_of[rays] - b0] - cam.centre  # (cells, J, 3)
+                        along = np.einsum("mk,mjk->mj", dirs[rays], rel)
+                        dist2 = (rel ** 2).sum(-1) - along ** 2
+                        metres[rays] = np.sqrt(np.maximum(dist2.min(axis=1), 0.0))
+                start = 0
+                for t, n in zip(filled, counts):
+                    view = self.views[t][c]
+                    depth = cam.to_camera(positions[t:t + 1, 0])[:, 2]
+                    f_parts[t][c] = metres[None, start:start + n] * (cam.K[0, 0] / np.maximum(depth, 1e-3))[:, None] / view.size
+                    start += n
+        e_s, e_f = np.zeros(F), np.zeros(F)
+        for t in range(F):
+            used = [c for c, v in enumerate(self.views[t]) if v is not None]
+            if not used:
+                continue
+            s = np.concatenate([s_parts[t][c] for c in used], axis=1)
+            e_s[t] = float(s[0] @ np.concatenate([np.full(points.shape[1], 1.0 / (len(used) * points.shape[1]))
+                                                 for _c in used]))
+            cells = [c for c in used if c in f_parts[t]]
+            if cells:
+                f = np.concatenate([f_parts[t][c] for c in cells], axis=1)
+                e_f[t] = float(f[0] @ np.concatenate([np.full(len(self.views[t][c].cells),
+                                                              1.0 / (len(used) * len(self.views[t][c].cells)))
+                                                      for c in cells]))
+        return e_s, e_f
 
     def prior_distance(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """E_DB (N,) and the nearest database swings (N, 28)."""
@@ -393,16 +598,17 @@ def rate_factor(scale: float, n_states: int) -> float:
     return scale ** (n_states - 1)
 
 
-def temporal_differences(states) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def temporal_differences(states, turn: bool = True) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
     """The change from frame to frame of two consecutive states (N, LOCAL), or the change of that change of three,
-    per frame (unscaled): of the swings (N, 28), of the root's orientation as an angle (N,) and of the root's
-    position (N, 3)."""
+    per frame (unscaled): of the swings (N, 28), of the root's orientation as an angle (N,; None without ``turn``)
+    and of the root's position (N, 3)."""
     if len(states) == 2:
         a, b = (FrameStates(x) for x in states)
-        return (b.swings - a.swings, _rotation_angles(a.root_rotation, b.root_rotation),
+        return (b.swings - a.swings, _rotation_angles(a.root_rotation, b.root_rotation) if turn else None,
                 b.root_position - a.root_position)
     a, b, c = (FrameStates(x) for x in states)
-    return (a.swings - 2.0 * b.swings + c.swings, _rotation_change(a.root_rotation, b.root_rotation, c.root_rotation),
+    return (a.swings - 2.0 * b.swings + c.swings,
+            _rotation_change(a.root_rotation, b.root_rotation, c.root_rotation) if turn else None,
             a.root_position - 2.0 * b.root_position + c.root_position)
 
 
@@ -587,10 +793,10 @@ class _Sequence:
         lengths = self.lengths if lengths is None else lengths
         shifts = self.shifts if shifts is None else shifts
         acc = {"E_s": 0.0, "E_f": 0.0, "E_DB": 0.0, "E_rot": 0.0, "E_p": 0.0}
-        for t in range(self.n_frames):
-            d = problem.distances(t, states[t:t + 1], lengths, shifts)
-            acc["E_s"] += float(d["s"][0] @ d["s_w"])
-            acc["E_f"] += float(d["f"][0] @ d["f_w"])
+        e_s, e_f = problem.frame_terms(states, lengths, shifts)
+        for t in range(self.n_frames):  # summed frame by frame, in order
+            acc["E_s"] += float(e_s[t])
+            acc["E_f"] += float(e_f[t])
         acc["E_DB"] = float(problem.prior_distance(states)[0].sum())
         if len(self.tuples):
             rot, move = temporal_terms(*(states[frames] for frames in self.tuples.T), scale=self.time_scale)
@@ -697,8 +903,16 @@ class _Sequence:
         # fps (E_p itself without it); kept so that the fits at other frame rates stay as they were
         move_scale = np.sqrt(count * s.w_p * rate / np.maximum(move, MOVE_IRLS_FLOOR_M))[:, None]
 
+        rotations = [FrameStates(x).root_rotation for x in states]
+        turns = []  # the turn at ``states``: the Jacobian moves the root's orientation in 3 of its 34 variables
+
         def residuals(tuple_states):
-            swings, turn, root_move = temporal_differences(tuple_states)
+            same = all(np.array_equal(FrameStates(x).root_rotation, r) for x, r in zip(tuple_states, rotations))
+            swings, turn, root_move = temporal_differences(tuple_states, turn=not (same and turns))
+            if same and turns:
+                turn = turns[0]
+            elif same:
+                turns.append(turn)
             return np.concatenate([rotation_scale * swings, rotation_scale * turn[:, None], move_scale * root_move],
                                   axis=1)
 
@@ -757,16 +971,15 @@ def _solve_banded_bordered(blocks: dict, g: np.ndarray, F: int, G: int, damping:
     ab = np.zeros((u + 1, n))
     E = np.zeros((n, G))
     D = np.zeros((G, G))
+    r, c = np.meshgrid(np.arange(LOCAL), np.arange(LOCAL), indexing="ij")  # a block's rows and columns
+    upper = r <= c
     for (i, j), block in blocks.items():
         block = np.asarray(block)
         if i < F and j < F:
             if j < i:
                 continue  # the upper half holds it
-            rows = np.arange(LOCAL) + i * LOCAL
-            cols = np.arange(LOCAL) + j * LOCAL
-            r, c = np.meshgrid(rows, cols, indexing="ij")
-            keep = r <= c
-            ab[u + r[keep] - c[keep], c[keep]] += block[keep]
+            keep = upper if i == j else slice(None)
+            ab[u + (i - j) * LOCAL + r[keep] - c[keep], j * LOCAL + c[keep]] += block[keep]
         elif i < F:
             E[i * LOCAL:(i + 1) * LOCAL] += block
         elif j == F and i == F:
@@ -850,8 +1063,7 @@ def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, view
     energy_after, terms_after = seq.energy(per_term=True)
     pose = problem.unpack(seq.states, seq.lengths)
     final = FIT_SKELETON.forward(pose)
-    e_s = np.array([float(d["s"][0] @ d["s_w"])
-                    for d in (problem.distances(t, seq.states[t:t + 1], seq.lengths, seq.shifts) for t in range(F))])
+    e_s = problem.frame_terms(seq.states, seq.lengths, seq.shifts)[0]
     out_shifts = np.where(seen[..., None], seq.shifts[None], 0.0)
     return OptimiseResult(np.asarray(frames), final, FIT_SKELETON.inverse(final), seq.lengths, out_shifts,
                           energy_before / max(F, 1), energy_after / max(F, 1), time.perf_counter() - started,

@@ -119,7 +119,7 @@ def estimate_steps(capture: Capture, db: PoseDatabase, settings: EstimateSetting
 
             fitted["optimise"] = run_optimise(capture, db, pid, init, start.positions, settings,
                                               shifts=chosen_shifts(init, start), errors=chosen_errors(init, start),
-                                              on_iteration=on_iteration)
+                                              on_iteration=on_iteration, observations=observations)
             results[str(pid)] = fitted
             if iterations:
                 done += iterations  # a converged optimisation stops early: the rest of its units at once
@@ -170,9 +170,11 @@ def run_initial(capture: Capture, db: PoseDatabase, player: int, settings: Estim
 
 
 def run_optimise(capture: Capture, db: PoseDatabase, player: int, init: InitialResult, positions,
-                 settings: EstimateSettings, lengths=None, shifts=None, errors=None, on_iteration=None):
+                 settings: EstimateSettings, lengths=None, shifts=None, errors=None, on_iteration=None,
+                 observations=None):
     """The optimisation of one player (section V, eq. 4) from ``positions``; ``lengths`` fixes the bone lengths
-    (a segment of a fitted sequence keeps the sequence's, so that one armature fits all)."""
+    (a segment of a fitted sequence keeps the sequence's, so that one armature fits all). ``observations`` (the
+    initial stage's) spare the masks a second decode."""
     import numpy as np
 
     from .optimise import optimise, prepare_views
@@ -184,7 +186,8 @@ def run_optimise(capture: Capture, db: PoseDatabase, player: int, init: InitialR
         from dataclasses import replace
 
         optimise_settings = replace(optimise_settings, lengths=False)
-    views = prepare_views(capture, player, init.frames, init.entries >= 0, optimise_settings.cell_stride)
+    views = prepare_views(capture, player, init.frames, init.entries >= 0, optimise_settings.cell_stride,
+                          observations)
     return optimise(init.frames, positions, init.shifts if shifts is None else shifts, views,
                     np.asarray(db.pose_swing)[:, 1:], optimise_settings, lengths, errors=errors, fps=capture.fps,
                     on_iteration=on_iteration)
@@ -201,7 +204,8 @@ def run_consistency(capture: Capture, init: InitialResult, settings: EstimateSet
     result = make_consistent(init.frames, init.positions, init.error, [capture.camera(n) for n in init.cameras],
                              init.shifts, init.entries >= 0, template, prior, footage, evidence=settings.evidence,
                              candidates=init.candidates, candidate_error=init.candidate_error,
-                             weights=settings.consistency_weights(), fps=capture.fps)
+                             weights=settings.consistency_weights(), fps=capture.fps,
+                             candidate_prior=init.candidate_prior)
     result.energies["seconds"] = round(time.perf_counter() - started, 3)
     return result
 

@@ -209,7 +209,7 @@ class _Case:
             init = run_initial(self.capture, db, pid, settings, obs, matcher, prior)
             if len(init.frames) == 0:
                 continue
-            views = prepare_views(self.capture, pid, init.frames, init.entries >= 0, settings.cell_stride)
+            views = prepare_views(self.capture, pid, init.frames, init.entries >= 0, settings.cell_stride, obs)
             self.players[str(pid)] = (init, views)
         self.settings = settings
         self.prior = prior
@@ -228,7 +228,7 @@ class _Case:
             cons = make_consistent(init.frames, init.positions, init.error, self.capture.cameras, init.shifts,
                                    init.entries >= 0, None, self.prior, candidates=init.candidates,
                                    candidate_error=init.candidate_error, weights=settings.consistency_weights(),
-                                   fps=self.capture.fps)
+                                   fps=self.capture.fps, candidate_prior=init.candidate_prior)
             fit = optimise(init.frames, cons.positions, chosen_shifts(init, cons), views,
                            np.asarray(self.db.pose_swing)[:, 1:], settings.optimise_settings(),
                            errors=chosen_errors(init, cons), fps=self.capture.fps)
