@@ -89,6 +89,30 @@ def test_the_banded_decoder_leaves_what_it_does_not_read_to_opencv():
     assert _grey_png_band(encode_label_png(image.astype(np.uint16))) is not None  # what prepare writes
 
 
+def test_a_mask_that_inflates_far_beyond_its_size_is_not_inflated_in_memory(tmp_path):
+    """A 64x48 header over an IDAT of 400 MB of zeros (about 400 KB on disk): the banded decoder inflates no more
+    than the image holds (before, the whole stream: 400 MB here, gigabytes for a bigger bomb)."""
+    import tracemalloc
+
+    from addon.core.capture.format import _png_chunk
+
+    deflate = zlib.compressobj(9)
+    block = bytes(1 << 22)
+    idat = b"".join(deflate.compress(block) for _ in range(100)) + deflate.flush()
+    png = PNG_SIGNATURE + _png_chunk(b"IHDR", struct.pack(">IIBBBBB", 64, 48, 8, 0, 0, 0, 0)) \
+        + _png_chunk(b"IDAT", idat) + _png_chunk(b"IEND", b"")
+    tracemalloc.start()
+    try:
+        assert _grey_png_band(png) is None  # more data than the image: left to OpenCV, which stops at its size
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 8 * len(png), peak
+    path = tmp_path / "bomb.png"
+    path.write_bytes(png)
+    assert not read_label_png(path, (48, 64)).any()
+
+
 @pytest.fixture(scope="module")
 def sample_observed(sample_path):
     from addon.core.estimate.initial import observe

@@ -152,11 +152,14 @@ def _grey_png_band(data: bytes) -> tuple[np.ndarray, int, tuple[int, int]] | Non
     if colour != 0 or depth not in (8, 16) or compression or filtering or interlace or not width or not height:
         return None
     stride = width * depth // 8
+    size = height * (stride + 1)
     try:
-        raw = zlib.decompress(b"".join(idat), bufsize=height * (stride + 1))
+        # never more than the image holds: a hostile stream inflating to gigabytes stops there (and goes to OpenCV)
+        inflate = zlib.decompressobj()
+        raw = inflate.decompress(b"".join(idat), size + 1)
     except zlib.error:
         return None
-    if len(raw) != height * (stride + 1):
+    if len(raw) != size:
         return None
     rows = np.frombuffer(raw, np.uint8).reshape(height, stride + 1)
     kind = rows[:, 0]
