@@ -132,13 +132,7 @@ def compare_estimates(truth, prepared, database: Path, match: dict) -> dict:
         a, b = fits["shipped"].get(str(tid)), fits["prepared"].get(str(oid)) if oid is not None else None
         if a is None or b is None:
             continue
-        ja, jb = _final(a), _final(b)
-        common = np.intersect1d(ja[0], jb[0])
-        pa = ja[1][np.searchsorted(ja[0], common)]
-        pb = jb[1][np.searchsorted(jb[0], common)]
-        pa = pa - pa[:, :1]
-        pb = pb - pb[:, :1]
-        diffs.append(np.linalg.norm(pa - pb, axis=-1).mean() * 1000)
+        diffs.append(fit_distance(_last_stage(a), _last_stage(b))[0])
     out["rr_between_mm"] = round(float(np.mean(diffs)), 1) if diffs else None
     if gt is not None:
         from addon.core.results.joints import JointsFile, PlayerTrack
@@ -155,10 +149,28 @@ def compare_estimates(truth, prepared, database: Path, match: dict) -> dict:
     return out
 
 
+def _last_stage(by_stage):
+    """A pipeline result's last stage."""
+    return by_stage["optimise"] if "optimise" in by_stage else by_stage[list(by_stage)[-1]]
+
+
 def _final(by_stage):
     """(frames, positions) of a pipeline result's last stage."""
-    last = by_stage["optimise"] if "optimise" in by_stage else by_stage[list(by_stage)[-1]]
+    last = _last_stage(by_stage)
     return np.asarray(last.frames), np.asarray(last.positions)
+
+
+def fit_distance(a, b) -> tuple[float, float]:
+    """Mean joint distance in mm between two fits of one player (pelvis-relative, world) over their common frames."""
+    a_frames, b_frames = np.asarray(a.frames), np.asarray(b.frames)
+    common = np.intersect1d(a_frames, b_frames)
+    if not len(common):
+        return float("nan"), float("nan")
+    pa = np.asarray(a.positions)[np.searchsorted(a_frames, common)]
+    pb = np.asarray(b.positions)[np.searchsorted(b_frames, common)]
+    world = np.linalg.norm(pa - pb, axis=-1).mean() * 1000
+    relative = np.linalg.norm((pa - pa[:, :1]) - (pb - pb[:, :1]), axis=-1).mean() * 1000
+    return float(relative), float(world)
 
 
 if __name__ == "__main__":

@@ -32,18 +32,6 @@ PERTURBATIONS = [("erode", "erode", 1.0), ("dilate", "dilate", 1.0), ("either, 1
 STAGES = ("initial", "consistency", "optimise")
 
 
-def fit_distance(a, b) -> tuple[float, float]:
-    """Mean joint distance in mm between two fits of one player (pelvis-relative, world) over their common frames."""
-    common = np.intersect1d(a.frames, b.frames)
-    if not len(common):
-        return float("nan"), float("nan")
-    pa = np.asarray(a.positions)[np.searchsorted(a.frames, common)]
-    pb = np.asarray(b.positions)[np.searchsorted(b.frames, common)]
-    world = np.linalg.norm(pa - pb, axis=-1).mean() * 1000
-    relative = np.linalg.norm((pa - pa[:, :1]) - (pb - pb[:, :1]), axis=-1).mean() * 1000
-    return float(relative), float(world)
-
-
 def main(argv=None) -> int:
     from addon.core.capture.format import Capture
     from addon.core.database.format import PoseDatabase
@@ -53,7 +41,7 @@ def main(argv=None) -> int:
     from addon.core.results.joints import JointsFile, PlayerTrack, read_joints
     from addon.core.results.metrics import score
     from bench import devset
-    from bench.bench_prepare import perturbed_copy
+    from bench.bench_prepare import fit_distance, perturbed_copy
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("captures", nargs="*", type=Path)
