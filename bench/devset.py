@@ -123,9 +123,10 @@ def energies(capture, db, player: int, result: dict) -> dict:
     views = prepare_views(capture, player, init.frames[keep], (init.entries >= 0)[keep])
     shifts = chosen_shifts(init, result.get("consistency"))[keep]
     prior = np.asarray(db.pose_swing)[:, 1:]
+    width = getattr(final, "body_width", 1.0)  # the truth on the fit's energy, the same capsules
     fit_e, _ = sequence_energy(init.frames[keep], final.positions[keep], shifts, views, prior, lengths=final.lengths,
-                               fps=capture.fps)
-    truth_e, _ = sequence_energy(init.frames[keep], truth, shifts, views, prior, fps=capture.fps)
+                               fps=capture.fps, body_width=width)
+    truth_e, _ = sequence_energy(init.frames[keep], truth, shifts, views, prior, fps=capture.fps, body_width=width)
     return {"fit": fit_e, "truth": truth_e}
 
 

@@ -124,19 +124,19 @@ PERTURBED = [("r_elbow", 0, 1.0), ("l_knee", 1, -1.0), ("l_wrist", 0, 1.0), ("r_
 
 
 def capsule_silhouette(cam, pose: np.ndarray) -> np.ndarray:
-    """The silhouette (bool image) of the capsule body of joints ``pose`` (15, 3) in camera ``cam``: each capsule
-    drawn as a line as wide as its diameter at its middle's depth, with round ends."""
-    from addon.core.estimate.optimise import _BONE_RADII, _BONES, SKULL_M
+    """The silhouette (bool image) of the capsule body of joints ``pose`` (15, 3) in camera ``cam`` (the bones,
+    skull, hands and feet of the filling term): each capsule drawn as a line as wide as its diameter at its
+    middle's depth, with round ends."""
+    from addon.core.estimate.optimise import _BONE_RADII, _bone_segments
 
     mask = np.zeros((cam.height, cam.width), np.uint8)
-    head, thorax = pose[FIT_JOINTS.index("head")], pose[FIT_JOINTS.index("thorax")]
-    skull = head + SKULL_M * (head - thorax) / np.linalg.norm(head - thorax)
-    for (a, b), radius in zip([(pose[p], pose[j]) for p, j in _BONES] + [(head, skull)], _BONE_RADII):
+    starts, ends = _bone_segments(pose[None])
+    for a, b, radius in zip(starts[0], ends[0], _BONE_RADII):
         radius_px = radius * cam.K[0, 0] / cam.to_camera(0.5 * (a + b))[2]
-        ends = [tuple(int(round(16 * c)) for c in uv) for uv in cam.project(np.stack([a, b]))]  # 1/16 px
-        cv2.line(mask, ends[0], ends[1], 1, thickness=max(1, round(2 * radius_px)), shift=4)
-        for end in ends:
-            cv2.circle(mask, end, round(16 * radius_px), 1, -1, shift=4)
+        tips = [tuple(int(round(16 * c)) for c in uv) for uv in cam.project(np.stack([a, b]))]  # 1/16 px
+        cv2.line(mask, tips[0], tips[1], 1, thickness=max(1, round(2 * radius_px)), shift=4)
+        for tip in tips:
+            cv2.circle(mask, tip, round(16 * radius_px), 1, -1, shift=4)
     return mask.astype(bool)
 
 
@@ -154,6 +154,57 @@ def known():
                for k, a in enumerate(np.radians([-90.0, 30.0, 150.0]))]
     views = [[view_of(cam, capsule_silhouette(cam, pose)) for cam in cameras] for pose in truth]
     return truth, views, FIT_SKELETON.inverse(motion).swing[:, 1:]
+
+
+def exact_capsule_silhouette(cam, pose: np.ndarray, girth: float) -> np.ndarray:
+    """The pixels whose centre's ray passes through the capsule body of ``pose`` (15, 3) with radii ``girth``
+    times the filling term's (as a renderer samples a pixel at its centre; an OpenCV drawing covers about a pixel
+    more all round)."""
+    from addon.core.estimate.optimise import _BONE_RADII, _ray_to_bones
+
+    v, u = np.mgrid[0:cam.height, 0:cam.width]
+    origin, dirs = cam.rays(np.stack([u.ravel(), v.ravel()], axis=-1).astype(float))
+    return (_ray_to_bones(origin, dirs[None], pose[None], radii=girth * _BONE_RADII)[0] <= 0).reshape(v.shape)
+
+
+@pytest.mark.parametrize("girth", [0.6, 1.0, 1.4])
+def test_the_measured_body_width_is_the_girth_of_the_silhouettes(known, girth):
+    """Silhouettes of the capsule body with radii ``girth`` times the filling term's measure as that girth, at
+    about 170 px tall (measured: within 0.011; a constant answer fails two of the three)."""
+    from addon.core.estimate.optimise import measure_body_width, view_of
+
+    truth, views, _prior = known
+    cameras = [v.camera for v in views[0]]
+    drawn = [[view_of(cam, exact_capsule_silhouette(cam, pose, girth)) for cam in cameras] for pose in truth[::3]]
+    assert measure_body_width(drawn, truth[::3], np.zeros((3, 2))) == pytest.approx(girth, abs=0.03)
+
+
+def test_a_wider_silhouette_measures_wider_on_rendered_masks(walk):
+    """On the synthesiser's rendered masks, at the truth's poses: dilating every mask by two pixels widens the
+    measured body and eroding it narrows it; the fit reports the girth it used (the measured one by default)."""
+    from addon.core.estimate.optimise import measure_body_width, view_of
+
+    cap, stages, gt = walk
+    init = stages["initial"]
+    frames = init.frames[::3]
+    truth = gt.players["1"].positions[np.searchsorted(gt.players["1"].frames, frames)]
+    kernel = np.ones((5, 5), np.uint8)
+
+    def width(change):
+        views = [[view_of(cam, change(cap.read_mask(cam.name, int(f)) == 1)) for cam in cap.cameras] for f in frames]
+        return measure_body_width(views, truth, np.zeros((len(cap.cameras), 2)))
+
+    plain = width(lambda m: m)
+    wider = width(lambda m: cv2.dilate(m.astype(np.uint8), kernel).astype(bool))
+    narrower = width(lambda m: cv2.erode(m.astype(np.uint8), kernel).astype(bool))
+    assert narrower + 0.05 < plain < wider - 0.05, (narrower, plain, wider)
+    views = prepare_views(cap, 1, init.frames, init.entries >= 0)
+    fit = optimise(init.frames, stages["consistency"].positions, init.shifts, views, np.zeros((1, 28)),
+                   OptimiseSettings(iterations=0))
+    assert fit.extra()["body_width"] == pytest.approx(fit.body_width, abs=1e-4) and 0.6 <= fit.body_width <= 2.2
+    fixed = optimise(init.frames, stages["consistency"].positions, init.shifts, views, np.zeros((1, 28)),
+                     OptimiseSettings(iterations=0, body_width=1.3))
+    assert fixed.body_width == 1.3 and fixed.energy_before != fit.energy_before
 
 
 def mpjpe_mm(a: np.ndarray, b: np.ndarray) -> float:

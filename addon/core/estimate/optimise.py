@@ -15,7 +15,9 @@ on the paper's definitions:
 * E_f (eq. 6): the mean over the silhouette's grid cells (every ``cell_stride``-th, not possibly occluded) of
   the distance from the cell's back-projected ray (lens distortion included) to the nearest point of J+, the
   minimum inside the sum (method notes), in pixels at the player's depth divided by the same box side, so
-  that E_s and E_f share a unit.
+  that E_s and E_f share a unit. By default (``filling_points="bones"``) the ray is measured against a body
+  instead of points: a capsule around every bone, the skull, the hands and the feet, their girth measured per
+  player from the silhouettes (``body_width``).
 * E_DB (eq. 3): the angle-space distance of the swings to the nearest database pose.
 * E_rot (eq. 7): 1 / (2 |J|) times the squared differences of the angles to both neighbouring frames, the root's
   orientation compared as the angle of the rotation between the two frames, not as a difference of rotation
@@ -98,6 +100,11 @@ class OptimiseSettings:
     # capsule, the skull above the head); "joints+midpoints" (J+) or "joints", the paper's points, which the
     # truth does not fill better than a distorted fit (measured on the development set)
     filling_points: str = "bones"
+    # the body's girth for eq. 6's "bones": a factor on the template's capsule radii (_RADII); 0 measures it per
+    # player, the factor whose capsule body covers as much of its unoccluded silhouettes as they cover
+    # (measure_body_width). A fixed girth makes a heavy player's fit spread its limbs to fill his silhouette: on
+    # held-out captures the truth then costs more than a wrong fit (the energy, not the search, at fault).
+    body_width: float = 0.0
     irls_floor: float = 0.004  # distances (in box sides) below this are reweighted as this
     damping: float = 1e-3  # initial Levenberg-Marquardt damping
     # "velocity": eq. 7 and 8 as printed, on the change from frame to frame; summed over a whole sequence they
@@ -118,6 +125,8 @@ class View:
     base_dirs: np.ndarray  # (M, 3) unnormalised ray directions at zero shift (distortion removed)
     shift_dirs: np.ndarray  # (2, 3) change of the directions per pixel of shift
     scale: float = 1.0  # dt's pixels per image pixel (a tall silhouette's distances are computed scaled down)
+    bbox: tuple | None = None  # (x0, y0, x1, y1) of the silhouette, image pixels
+    occluded: bool = False  # another player may hide part of it (some grid cells possibly occluded)
 
 
 @dataclass
@@ -134,13 +143,15 @@ class OptimiseResult:
     terms_after: dict = field(default_factory=dict)
     silhouette_error: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (F,) E_s per frame, final
     iterations: int = 0
+    body_width: float = 1.0  # the factor on the capsule radii eq. 6 used (OptimiseSettings.body_width)
 
     def extra(self) -> dict:
         return {"energy_before": round(self.energy_before, 5), "energy_after": round(self.energy_after, 5),
                 "E_s": np.round(self.silhouette_error, 6).tolist(),
                 "terms_before": self.terms_before, "terms_after": self.terms_after,
                 "bone_lengths": np.round(self.lengths, 4).tolist(), "seconds": round(self.seconds, 3),
-                "iterations": self.iterations, "shifts": np.round(self.shifts, 3).tolist()}
+                "iterations": self.iterations, "shifts": np.round(self.shifts, 3).tolist(),
+                "body_width": round(self.body_width, 4)}
 
 
 def prepare_views(capture: Capture, player: int, frames: np.ndarray, seen: np.ndarray, cell_stride: int = 3,
@@ -250,7 +261,8 @@ def view_from_crop(cam: Camera, crop: SilhouetteCrop, fitted: tuple, cell_stride
     rr, cc = np.nonzero(grid & ~occluded)
     pick = slice(None, None, max(1, cell_stride))
     cells = fit.grid_to_image(np.stack([cc[pick] + 0.5, rr[pick] + 0.5], axis=-1))
-    return View(cam, dt, crop.origin, size, cells, *_ray_directions(cam, cells), scale=scale)
+    return View(cam, dt, crop.origin, size, cells, *_ray_directions(cam, cells), scale=scale, bbox=crop.bbox,
+                occluded=bool(occluded.any()))
 
 
 def _ray_directions(cam: Camera, cells: np.ndarray, eps: float = 0.5):
@@ -290,35 +302,63 @@ def _points_plus(positions: np.ndarray) -> np.ndarray:
     return np.concatenate([positions, mid], axis=1)
 
 
-# The body around its bones, for the filling term: (from joint, to joint, radius in metres). The last one is
-# the skull above the head joint (the base of the skull), along the neck.
+# The body around its bones, for the filling term: (from joint, to joint, radius in metres); then the skull
+# above the head joint (the base of the skull), along the neck; then the hands and the feet, which the 15 joints
+# end before. Without them a silhouette's feet and hands are cells no capsule covers: the truth pays for them
+# (on held-out captures 40 % of its filling distance was nearest an ankle, 20 % a wrist) and a fit pulls its
+# ankles and wrists into them. Their sizes are an adult's proportions, not fitted to any capture: a hand 8 cm
+# on from the wrist along the forearm; a foot with its sole 5 cm below the ankle along the shin, its heel 3 cm
+# behind and its toes 15 cm ahead (each 4 cm round, about 26 cm long). A foot points where the body faces
+# (the hips' left-to-right axis crossed with the trunk), square to the shin, so that a pose whose legs are
+# labelled left for right points its feet backwards.
 _BONES = [(FIT_SKELETON.parents[j], j) for j in range(1, N_JOINTS)]
 _RADII = {"thorax": 0.12, "head": 0.06, "l_shoulder": 0.06, "r_shoulder": 0.06, "l_elbow": 0.045, "r_elbow": 0.045,
           "l_wrist": 0.035, "r_wrist": 0.035, "l_hip": 0.09, "r_hip": 0.09, "l_knee": 0.065, "r_knee": 0.065,
           "l_ankle": 0.045, "r_ankle": 0.045}
-_BONE_RADII = np.array([_RADII[FIT_SKELETON.joints[j]] for _p, j in _BONES] + [0.09])
-SKULL_M = 0.18
+SKULL_M, SKULL_RADIUS_M = 0.18, 0.09
+HAND_M, HAND_RADIUS_M = 0.08, 0.04
+SOLE_M, HEEL_M, TOES_M, FOOT_RADIUS_M = 0.05, 0.03, 0.15, 0.04
+_BONE_RADII = np.array([_RADII[FIT_SKELETON.joints[j]] for _p, j in _BONES]
+                       + [SKULL_RADIUS_M] + [HAND_RADIUS_M] * 2 + [FOOT_RADIUS_M] * 2)
 
 
 _BONE_FROM = [p for p, _j in _BONES]
 _BONE_TO = [j for _p, j in _BONES]
+_J = FIT_SKELETON.index
+_HANDS = [(_J("l_elbow"), _J("l_wrist")), (_J("r_elbow"), _J("r_wrist"))]
+_FEET = [(_J("l_knee"), _J("l_ankle")), (_J("r_knee"), _J("r_ankle"))]
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-9)
 
 
 def _bone_segments(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(starts, ends) (N, S, 3) of the body's segments for poses (N, 15, 3): the bones, and the skull above the head."""
+    """(starts, ends) (N, S, 3) of the body's segments for poses (N, 15, 3): the bones, the skull above the head,
+    the hands and the feet (in _BONE_RADII's order)."""
     a = positions[:, _BONE_FROM]
     b = positions[:, _BONE_TO]
-    head, thorax = positions[:, FIT_SKELETON.index("head")], positions[:, FIT_SKELETON.index("thorax")]
-    up = head - thorax
-    up /= np.maximum(np.linalg.norm(up, axis=-1, keepdims=True), 1e-9)
-    return np.concatenate([a, head[:, None]], axis=1), np.concatenate([b, (head + SKULL_M * up)[:, None]], axis=1)
+    head, thorax = positions[:, _J("head")], positions[:, _J("thorax")]
+    up = _unit(head - thorax)
+    starts, ends = [a, head[:, None]], [b, (head + SKULL_M * up)[:, None]]
+    for elbow, wrist in _HANDS:
+        starts.append(positions[:, wrist, None])
+        ends.append((positions[:, wrist] + HAND_M * _unit(positions[:, wrist] - positions[:, elbow]))[:, None])
+    facing = np.cross(positions[:, _J("l_hip")] - positions[:, _J("r_hip")], thorax - positions[:, _J("pelvis")])
+    for knee, ankle in _FEET:
+        shin = _unit(positions[:, ankle] - positions[:, knee])
+        ahead = _unit(facing - (facing * shin).sum(axis=-1, keepdims=True) * shin)
+        sole = positions[:, ankle] + SOLE_M * shin
+        starts.append((sole - HEEL_M * ahead)[:, None])
+        ends.append((sole + TOES_M * ahead)[:, None])
+    return np.concatenate(starts, axis=1), np.concatenate(ends, axis=1)
 
 
 def _ray_to_bones(origin: np.ndarray, dirs: np.ndarray, positions: np.ndarray,
-                  ray_of: np.ndarray | None = None) -> np.ndarray:
+                  ray_of: np.ndarray | None = None, radii: np.ndarray = _BONE_RADII) -> np.ndarray:
     """(N, M) distance from each ray (unit ``dirs`` (K, M, 3) from ``origin``) to the body of poses (N, 15, 3): to
-    the nearest bone, less that bone's radius (zero inside). Candidate n's rays are ``dirs[ray_of[n]]`` (by
-    default ``dirs[n]``).
+    the nearest bone, less that bone's radius (``radii`` (S,), zero inside). Candidate n's rays are
+    ``dirs[ray_of[n]]`` (by default ``dirs[n]``).
 
     The candidates of a numerical Jacobian each move one variable, so most of their bones, and their rays, are
     those of candidate 0: only the (candidate, bone) pairs whose bone or rays differ from candidate 0's are
@@ -345,7 +385,7 @@ def _ray_to_bones(origin: np.ndarray, dirs: np.ndarray, positions: np.ndarray,
         wd = np.einsum("pk,mk->pm", w0[pn, ps], dirs[k])
         ud = np.einsum("pk,mk->pm", u0[pn, ps], dirs[k])
         dist[sel] = _segment_distances(wd, ud, ww0[pn, ps, None], uu0[pn, ps, None], wu0[pn, ps, None],
-                                       _BONE_RADII[ps, None])
+                                       radii[ps, None])
     every = np.empty((N, S, M))
     every[:] = dist[:S]
     every[n_idx, s_idx] = dist
@@ -355,9 +395,16 @@ def _ray_to_bones(origin: np.ndarray, dirs: np.ndarray, positions: np.ndarray,
 _FRAME_BLOCK = 16  # frames per block of Problem.frame_terms's filling term
 
 
-def _cell_rays_to_bones(origin: np.ndarray, dirs: np.ndarray, positions: np.ndarray, frame_of: np.ndarray) -> np.ndarray:
+def _cell_rays_to_bones(origin: np.ndarray, dirs: np.ndarray, positions: np.ndarray, frame_of: np.ndarray,
+                        radii: np.ndarray = _BONE_RADII) -> np.ndarray:
     """(M,) :func:`_ray_to_bones` of rays of several frames: ray m (unit ``dirs[m]`` from ``origin``) to the body of
     the pose ``positions[frame_of[m]]`` (poses (G, 15, 3))."""
+    return np.maximum(_rays_to_segments(origin, dirs, positions, frame_of, radii).min(axis=1), 0.0)
+
+
+def _rays_to_segments(origin: np.ndarray, dirs: np.ndarray, positions: np.ndarray, frame_of: np.ndarray,
+                      radii) -> np.ndarray:
+    """(M, S) distance from ray m to each segment of the pose ``positions[frame_of[m]]``, less its radius."""
     a, b = _bone_segments(positions)  # (G, S, 3)
     w0 = a - origin
     u0 = b - a
@@ -366,8 +413,56 @@ def _cell_rays_to_bones(origin: np.ndarray, dirs: np.ndarray, positions: np.ndar
     wu0 = np.einsum("nsk,nsk->ns", w0, u0)
     wd = np.einsum("msk,mk->ms", w0[frame_of], dirs)  # (M, S)
     ud = np.einsum("msk,mk->ms", u0[frame_of], dirs)
-    dist = _segment_distances(wd, ud, ww0[frame_of], uu0[frame_of], wu0[frame_of], _BONE_RADII)
-    return np.maximum(dist.min(axis=1), 0.0)
+    return _segment_distances(wd, ud, ww0[frame_of], uu0[frame_of], wu0[frame_of], radii)
+
+
+MIN_BODY_WIDTH, MAX_BODY_WIDTH = 0.6, 2.2  # measured girths are kept within these factors of the template's
+_WIDTH_SAMPLES = 48  # samples across the silhouette's larger side when measuring a body's girth
+_WIDTH_VIEWS = 96  # camera-frames a measurement looks at (evenly spread; more change it by little)
+
+
+def measure_body_width(views, positions: np.ndarray, camera_shifts: np.ndarray) -> float:
+    """The factor on the capsule radii at which the capsule body of ``positions`` (F, 15, 3) covers as many pixels
+    as the player's silhouettes do, pooled over the camera-frames no other player may hide (1.0 without any).
+
+    A pixel is inside the capsule body at factor k when its ray passes within k r_s of some segment s, i.e. when
+    q = min_s d_s / r_s <= k: the factor is the n-th smallest q over the sampled pixels, n the sampled pixels
+    inside the silhouettes. Pixels are sampled over each silhouette's box grown by a quarter of its side (where
+    the capsules of a pose that fills it lie); the silhouette is the box's inside pixels (another player's lie
+    outside the box of an unoccluded silhouette). The pose need not be exact: the area of a body changes little
+    with its pose, so the earlier stages' poses measure what the truth would (on held-out captures, 1.50 against
+    1.56 for a heavy body, 0.99 against 0.95 for a slim one)."""
+    picks = [(t, c) for t, row in enumerate(views) for c, v in enumerate(row) if v is not None and not v.occluded]
+    if not picks:
+        return 1.0
+    picks = [picks[i] for i in np.unique(np.linspace(0, len(picks) - 1, _WIDTH_VIEWS).round().astype(int))]
+    inside_count, qs = 0, []
+    for t, c in picks:
+        view = views[t][c]
+        x0, y0, x1, y1 = view.bbox
+        grow = 0.25 * view.size
+        step = view.size / _WIDTH_SAMPLES
+        xs = np.arange(x0 - grow, x1 + grow + 1, step)
+        ys = np.arange(y0 - grow, y1 + grow + 1, step)
+        u, v = np.meshgrid(xs, ys)
+        u, v = u.ravel(), v.ravel()
+        # the distance transform is zero inside; outside the crop (off the image) nothing is inside. Pixel (0, 0)'s
+        # centre is at (0, 0): pixel j spans [j - 0.5, j + 0.5)
+        col = np.floor((u - view.origin[0] + 0.5) * view.scale).astype(np.int64)
+        row = np.floor((v - view.origin[1] + 0.5) * view.scale).astype(np.int64)
+        on = (col >= 0) & (row >= 0) & (col < view.dt.shape[1]) & (row < view.dt.shape[0])
+        inside = np.zeros(len(u), bool)
+        inside[on] = view.dt[row[on], col[on]] == 0
+        inside &= (u >= x0 - 0.5) & (u < x1 + 0.5) & (v >= y0 - 0.5) & (v < y1 + 0.5)
+        origin, dirs = view.camera.rays(np.stack([u, v], axis=-1), camera_shifts[c])
+        axis = _rays_to_segments(origin, dirs, positions[t:t + 1], np.zeros(len(u), np.int64), 0.0)
+        qs.append((axis / _BONE_RADII).min(axis=1))
+        inside_count += int(inside.sum())
+    q = np.concatenate(qs)
+    if inside_count == 0:
+        return 1.0
+    k = float(np.partition(q, inside_count - 1)[inside_count - 1])
+    return float(np.clip(k, MIN_BODY_WIDTH, MAX_BODY_WIDTH))
 
 
 def _segment_distances(wd, ud, ww0, uu0, wu0, radii) -> np.ndarray:
@@ -427,9 +522,11 @@ class FrameStates:
 class Problem:
     """Eq. 4 on one player's sequence: the data terms of a frame for many candidate states at once."""
 
-    def __init__(self, views, prior_swings: np.ndarray, lengths0: np.ndarray, settings: OptimiseSettings):
+    def __init__(self, views, prior_swings: np.ndarray, lengths0: np.ndarray, settings: OptimiseSettings,
+                 body_width: float = 1.0):
         from .consistency import PosePrior
 
+        self.radii = _BONE_RADII * body_width  # eq. 6's capsules
         self.views = views
         self.prior = PosePrior(np.asarray(prior_swings, dtype=np.float64).reshape(len(prior_swings), -1))
         self.lengths0 = np.asarray(lengths0, dtype=np.float64)
@@ -486,7 +583,7 @@ class Problem:
                 dirs = view.base_dirs[None] + np.einsum("nk,kd->nd", shift[np.r_[0, other]], view.shift_dirs)[:, None]
                 dirs = dirs / np.linalg.norm(dirs, axis=-1, keepdims=True)  # (K, M, 3)
                 if self.settings.filling_points == "bones":
-                    metres = _ray_to_bones(cam.centre, dirs, positions, ray_of)
+                    metres = _ray_to_bones(cam.centre, dirs, positions, ray_of, self.radii)
                 else:
                     rel = targets - cam.centre
                     along = np.einsum("nmk,njk->nmj", dirs[ray_of], rel)
@@ -537,7 +634,8 @@ class Problem:
                     b1 = min(len(filled), b0 + _FRAME_BLOCK)
                     rays, frames = slice(bounds[b0], bounds[b1]), filled[b0:b1]
                     if self.settings.filling_points == "bones":
-                        metres[rays] = _cell_rays_to_bones(cam.centre, dirs[rays], positions[frames], frame_of[rays] - b0)
+                        metres[rays] = _cell_rays_to_bones(cam.centre, dirs[rays], positions[frames], frame_of[rays] - b0,
+                                                           self.radii)
                     else:
                         rel = targets[frames][frame_of[rays] - b0] - cam.centre  # (cells, J, 3)
                         along = np.einsum("mk,mjk->mj", dirs[rays], rel)
@@ -1038,8 +1136,10 @@ def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, view
     else:
         lengths0 = robust_lengths(positions, errors)
     angles = FIT_SKELETON.inverse(positions).with_lengths(lengths0)
-    problem = Problem(views, prior_swings, lengths0, settings)
-    seen, camera_shifts = _camera_shifts(views, shifts, F, problem.n_cameras)
+    n_cameras = len(views[0]) if views else 0
+    seen, camera_shifts = _camera_shifts(views, shifts, F, n_cameras)
+    width = _body_width(settings, views, positions, camera_shifts)
+    problem = Problem(views, prior_swings, lengths0, settings, width)
     seq = _Sequence(problem, np.asarray(frames), problem.pack(angles), lengths0.copy(), camera_shifts, fps)
     energy_before, terms_before = seq.energy(per_term=True)
     energy = energy_before
@@ -1067,18 +1167,28 @@ def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, view
     out_shifts = np.where(seen[..., None], seq.shifts[None], 0.0)
     return OptimiseResult(np.asarray(frames), final, FIT_SKELETON.inverse(final), seq.lengths, out_shifts,
                           energy_before / max(F, 1), energy_after / max(F, 1), time.perf_counter() - started,
-                          terms_before, terms_after, e_s, done)
+                          terms_before, terms_after, e_s, done, width)
+
+
+def _body_width(settings: OptimiseSettings, views, positions: np.ndarray, camera_shifts: np.ndarray) -> float:
+    if settings.body_width > 0:
+        return float(settings.body_width)
+    return measure_body_width(views, positions, camera_shifts) if settings.filling_points == "bones" else 1.0
 
 
 def sequence_energy(frames, positions, shifts, views, prior_swings, settings: OptimiseSettings | None = None,
-                    lengths: np.ndarray | None = None, fps: float = 25.0) -> tuple[float, dict]:
+                    lengths: np.ndarray | None = None, fps: float = 25.0,
+                    body_width: float | None = None) -> tuple[float, dict]:
     """Eq. 4 per frame (and its terms) of given poses, e.g. of the truth beside a fit's: says whether the energy or
-    the search is at fault when a fit is far from the truth."""
+    the search is at fault when a fit is far from the truth. ``body_width``: the capsules' factor (a fit's
+    OptimiseResult.body_width, so that the truth is measured on the fit's energy); by default as ``optimise``
+    would choose it for these poses."""
     settings = settings or OptimiseSettings()
     F = len(frames)
     lengths = robust_lengths(positions) if lengths is None else lengths
-    problem = Problem(views, prior_swings, lengths, settings)
-    _seen, camera_shifts = _camera_shifts(views, shifts, F, problem.n_cameras)
+    _seen, camera_shifts = _camera_shifts(views, shifts, F, len(views[0]) if views else 0)
+    width = _body_width(settings, views, positions, camera_shifts) if body_width is None else body_width
+    problem = Problem(views, prior_swings, lengths, settings, width)
     seq = _Sequence(problem, np.asarray(frames), problem.pack(FIT_SKELETON.inverse(positions).with_lengths(lengths)),
                     np.asarray(lengths, dtype=np.float64), camera_shifts, fps)
     total, terms = seq.energy(per_term=True)

@@ -18,7 +18,7 @@ from ..capture.format import MAX_PLAYER_ID
 from ..errors import SpacetimeError
 from .consistency import SCALE_DB, SCALE_T, ConsistencyWeights
 from .initial import LABELLING_SETS, InitialSettings
-from .optimise import OptimiseSettings
+from .optimise import MAX_BODY_WIDTH, OptimiseSettings
 
 STAGES = ("initial", "consistency", "optimise")
 WEIGHT_LIMIT = 1e6  # larger than any weight that means something: a bigger one is a typo
@@ -171,6 +171,9 @@ class EstimateSettings:
                                       "bones, or the paper's points (J+: joints and midpoints)", "choice", "optimise",
                                       "filling_points", choices=("bones", "joints+midpoints", "joints"),
                                       paper="joints+midpoints"))
+    body_width: float = _field(Spec("the body's girth in eq. 6, as a factor on the template's (0: measured per "
+                                    "player from its silhouettes)", "float", "optimise", "body_width", 0.0,
+                                    MAX_BODY_WIDTH, cli=True))
     irls_floor: float = _field(Spec("distances (in box sides) below this are reweighted as this", "float",
                                     "optimise", "irls_floor", 0.0, 1.0))
     damping: float = _field(Spec("initial Levenberg-Marquardt damping", "float", "optimise", "damping", 0.0,

@@ -118,6 +118,17 @@ def initial_from_result(joints: JointsFile, player: str, camera_names: list[str]
     return result
 
 
+def _with_stored_width(settings, width):
+    """A segment rerun keeps the sequence's measured girth, as it keeps its bone lengths (one body for the
+    armature); a stored value that is not a girth is ignored and the segment measures its own."""
+    from dataclasses import replace
+
+    from ..estimate.optimise import MAX_BODY_WIDTH, MIN_BODY_WIDTH
+
+    valid = isinstance(width, (int, float)) and not isinstance(width, bool) and MIN_BODY_WIDTH <= width <= MAX_BODY_WIDTH
+    return replace(settings, body_width=float(width)) if settings.body_width == 0 and valid else settings
+
+
 def _stored_per_frame(joints: JointsFile, pid: str, key: str, fallback):
     """A per-frame array of the previous result's final stage, or ``fallback`` where it has none of that shape."""
     import numpy as np
@@ -178,9 +189,11 @@ def resume(capture_path: Path, previous: Path, out: Path, database: Path, settin
                 keep = np.isin(init.frames, frames_of[pid])
             sub = InitialResult(pid, init.frames[keep], init.positions[keep], init.angles[keep], init.error[keep],
                                 init.cameras, init.entries[keep], init.shifts[keep], init.joints2d[keep])
-            stored_lengths = joints.players[pid].extra.get("final", {}).get("bone_lengths")
-            part = run_optimise(capture, db, int(pid), sub, start[keep], settings,
-                                stored_lengths if (frames_of and pid in frames_of) else None)
+            stored = joints.players[pid].extra.get("final", {})
+            segment = bool(frames_of and pid in frames_of)
+            part = run_optimise(capture, db, int(pid), sub, start[keep],
+                                _with_stored_width(settings, stored.get("body_width")) if segment else settings,
+                                stored.get("bone_lengths") if segment else None)
             merged = start.copy()
             merged[keep] = part.positions
             # per-frame quantities of the rerun frames go into full-length arrays: the frames not rerun keep what
