@@ -9,12 +9,13 @@ faiss-cpu is not a dependency of the add-on; install it beside numpy 1.x for thi
 
 Every method only replaces the per-frame shortlists (``SilhouetteIndex.shortlists``); the rest of
 ``Matcher._indexed_candidates`` stays as it is: every window frame's shortlist moved back to frame t, the windowed
-PCA distance keeping the best ``rerank``, and the exact windowed eq. 1 among those. So recall differences come from
-candidate generation only. Methods:
+PCA distance (with the occlusion term) keeping the best ``rerank``, and the exact windowed eq. 1 among those. So
+recall differences come from candidate generation only. Methods:
 
-* own: the database's stored index (PCA coordinates, k-means clusters, probe nearest clusters);
+* own: the database's stored index (PCA coordinates, k-means clusters, probe nearest clusters; a partly occluded
+  frame's distances leave out the entries' energy in its occluded cells, ``SilhouetteIndex.hidden``);
 * faiss IVFFlat on the same PCA coordinates and the same clusters (the own index's centroids as the coarse
-  quantizer): the same shortlists, scanned by faiss instead of numpy;
+  quantizer): the own shortlists of clean frames, scanned by faiss instead of numpy (faiss has no occlusion term);
 * faiss IVFPQ on the PCA coordinates (same clusters, 32 x 8-bit codes on the residuals);
 * faiss IndexBinaryIVF: Hamming distance on the 160-byte packed silhouettes, its own binary k-means; occluded query
   cells take the database's majority value.
@@ -24,10 +25,10 @@ synthetic occluder (:func:`occlude`, ``--occluder`` cells wide) crosses half of 
 ``--clean``. The reference is the exhaustive eq. 1 top-2 (``Matcher(db, exhaustive=True)``); recall is the share
 of it in each setting's top-2, over all frames, the clean and the occluded ones. Times are per camera-frame on one
 thread (OPENBLAS_NUM_THREADS=1 and faiss.omp_set_num_threads(1), set here before numpy loads): candidate generation
-(the shortlists and the query's projection) and the whole ``candidates`` call; the build column is each faiss
-index's one-time construction (the own index is stored in the database). ``--cut N`` runs on the database's first
-~N entries (re-indexed) for development; ``--methods own`` skips faiss (which is then not needed). Writes
-``bench/out/index.md``.
+(the shortlists, the query's projection and its occlusion terms) and the whole ``candidates`` call, the faster of two
+runs; the build column is each faiss index's one-time construction (the own index is stored in the database).
+``--cut N`` runs on the database's first ~N entries (re-indexed) for development; ``--methods own`` skips faiss
+(which is then not needed). Writes ``bench/out/index.md``.
 """
 import argparse
 import os
@@ -113,10 +114,10 @@ class FaissShortlists:
 
     def __init__(self, own: SilhouetteIndex, index, search, shortlist: int):
         self.own, self.index, self.search, self.shortlist = own, index, search, shortlist
-        self.project, self.distances = own.project, own.distances
+        self.project, self.distances, self.hidden, self.offset = own.project, own.distances, own.hidden, own.offset
         self.query = None  # the query being matched: the binary index needs its silhouettes, not their projection
 
-    def shortlists(self, z: np.ndarray, present: np.ndarray) -> list[np.ndarray]:
+    def shortlists(self, z: np.ndarray, present: np.ndarray, hidden=None) -> list[np.ndarray]:
         out = [np.zeros(0, np.int64) for _ in range(len(z))]
         frames = np.flatnonzero(present)
         if len(frames):
@@ -170,10 +171,12 @@ def search_binary(index, z, query, frames, k):
     return index.search(np.ascontiguousarray(pack(grids)), k)[1]
 
 
-def run(matcher: Matcher, qs, window: int, shortlists: Timed, project: Timed, rerank: int | None = None):
-    """(per-sequence candidates, candidate-generation seconds, total seconds); ``rerank`` overrides how many
-    pre-ranked candidates get the exact eq. 1."""
-    shortlists.seconds = project.seconds = 0.0
+def run(matcher: Matcher, qs, window: int, shortlists: Timed, project: list, rerank: int | None = None):
+    """(per-sequence candidates, candidate-generation seconds, total seconds); ``project``: the other timed parts
+    of candidate generation; ``rerank`` overrides how many pre-ranked candidates get the exact eq. 1."""
+    shortlists.seconds = 0.0
+    for part in project:
+        part.seconds = 0.0
     shortlists.calls = []
     results = []
     t0 = time.perf_counter()
@@ -184,7 +187,7 @@ def run(matcher: Matcher, qs, window: int, shortlists: Timed, project: Timed, re
             results.append(matcher.candidates(q, window, count=8))
         else:
             results.append(matcher._indexed_candidates(q, window, 8, 1.0, rerank=rerank))
-    return results, shortlists.seconds + project.seconds, time.perf_counter() - t0
+    return results, shortlists.seconds + sum(part.seconds for part in project), time.perf_counter() - t0
 
 
 def recall(qs, found, exact, occluded: bool | None = None) -> float:
@@ -280,15 +283,24 @@ def main():
     own = matcher.index
     if own is None:
         raise SystemExit(f"{args.database} has no index")
-    own_shortlists, project = Timed(own.shortlists, args.window, db.n_views), Timed(own.project)
-    own.shortlists, own.project = own_shortlists, project
+    t0 = time.perf_counter()
+    SilhouetteIndex(db.arrays)  # what each estimate pays to open the index
+    t_open = time.perf_counter() - t0
+    head += (f"; opening the index (``SilhouetteIndex``, coordinates stored "
+             f"{np.asarray(db.arrays['index_coords']).dtype}) {t_open:.2f} s")
+    own_shortlists = Timed(own.shortlists, args.window, db.n_views)
+    project = [Timed(own.project), Timed(own.hidden), Timed(own.offset)]
+    own.shortlists, (own.project, own.hidden, own.offset) = own_shortlists, project
+    no_term = Timed(lambda valid, present=None: [None] * len(valid))
     rows = [("exhaustive eq. 1 (reference)", "-", "1.0000", "1.0000", "1.0000", "1.0000", "-", "-", "-",
              f"{t_exact / n_frames * 1000:.2f}", "-")]
     loads = [os.getloadavg()[0]]
 
     def measure(name, setting, build_s, shortlists, rerank=None):
         run(matcher, qs[:1], args.window, shortlists, project, rerank)  # warm the memory map and caches
-        found, t_gen, t_total = run(matcher, qs, args.window, shortlists, project, rerank)
+        _found, t_gen, t_total = run(matcher, qs, args.window, shortlists, project, rerank)
+        found, t_gen2, t_total2 = run(matcher, qs, args.window, shortlists, project, rerank)  # the faster of two
+        t_gen, t_total = min(t_gen, t_gen2), min(t_total, t_total2)
         sizes = [len(c) for call in shortlists.calls for c in call.values()]
         rows.append((name, setting, f"{recall(qs, found, exact):.4f}", f"{recall_up_to_ties(qs, found, exact):.4f}",
                      f"{recall(qs, found, exact, False):.4f}", f"{recall(qs, found, exact, True):.4f}",
@@ -298,14 +310,21 @@ def main():
         print(" | ".join(rows[-1]), flush=True)
 
     defaults = (own.probe, own.shortlist)
-    for probe, shortlist in [defaults, (16, 768), (16, 384), (64, 768), (32, 1536)] if "own" in methods else []:
+    rerank_default = Matcher._indexed_candidates.__defaults__[1]
+    for probe, shortlist in [defaults, (16, 768), (64, 768), (32, 384), (32, 1536)] if "own" in methods else []:
         own.probe, own.shortlist = min(probe, len(own.centroids)), shortlist
-        default = " (default)" if (probe, shortlist) == defaults else ""
+        default = (f" (default; exact eq. 1 on the best {rerank_default} pre-ranked)"
+                   if (probe, shortlist) == defaults else "")
         measure("own index (numpy)", f"probe {probe}, shortlist {shortlist}{default}", "stored", own_shortlists)
     own.probe, own.shortlist = defaults
-    for rerank in (256, 512) if "own" in methods else []:
-        measure("own index (numpy)", f"defaults, exact eq. 1 on the best {rerank} pre-ranked (not 128)", "stored",
-                own_shortlists, rerank=rerank)
+    if "own" in methods:
+        own.hidden = no_term
+        measure("own index (numpy)", "defaults without the occlusion term (occluded cells charged at the mean)",
+                "stored", own_shortlists)
+        own.hidden = project[1]
+    for rerank in (128, 512) if "own" in methods else []:
+        measure("own index (numpy)", f"defaults, exact eq. 1 on the best {rerank} pre-ranked (not {rerank_default})",
+                "stored", own_shortlists, rerank=rerank)
     if "own" in methods:
         measure("own index (numpy)", "defaults, exact eq. 1 on every candidate (no PCA pre-ranking)", "stored",
                 own_shortlists, rerank=1 << 30)
@@ -318,8 +337,8 @@ def main():
         index = build()
         build_s = f"{time.perf_counter() - t0:.1f} s"
         print(f"{name}: built in {build_s}", flush=True)
-        settings = [(32, 768), (16, 768), (16, 384), (64, 768)]
-        settings += [(64, 1536), (128, 1536)] if "Binary" in name else []
+        settings = [(32, 768), (64, 768)]
+        settings += [(128, 1536)] if "Binary" in name else []
         for nprobe, shortlist in settings:
             index.nprobe = nprobe
             stand_in = FaissShortlists(own, index, search, shortlist)
@@ -337,9 +356,10 @@ def main():
     table += ["| " + " | ".join(r) + " |" for r in rows]
     text = (f"# Index benchmark\n\n`{' '.join(['bench/bench_index.py'] + sys.argv[1:])}`\n\n{head}; 1-minute load "
             f"average between {min(loads):.2f} and {max(loads):.2f} during the timings, {load[0]:.2f} at the end.\n\n"
-            f"Candidate generation is the shortlists and the query's projection; the total includes the shared "
-            f"windowed re-ranking (`Matcher._indexed_candidates`). Candidates to pre-rank: the union of the window's "
-            f"shortlists per frame, which the windowed PCA distance cuts to 128 for the exact eq. 1; the next column "
+            f"Candidate generation is the shortlists, the query's projection and its occlusion terms; the total "
+            f"includes the shared windowed re-ranking (`Matcher._indexed_candidates`). Candidates to pre-rank: the "
+            f"union of the window's shortlists per frame, which the windowed PCA distance cuts to {rerank_default} for "
+            f"the exact eq. 1; the next column "
             f"is the recall the re-ranking could reach from them (clip ends ignored, so slightly optimistic). Up to "
             f"ties: a found entry with the same cost (to 1e-6) as an exhaustive one counts as it.\n\n"
             + "\n".join(table) + "\n")

@@ -12,10 +12,10 @@ import pytest
 from addon.core.capture.format import Capture
 from addon.core.database.assemble import Segment, database_arrays, database_segments
 from addon.core.database.format import save_database
-from addon.core.database.index import INDEX_ARRAYS, INDEX_MIN_ENTRIES, build_index
+from addon.core.database.index import INDEX_ARRAYS, INDEX_MIN_ENTRIES, SilhouetteIndex, build_index
 from addon.core.database.silhouette import GRID_CELLS, GRID_H, GRID_W, pack, unpack
 from addon.core.estimate.initial import observe
-from addon.core.estimate.matching import Matcher
+from addon.core.estimate.matching import Matcher, Query
 from addon.core.skeleton import FIT_SKELETON
 
 TOP = 2  # what the initial stage keeps of eq. 1's ranking (its two hypotheses)
@@ -62,6 +62,35 @@ def queries(sample_path):
 @pytest.fixture(scope="module")
 def exhaustive_top(large_db, queries):
     return top_entries(Matcher(large_db, exhaustive=True), queries)
+
+
+def occluded(queries, width: int = 10, seed: int = 0) -> list[Query]:
+    """The queries with a passing occluder: over a random half of each sequence's frames a band ``width`` cells wide
+    (a silhouette is about 15) crosses the grid from left to right; its cells are possibly occluded and hidden."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for q in queries:
+        grids, valid = q.grids.copy(), q.valid.copy()
+        T, W = len(grids), grids.shape[2]
+        span = max(1, T // 2)
+        first = int(rng.integers(0, T - span + 1))
+        for j, t in enumerate(range(first, first + span)):
+            left = int(round(-width + (W + width) * (j + 0.5) / span))
+            band = slice(max(0, left), max(0, left + width))
+            grids[t, :, band] = False
+            valid[t, :, band] = False
+        out.append(Query(grids, valid, q.present & valid.reshape(T, -1).any(axis=1)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def occluded_queries(queries):
+    return occluded(queries)
+
+
+@pytest.fixture(scope="module")
+def exhaustive_occluded_top(large_db, occluded_queries):
+    return top_entries(Matcher(large_db, exhaustive=True), occluded_queries)
 
 
 def top_entries(matcher: Matcher, queries) -> tuple[np.ndarray, np.ndarray]:
@@ -125,11 +154,100 @@ def test_pca_and_clusters_on_a_known_case():
     centred = prototypes.reshape(3, GRID_CELLS) - prototypes.reshape(3, GRID_CELLS).mean(axis=0)
     in_plane = centred @ basis[:, :2]  # the prototypes' spread lies in the two leading components
     assert np.linalg.norm(in_plane) > 0.97 * np.linalg.norm(centred)
-    # the stored coordinates are the silhouettes projected (float16), in cluster order
+    # the stored coordinates are the silhouettes projected (float32), in cluster order
     order, offsets = arrays["index_order"], arrays["index_offsets"]
     x = grids.reshape(len(grids), GRID_CELLS)[order].astype(np.float32) - arrays["index_mean"]
-    assert np.abs(arrays["index_coords"].astype(np.float32) - x @ basis).max() < 0.05
+    assert arrays["index_coords"].dtype == np.float32 and np.abs(arrays["index_coords"] - x @ basis).max() < 1e-3
     assert arrays["index_position"][7] == -1 and 7 not in order and len(order) == len(label) - 1
     clusters = [set(label[order[a:b]]) for a, b in zip(offsets[:-1], offsets[1:])]
     assert sorted(len(c) for c in clusters) == [1, 1, 1] and set.union(*clusters) == {0, 1, 2}
     assert np.array_equal(arrays["index_position"][order], np.arange(len(order)))
+
+
+def partly_occluded(queries) -> np.ndarray:
+    """Per camera-frame of :func:`top_entries`, whether some of its cells are possibly occluded."""
+    return np.concatenate([~q.valid[q.present].all(axis=(1, 2)) for q in queries])
+
+
+def test_indexed_search_of_occluded_frames(large_db, occluded_queries, exhaustive_occluded_top):
+    """Through a passing occluder the index still finds eq. 1's best entries: the occlusion term leaves the hidden
+    cells out of the PCA distances, as eq. 1 does; without it the occluded frames' recall drops."""
+    truth, truth_cost = exhaustive_occluded_top
+    hit = partly_occluded(occluded_queries)
+    assert hit.sum() >= 50  # the occluder crosses a good part of the frames
+    matcher = Matcher(large_db)
+    found, found_cost = top_entries(matcher, occluded_queries)
+    assert recall(truth, found) >= 0.99
+    assert recall(truth[hit], found[hit]) >= 0.98
+    assert (found_cost >= truth_cost - 1e-5).all()
+    # the same search charging entries for what lies behind the occluder
+    matcher.index.hidden = lambda valid, present=None: [None] * len(valid)
+    blind, _ = top_entries(matcher, occluded_queries)
+    assert recall(truth[hit], blind[hit]) <= recall(truth[hit], found[hit]) - 0.03  # 0.94 against 1.0 here
+
+
+def test_a_float16_index_still_searches(large_db, queries, exhaustive_top):
+    """Databases built before store the coordinates float16: converted at load, they give the same recall."""
+    arrays = dict(large_db.arrays)
+    assert np.asarray(arrays["index_coords"]).dtype == np.float32  # what the builder writes now
+    arrays["index_coords"] = np.asarray(arrays["index_coords"]).astype(np.float16)
+    matcher = Matcher(large_db)
+    matcher.index = SilhouetteIndex(arrays)
+    assert matcher.index.sorted_coords.dtype == np.float32
+    truth, _ = exhaustive_top
+    found, _ = top_entries(matcher, queries)
+    assert recall(truth, found) >= 0.99
+
+
+def test_occlusion_term_is_the_valid_cells_distance(large_db):
+    """With every eigenvalue kept, |V(q - m - B c)|^2 = distances(z, hidden, offset) for any entry coordinates c:
+    the PCA distance over the valid cells to the entry's reconstruction. The default floor keeps it close."""
+    index = SilhouetteIndex(large_db.arrays)
+    rng = np.random.default_rng(5)
+    q = rng.random((1, GRID_H, GRID_W)) < 0.3
+    valid = np.ones((1, GRID_H, GRID_W), bool)
+    valid[0, 10:30, 12:22] = False  # a block of 200 cells hidden
+    z = index.project(q, valid)[0]
+    entries = rng.choice(np.flatnonzero(index.position >= 0), 500, replace=False)
+    c = index.sorted_coords[index.position[entries]]
+    recon = index.mean + c @ index.basis.T
+    v = valid.reshape(-1)
+    want = ((q.reshape(1, -1)[:, v] - recon[:, v]) ** 2).sum(axis=1)
+    exact = index.distances(z, entries, index.hidden(valid, floor=0.0)[0], index.offset(q, valid)[0])
+    assert np.allclose(exact, want, rtol=1e-4, atol=1e-2)
+    close = index.distances(z, entries, index.hidden(valid)[0], index.offset(q, valid)[0])
+    assert np.abs(close - want).max() < 0.05 * np.median(want)
+    plain = index.distances(z, entries)  # no occlusion term: far off
+    assert np.abs(plain - want).max() > 0.2 * np.median(want)
+    assert index.hidden(np.ones((2, GRID_H, GRID_W), bool)) == [None, None]
+
+
+def test_shortlists_are_the_nearest_members_of_the_probed_clusters(large_db, occluded_queries):
+    """The vectorised scan against a plain one: per frame the probe clusters nearest (with the occlusion term), all
+    their members' distances, the best ``pool`` by the plain distance re-scored with the term where occluded, and the
+    best ``shortlist`` of those, nearest first. Compared as distances, so that ties may go either way."""
+    index = SilhouetteIndex(large_db.arrays, shortlist=64, pool=512)
+    q = next(q for q in occluded_queries if (~q.valid[q.present]).any())
+    z, hidden = index.project(q.grids, q.valid), index.hidden(q.valid)
+    lists = index.shortlists(z, q.present, hidden)
+    coords = index.sorted_coords
+    checked = 0
+    for t in range(len(z)):
+        if not q.present[t]:
+            assert len(lists[t]) == 0
+            continue
+        h = hidden[t] if hidden[t] is not None else np.zeros((z.shape[1], 0), np.float32)
+        d_c = ((index.centroids - z[t]) ** 2).sum(axis=1) - ((index.centroids @ h) ** 2).sum(axis=1)
+        probed = np.argsort(d_c, kind="stable")[:index.probe]
+        pos = np.concatenate([np.arange(index.offsets[c], index.offsets[c + 1]) for c in probed])
+        plain = ((coords[pos] - z[t]) ** 2).sum(axis=1)
+        if hidden[t] is not None:
+            pos = pos[np.argsort(plain, kind="stable")[:index.pool]]
+        d = ((coords[pos] - z[t]) ** 2).sum(axis=1) - ((coords[pos] @ h) ** 2).sum(axis=1)
+        want = np.sort(d)[:index.shortlist]
+        got_pos = index.position[lists[t]]
+        got = ((coords[got_pos] - z[t]) ** 2).sum(axis=1) - ((coords[got_pos] @ h) ** 2).sum(axis=1)
+        assert len(got) == len(want) and np.all(np.diff(got) >= -1e-3)  # nearest first
+        assert np.allclose(got, want, rtol=1e-4, atol=1e-2)
+        checked += hidden[t] is not None
+    assert checked >= 5

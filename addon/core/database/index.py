@@ -2,15 +2,19 @@
 
 Scanning every entry costs one 1280-long dot product per entry and query frame; at a million entries that is
 about 0.1 s per camera-frame. The index keeps, per entry, its silhouette's coordinates in a PCA basis (64
-components, float16) and groups the entries into clusters by k-means on those coordinates (inverted lists).
+components, float32; databases built before store float16, converted at load) and groups the entries into clusters
+by k-means on those coordinates (inverted lists).
 
-A query frame is projected (occluded cells take the database mean, so they add nothing to the distance), the
+A query frame is projected (occluded cells take the database mean, so they add nothing to the cross term), the
 ``probe`` nearest clusters are opened and their members ranked by PCA distance; the best ``shortlist`` of them
-survive. Eq. 1 sums a window of frames, and an entry can rank well over a window while no single frame ranks it
-high, so the candidates of frame t are the survivors of every frame t + i of the window moved back by i frames
-(entry - i V, same clip and view). Those candidates get the exact windowed error (:mod:`.matching`), so the
-ranking among them is exact; what the index can miss is an entry that survives in no frame of the window.
-``bench/bench_matching.py`` measures the recall of the exhaustive top-2 and the time per camera-frame.
+survive. A partly occluded frame's distances leave out the entry's energy in the occluded cells (the occlusion
+term, :meth:`SilhouetteIndex.hidden`), as eq. 1 leaves out those cells: without it an entry whose limb lies behind
+the occluder is charged for it. Eq. 1 sums a window of frames, and an entry can rank well over a window while no
+single frame ranks it high, so the candidates of frame t are the survivors of every frame t + i of the window moved
+back by i frames (entry - i V, same clip and view). Those candidates are pre-ranked by the windowed PCA distance and
+the best of them get the exact windowed error (:mod:`.matching`), so the ranking among them is exact; what the index
+can miss is an entry that survives in no frame of the window, or that the pre-ranking cuts.
+``bench/bench_index.py`` measures the recall of the exhaustive top-2 and the time per camera-frame.
 """
 from __future__ import annotations
 
@@ -19,6 +23,7 @@ import numpy as np
 from .silhouette import GRID_CELLS, unpack
 
 COMPONENTS = 64
+HIDDEN_FLOOR = 0.2  # eigenvalues of the occlusion term below this are left out (SilhouetteIndex.hidden)
 INDEX_MIN_ENTRIES = 60000  # below this the exhaustive scan is fast enough (about 2 ms per camera-frame)
 INDEX_ARRAYS = ("index_mean", "index_basis", "index_coords", "index_centroids", "index_order", "index_offsets",
                 "index_position")
@@ -63,7 +68,8 @@ def build_index(bits: np.ndarray, components: int = COMPONENTS, clusters: int | 
     position = np.full(E, -1, np.int32)  # where each entry's coordinates are (-1: an empty entry, not indexed)
     position[members] = np.arange(len(members), dtype=np.int32)
     # coordinates in cluster order, so that a cluster is one contiguous slice (read straight from the file)
-    return {"index_mean": mean.astype(np.float32), "index_basis": basis, "index_coords": coords[members].astype(np.float16),
+    # float32, so that a search memory-maps them as they are (float16 halves the file but costs a conversion per load)
+    return {"index_mean": mean.astype(np.float32), "index_basis": basis, "index_coords": coords[members],
             "index_centroids": centroids.astype(np.float32), "index_order": members, "index_offsets": offsets,
             "index_position": position}
 
@@ -74,21 +80,32 @@ def _nearest(points: np.ndarray, centroids: np.ndarray) -> np.ndarray:
 
 
 class SilhouetteIndex:
-    """Shortlists of database entries per query frame (see the module doc)."""
+    """Shortlists of database entries per query frame, and PCA distances for the windowed re-ranking (module doc).
 
-    def __init__(self, arrays: dict, probe: int = 32, shortlist: int = 768):
+    Distances stand for eq. 1's count of mismatching valid cells: with x ~ m + B c (an entry's reconstruction) and
+    the query's valid cells V, ``|V (q - m - B c)|^2 = |V (q - m)|^2 - 2 z.c + |c|^2 - |B_O c|^2`` where z is the
+    query's projection with its occluded cells O at the mean (:meth:`project`). The last term, the entry's energy in
+    the occluded cells, is what a plain PCA distance would wrongly charge it for; :meth:`hidden` factors it per
+    frame (``|B_O c|^2 ~ |H^T c|^2``, H of rank <= k) and both :meth:`shortlists` and :meth:`distances` take it off.
+    """
+
+    def __init__(self, arrays: dict, probe: int = 32, shortlist: int = 768, pool: int = 4096):
         self.mean = np.asarray(arrays["index_mean"], np.float32)
         self.basis = np.asarray(arrays["index_basis"], np.float32)
-        # (N, k) in cluster order: stored as float16, computed on as float32 (one sequential conversion)
-        self.sorted_coords = np.asarray(arrays["index_coords"], np.float32)
-        self.sorted_sq = (self.sorted_coords ** 2).sum(axis=1)
+        # (N, k) in cluster order. Stored float32 (databases built since) it is used as it is, memory-mapped; stored
+        # float16 (databases built before) it is converted once here, which takes a second at the default size.
+        stored = arrays["index_coords"]
+        self._coords = np.asarray(stored, np.float32)  # a plain view of the memory map when float32
+        self._sq = np.empty(len(stored), np.float32)  # squared norms, made a cluster at a time when first probed
         self.centroids = np.asarray(arrays["index_centroids"], np.float32)
+        self._ready = np.zeros(len(self.centroids), bool)
         self.order = np.asarray(arrays["index_order"], np.int64)
         self.offsets = np.asarray(arrays["index_offsets"], np.int64)
-        self.position = np.asarray(arrays["index_position"], np.int64)
+        self.position = np.array(arrays["index_position"], np.int32)  # a copy: tests scramble it
         self.centroid_sq = (self.centroids ** 2).sum(axis=1)
         self.probe = min(probe, len(self.centroids))
         self.shortlist = shortlist
+        self.pool = pool  # an occluded frame's survivors of the plain distance, re-scored with the occlusion term
 
     @classmethod
     def of(cls, db, **kwargs) -> "SilhouetteIndex | None":
@@ -97,6 +114,18 @@ class SilhouetteIndex:
             return None
         return cls(db.arrays, **kwargs)
 
+    @property
+    def sorted_coords(self) -> np.ndarray:
+        """(N, k) float32 PCA coordinates in cluster order."""
+        return np.asarray(self._coords)
+
+    def _norms(self, clusters: np.ndarray) -> None:
+        """Make the clusters' squared norms."""
+        for c in clusters[~self._ready[clusters]]:
+            x = self._coords[self.offsets[c]:self.offsets[c + 1]]
+            self._sq[self.offsets[c]:self.offsets[c + 1]] = np.einsum("ij,ij->i", x, x)
+            self._ready[c] = True
+
     def project(self, grids: np.ndarray, valid: np.ndarray) -> np.ndarray:
         """(T, k) PCA coordinates of query silhouettes; occluded cells take the database mean."""
         q = grids.reshape(len(grids), GRID_CELLS).astype(np.float32)
@@ -104,51 +133,120 @@ class SilhouetteIndex:
         q = np.where(v, q, self.mean[None])
         return (q - self.mean) @ self.basis
 
-    def shortlists(self, z: np.ndarray, present: np.ndarray) -> list[np.ndarray]:
-        """Per query frame (PCA coordinates ``z`` (T, k)), the ``shortlist`` entries nearest in PCA space among
-        its ``probe`` nearest clusters, nearest first (empty where absent). Each probed cluster is one matrix product for all
-        the frames that probe it."""
+    def hidden(self, valid: np.ndarray, present: np.ndarray | None = None, floor: float = HIDDEN_FLOOR) -> list:
+        """Per query frame, None when nothing is occluded (or the frame is not ``present``, or has no valid cell),
+        else H (k, r) with ``|H^T c|^2 ~ |B_O c|^2``: the eigenvectors of ``B_O^T B_O`` (O: the occluded cells)
+        scaled by the roots of their eigenvalues, those of at least ``floor``."""
+        v = valid.reshape(len(valid), GRID_CELLS)
+        out = [None] * len(v)
+        used = v.any(axis=1) if present is None else v.any(axis=1) & present
+        frames = np.flatnonzero(~v.all(axis=1) & used)
+        if not len(frames):
+            return out
+        k = self.basis.shape[1]
+        grams = np.empty((len(frames), k, k), np.float32)
+        for n, t in enumerate(frames):
+            if (~v[t]).sum() <= GRID_CELLS // 2:
+                b = self.basis[~v[t]]
+                grams[n] = b.T @ b
+            else:  # mostly hidden: the complement is the shorter product
+                b = self.basis[v[t]]
+                grams[n] = np.eye(k) - b.T @ b
+        vals, vecs = np.linalg.eigh(grams)
+        for n, t in enumerate(frames):
+            keep = vals[n] >= floor
+            out[t] = np.ascontiguousarray(vecs[n][:, keep] * np.sqrt(vals[n][keep])).astype(np.float32)
+        return out
+
+    def offset(self, grids: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """(T,) the constant of the distances: |V (q - m)|^2, so that they approximate mismatching valid cells."""
+        q = grids.reshape(len(grids), GRID_CELLS).astype(np.float32)
+        v = valid.reshape(len(grids), GRID_CELLS)
+        return np.where(v, (q - self.mean) ** 2, 0.0).sum(axis=1).astype(np.float32)
+
+    def shortlists(self, z: np.ndarray, present: np.ndarray, hidden: list | None = None) -> list[np.ndarray]:
+        """Per query frame (PCA coordinates ``z`` (T, k)), the ``shortlist`` entries nearest among its ``probe``
+        nearest clusters, nearest first (empty where absent); ``hidden`` (:meth:`hidden`) adds the occlusion term,
+        to the centroids' distances and to the best ``pool`` members' of an occluded frame. Each probed cluster is
+        one matrix product for all the frames that probe it, written into one (frames, probed members) array."""
         T = len(z)
-        d_centroid = self.centroid_sq[None] - 2.0 * z @ self.centroids.T
-        nearest = np.argpartition(d_centroid, self.probe - 1, axis=1)[:, :self.probe]
-        frames = np.repeat(np.arange(T), self.probe)
-        clusters = nearest.ravel()
-        use = present[frames]
-        frames, clusters = frames[use], clusters[use]
-        by_cluster = np.argsort(clusters, kind="stable")
-        frames, clusters = frames[by_cluster], clusters[by_cluster]
-        bounds = np.flatnonzero(np.diff(clusters)) + 1
-        dists = [[] for _ in range(T)]
-        ids = [[] for _ in range(T)]
-        for part in np.split(np.arange(len(clusters)), bounds):
-            if not len(part):
-                continue
-            c = clusters[part[0]]
+        hidden = hidden if hidden is not None else [None] * T
+        frames = np.flatnonzero(present)
+        out = [np.zeros(0, np.int64) for _ in range(T)]
+        if not len(frames):
+            return out
+        zf = z[frames]
+        d_centroid = self.centroid_sq[None] - 2.0 * zf @ self.centroids.T
+        for n, t in enumerate(frames):
+            if hidden[t] is not None:
+                d_centroid[n] -= np.einsum("ij,ij->i", *(2 * [self.centroids @ hidden[t]]))
+        nearest = np.sort(np.argpartition(d_centroid, self.probe - 1, axis=1)[:, :self.probe], axis=1)
+        self._norms(np.unique(nearest))
+        sizes = self.offsets[nearest + 1] - self.offsets[nearest]  # (F, probe)
+        ends = np.cumsum(sizes, axis=1)
+        starts = ends - sizes
+        width = int(ends[:, -1].max())
+        # row n: frame n's probed clusters side by side, +inf after them
+        dist = np.full((len(frames), width), np.inf, np.float32)
+        minus_2z = -2.0 * zf
+        pair_cluster = nearest.ravel()
+        pair_frame, pair_start = np.repeat(np.arange(len(frames)), self.probe), starts.ravel()
+        by_cluster = np.argsort(pair_cluster, kind="stable")
+        bounds = np.flatnonzero(np.diff(pair_cluster[by_cluster])) + 1
+        for group in np.split(by_cluster, bounds):
+            c = pair_cluster[group[0]]
             lo, hi = self.offsets[c], self.offsets[c + 1]
             if hi == lo:
                 continue
-            ts = frames[part]
-            d = self.sorted_sq[lo:hi, None] - 2.0 * self.sorted_coords[lo:hi] @ z[ts].T  # (n_c, len(ts))
-            for j, t in enumerate(ts):
-                dists[t].append(d[:, j])
-                ids[t].append(np.arange(lo, hi))
-        out = []
-        for t in range(T):
-            if not dists[t]:
-                out.append(np.zeros(0, np.int64))
-                continue
-            d, pos = np.concatenate(dists[t]), np.concatenate(ids[t])
-            if len(d) > self.shortlist:
-                keep = np.argpartition(d, self.shortlist - 1)[:self.shortlist]
-                d, pos = d[keep], pos[keep]
-            out.append(self.order[pos[np.argsort(d, kind="stable")]])  # best first
+            rows = pair_frame[group]
+            d = minus_2z[rows] @ self._coords[lo:hi].T  # (frames probing it, n_c)
+            d += self._sq[lo:hi]
+            for j, (n, a) in enumerate(zip(rows.tolist(), pair_start[group].tolist())):
+                dist[n, a:a + hi - lo] = d[j]
+        for n, t in enumerate(frames):
+            d = dist[n, :ends[n, -1]]
+            if hidden[t] is not None:  # the best pool by the plain distance, re-scored with the occlusion term
+                cols = _smallest(d, self.pool)
+                h = self._coords[self._positions(nearest[n], starts[n], ends[n], cols)] @ hidden[t]
+                d = d[cols] - np.einsum("ij,ij->i", h, h)
+            else:
+                cols = np.arange(len(d))
+            keep = _smallest(d, self.shortlist)
+            d, cols = d[keep], cols[keep]
+            out[t] = self.order[self._positions(nearest[n], starts[n], ends[n], cols[np.argsort(d, kind="stable")])]
         return out
 
-    def distances(self, z: np.ndarray, entries: np.ndarray) -> np.ndarray:
-        """Squared PCA distances (..., ) between query coordinates ``z`` (..., k) and ``entries`` (...)."""
+    def _positions(self, clusters, starts, ends, cols):
+        """Positions (cluster order) of columns ``cols`` of a frame's row of probed clusters."""
+        j = np.searchsorted(ends, cols, side="right")
+        return self.offsets[clusters[j]] + (cols - starts[j])
+
+    def distances(self, z: np.ndarray, entries: np.ndarray, hidden: np.ndarray | None = None,
+                  offset: float | None = None) -> np.ndarray:
+        """Squared PCA distances (...) between one query frame's coordinates ``z`` (k,) and ``entries`` (...), with
+        its occlusion term ``hidden`` (:meth:`hidden`); the constant is ``offset`` (:meth:`offset`), else |z|^2."""
         pos = self.position[entries]
         safe = np.maximum(pos, 0)
-        d = self.sorted_sq[safe] - 2.0 * np.einsum("...k,...k->...", self.sorted_coords[safe], z) + np.einsum("...k,...k->...", z, z)
+        c = self._coords[safe]
+        d = np.einsum("...k,...k->...", c, c - 2.0 * z)
+        if hidden is not None and hidden.shape[1]:
+            h = c @ hidden
+            d -= np.einsum("...k,...k->...", h, h)
+        d += float(z @ z) if offset is None else offset
         return np.where(pos >= 0, d, np.inf)
 
 
+def _smallest(d: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the ``k`` smallest values of ``d`` (1D; all of them when it has no more), in no order. A strided
+    sample's value at the matching rank bounds them first, so that the exact selection runs on about 2k values."""
+    n = len(d)
+    if n <= k:
+        return np.arange(n)
+    stride = min(32, n // (2 * k))
+    if stride >= 2:
+        sample = d[::stride]
+        rank = min(len(sample) - 1, 2 * k // stride)
+        below = np.flatnonzero(d <= np.partition(sample, rank)[rank])
+        if len(below) >= k:
+            return below[np.argpartition(d[below], k - 1)[:k]]
+    return np.argpartition(d, k - 1)[:k]

@@ -208,12 +208,17 @@ class Matcher:
         return entries + k * self.db.n_views, ok
 
     def _indexed_candidates(self, query: Query, window: int, count: int, frame_ratio: float, frame_block: int = 16,
-                            rerank: int = 128, union: bool = True, neighbour_shortlist: int = 768):
+                            rerank: int = 256, union: bool = True, neighbour_shortlist: int = 768,
+                            pre_span: int = 3):
         """Eq. 1 over the index's survivors (see :mod:`.index`).
 
         Candidates of frame t: every window frame's shortlist moved back to t. They are ranked by the windowed
-        PCA distance (a cheap stand-in for eq. 1), and the best ``rerank`` of them get the exact eq. 1. Frames go
-        ``frame_block`` at a time as the rows of padded (frames, candidates) arrays.
+        PCA distance (a cheap stand-in for eq. 1: per term the approximate count of mismatching valid cells, occluded
+        cells left out as :class:`~..database.index.SilhouetteIndex` explains, over |P_s|), and the best ``rerank``
+        of them get the exact eq. 1. The pre-ranking leaves out the terms more than ``pre_span`` frames from the
+        survivor a candidate comes from (the window's far end, for a survivor of one end): their weight is small,
+        and over a window of 5 they are two of the nine tables of PCA distances. Frames go ``frame_block`` at a time
+        as the rows of padded (frames, candidates) arrays.
         """
         T = len(query.present)
         V = self.db.n_views
@@ -222,7 +227,9 @@ class Matcher:
         offsets = np.arange(-half, half + 1)
         query_offsets = window_offsets(window, frame_ratio)  # capture frames of each window term
         z = self.index.project(query.grids, query.valid)
-        lists = self.index.shortlists(z, query.present)
+        hidden = self.index.hidden(query.valid, query.present)  # occlusion terms of partly occluded frames
+        offset = self.index.offset(query.grids, query.valid)
+        lists = self.index.shortlists(z, query.present, hidden)
         best_idx = np.full((T, count), -1, np.int64)
         best_cost = np.full((T, count), np.inf, np.float32)
         lengths = np.array([len(s) for s in lists], np.int64)
@@ -265,18 +272,19 @@ class Matcher:
             # differences, one table of PCA distances serves every frame's candidates (neighbouring frames share
             # most); +inf where y has no such neighbour, and in row T (no query frame).
             keys = sorted({(query_offsets[p] - query_offsets[k], offsets[k] - i) for k in range(len(offsets))
-                           for p, i in parts})
+                           for p, i in parts if abs(offsets[k] - i) <= pre_span})
             key_of = {key: n for n, key in enumerate(keys)}
             frames_on, moved = np.array(keys).T
             moved = moved[:, None]
-            table = np.full((T + 1, len(keys) * S), np.inf, np.float32)
+            table = np.full((T + 1, (len(keys) + 1) * S), np.inf, np.float32)  # the last block: terms left out
             for s in present:
                 y = shortlists[np.clip(s + frames_on, 0, T - 1)]  # outside the sequence: no survivors, never read
                 exists = (self._frames_around[(moved > 0).astype(np.intp), y] >= np.abs(moved)).ravel()
-                d = self.index.distances(z[s], np.where(exists, (y + moved * V).ravel(), 0))
-                table[s] = np.where(exists, d, np.inf)
+                d = self.index.distances(z[s], np.where(exists, (y + moved * V).ravel(), 0), hidden[s], offset[s])
+                # ~ eq. 1's d_s: the mismatching valid cells over |P_s|
+                table[s, :len(keys) * S] = np.where(exists, d / max(n_valid[s], 1.0), np.inf)
             # term k's table column of each candidate column (the parts side by side)
-            columns = [np.concatenate([key_of[query_offsets[p] - query_offsets[k], offsets[k] - i] * S
+            columns = [np.concatenate([key_of.get((query_offsets[p] - query_offsets[k], offsets[k] - i), len(keys)) * S
                                        + np.arange(width) for (p, i), width in zip(parts, widths)])
                        for k in range(len(offsets))]
 
