@@ -195,7 +195,7 @@ def parse_players(text: str | None, numeric: bool = True) -> list | None:
 
 
 # The options of EstimateSettings' fields each command takes: their help, range and default are the fields'.
-ESTIMATE_OPTIONS = ("stages", "players", "window", "hypotheses", "evidence", "iterations")
+ESTIMATE_OPTIONS = ("stages", "players", "window", "hypotheses", "evidence", "iterations", "body_width")
 TUNE_OPTIONS = ("window", "hypotheses", "iterations")  # tune fits the captures' players with these, then tunes
 
 
@@ -290,12 +290,17 @@ def _estimate_on_dask(args, database, settings) -> int:
                              "or --stages (open the result in Blender afterwards)")
     if not 0 <= args.overlap <= 500:
         raise SpacetimeError(f"--overlap must be from 0 to 500 frames, not {args.overlap}")
+    if args.lengths_frames < 0:
+        raise SpacetimeError(f"--lengths-frames must be 0 or more frames, not {args.lengths_frames}")
+    if not 1 <= args.initial_frames <= 100000:
+        raise SpacetimeError(f"--initial-frames must be from 1 to 100000 frames, not {args.initial_frames}")
     client = local_client(args.scheduler)
     try:
         if client.dashboard_link:
             print(f"Dask dashboard: {client.dashboard_link}", file=sys.stderr)
         summary = run_chunked(Path(args.capture), Path(args.out), database, client, settings, args.chunk_frames,
-                              args.overlap, progress=TextProgress("tasks"))
+                              args.overlap, progress=TextProgress("tasks"), lengths_frames=args.lengths_frames,
+                              initial_frames=args.initial_frames)
     finally:
         cluster = getattr(client, "cluster", None)
         client.close()
@@ -598,6 +603,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="result.json to write (atomically; never inside the capture's masks)")
     p.add_argument("--database", default=None, help=database_help)
     add_settings_options(p, ESTIMATE_OPTIONS)
+    from .core.estimate.chunked import (DEFAULT_CHUNK_FRAMES, DEFAULT_INITIAL_FRAMES, DEFAULT_LENGTHS_FRAMES,
+                                        DEFAULT_OVERLAP)
+
     p.add_argument("--blend", default=None, metavar="OUT.blend",
                    help="also write a .blend with the cameras, footage, masks and keyed armatures")
     p.add_argument("--jobs", type=int, default=1, help="fit players in this many processes, 1 to 256 (default 1)")
@@ -611,9 +619,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", default=None, metavar="local:N|tcp://HOST:PORT",
                    help="run in tasks (one player x one window) on Dask: a LocalCluster of N workers or a running "
                         "scheduler; parts go to OUT.parts/ and a rerun skips those done (needs dask[distributed])")
-    p.add_argument("--chunk-frames", type=int, default=250, help="with --scheduler: frames per window (default 250)")
-    p.add_argument("--overlap", type=int, default=20,
-                   help="with --scheduler: frames each optimisation window reaches into its neighbours (default 20)")
+    p.add_argument("--chunk-frames", type=int, default=DEFAULT_CHUNK_FRAMES,
+                   help=f"with --scheduler: frames per optimisation window (default {DEFAULT_CHUNK_FRAMES})")
+    p.add_argument("--overlap", type=int, default=DEFAULT_OVERLAP,
+                   help=f"with --scheduler: frames each optimisation window reaches into its neighbours (default "
+                        f"{DEFAULT_OVERLAP})")
+    p.add_argument("--lengths-frames", type=int, default=DEFAULT_LENGTHS_FRAMES,
+                   help=f"with --scheduler: frames of each player's track the bone lengths are refined on, spread over "
+                        f"it (0: the sequence task's robust lengths; default {DEFAULT_LENGTHS_FRAMES})")
+    p.add_argument("--initial-frames", type=int, default=DEFAULT_INITIAL_FRAMES,
+                   help=f"with --scheduler: frames per initial-stage task, all players at once (default "
+                        f"{DEFAULT_INITIAL_FRAMES})")
     p.set_defaults(func=cmd_estimate)
     p = sub.add_parser("export", help="write a result's players as BVH, FBX or glTF")
     p.add_argument("result", help="result.json to export")

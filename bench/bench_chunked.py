@@ -1,17 +1,33 @@
-"""Benchmark: a match in chunks on Dask (addon/core/estimate/chunked.py), on 1 and 2 local workers.
+"""Benchmark: a match in chunks on Dask (addon/core/estimate/chunked.py) against one process (issue 23, item 5).
 
-    .venv/bin/python -m bench.bench_chunked --database DB [--players 4] [--frames 300] [--chunk-frames 100]
+    flock /tmp/cpu.lock .venv/bin/python -m bench.bench_chunked [--database DB] [--players 4] [--frames 300]
+        [--chunk-frames 100] [--overlap 10] [--lengths-frames 100] [--initial-frames 100] [--out bench/out/chunked]
 
-Generates (once, cached under bench/out/chunked/) a capture of N players over F frames with the add-on's
-synthesiser, on clips the benchmark database holds out, then fits it with ``run_chunked`` on a LocalCluster of one
-worker and of two, each from empty parts. Reports player-frames per second and the speed-up, the scheduling overhead
-per task (trivial tasks through the same cluster), peak memory per worker, and the projected wall time of a
-90-minute, 22-player match at 25 fps on 64 and 512 cores. Writes bench/out/chunked/report.md and .json.
+Generates (once, cached under OUT) a capture of N players over F frames with the add-on's synthesiser, then fits it
+three times, each in freshly started single-threaded worker processes of a LocalCluster (imports warm, Dask's
+profiler off, one BLAS thread, as on a cluster that keeps running):
+
+1. **one process**: :func:`addon.core.estimate.pipeline.run` as one task on a 1-worker cluster (the baseline);
+2. **chunked, 1 worker** and 3. **chunked, 2 workers**: :func:`run_chunked` from empty parts.
+
+Reports the per-core cost of the chunked run against one process (wall seconds of the 1-worker run over the one
+process's), the seconds of each kind of task per player-frame, how far each stage lands from the one-process fit
+(mean joint distance per frame, at and away from the window seams) and from the truth (pelvis-relative MPJPE), the
+peak memory of every worker (ru_maxrss, the database's memory-mapped pages it touched included, and the private
+share of it), and the wall time of a 90-minute, 22-player match at 25 fps on 64 and 512 cores projected from the
+measured rates and overheads with the run_chunked defaults' window plan (see :func:`project`). Writes OUT/report.md
+and OUT/report.json (bench/out/chunked.md is a copy of the report).
+
+``--module`` measures another version of chunked.py (a module name importable by the workers too, e.g. the
+version before a change, on PYTHONPATH) against the same baseline.
 """
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
+import math
+import re
 import os
 import shutil
 import sys
@@ -26,29 +42,224 @@ from addon.blender_env import use_private_blender_config  # noqa: E402
 
 use_private_blender_config()  # before anything imports bpy
 
-CLIPS = ["data/mocap/cmu_mb/01_01.bvh", "data/mocap/cmu_mb/02_05.bvh", "data/mocap/cmu_mb/03_03.bvh",
-         "data/mocap/cmu_mb/02_10.bvh"]
+# CMU clips of 12 s or more; 02_* and 09_* are held out of bench/out/speed/heldout.stpdb (the default database here)
+CLIPS = ["data/mocap/cmu_mb/02_05.bvh", "data/mocap/cmu_mb/02_10.bvh", "data/mocap/cmu_mb/01_01.bvh",
+         "data/mocap/cmu_mb/03_03.bvh"]
 STARTS = [(-14.0, -15.0), (-10.0, -19.0), (-17.0, -12.0), (-11.0, -12.0)]
-MATCH_PLAYER_FRAMES = 22 * 90 * 60 * 25  # 2,970,000
+MATCH_PLAYERS, MATCH_FRAMES = 22, 90 * 60 * 25  # a 90-minute match at 25 fps: 2,970,000 player-frames
+MATCH_PLAYER_FRAMES = MATCH_PLAYERS * MATCH_FRAMES
+SEAM_REACH = 10  # frames either side of a seam counted as "at the seam"
+HEADER = re.compile(r"^[0-9a-f]+-[0-9a-f]+$")  # a mapping's first line in /proc/PID/smaps
 
 
 def _noop(i):
     return i
 
 
+def _warm():
+    import addon.core.estimate.pipeline  # noqa: F401
+    return os.getpid()
+
+
+def _memory_now(database: str) -> dict:
+    """This worker's memory: peak RSS (VmHWM), and of today's RSS the private part and the database's mapped pages."""
+    status = Path("/proc/self/status").read_text()
+    hwm = next(int(line.split()[1]) for line in status.splitlines() if line.startswith("VmHWM:")) / 1024.0
+    rss = private = db_rss = 0.0
+    current = None
+    root = str(Path(database).resolve())
+    for line in Path("/proc/self/smaps").read_text().splitlines():
+        fields = line.split()
+        if fields and HEADER.match(fields[0]):
+            current = fields[5] if len(fields) >= 6 else ""
+        elif line.startswith("Rss:"):
+            rss += int(fields[1]) / 1024.0
+            if current and current.startswith(root):
+                db_rss += int(fields[1]) / 1024.0
+        elif line.startswith(("Private_Clean:", "Private_Dirty:")):
+            private += int(fields[1]) / 1024.0
+    return {"peak_mb": round(hwm), "rss_mb": round(rss), "private_mb": round(private), "database_mapped_mb": round(db_rss)}
+
+
+def _one_process(capture: str, out: str, database: str) -> dict:
+    """The baseline as a task: pipeline.run with default settings, timed inside the worker."""
+    import resource
+
+    from addon.core.estimate.pipeline import run
+
+    started = time.perf_counter()
+    run(Path(capture), Path(out), Path(database))
+    return {"seconds": time.perf_counter() - started,
+            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+
+
+def _setup_seconds(module: str, database: str) -> float:
+    """What a worker pays once: the database opened (memory-mapped), its matcher, prior and template."""
+    mod = importlib.import_module(module)
+    mod._CACHE.clear()
+    started = time.perf_counter()
+    db = mod._database(database)
+    mod._matcher(db)
+    mod._prior(db)
+    if hasattr(mod, "_template"):
+        mod._template(db)
+    return time.perf_counter() - started
+
+
+def _long_sequence(module: str, capture: str, database: str, parts: list, frames: int, out: str) -> dict:
+    """The sequence task of one player over a track of ``frames`` frames: his initial parts of the bench capture
+    repeated one after the other (frame numbers moved on), in this worker; its seconds and the worker's peak RSS."""
+    import resource
+
+    mod = importlib.import_module(module)
+    loaded = [mod.load_part(Path(p)) for p in parts]
+    loaded = sorted((x for x in loaded if x is not None), key=lambda x: int(x[0]["frames"][0]))
+    span = int(loaded[-1][0]["frames"][-1]) - int(loaded[0][0]["frames"][0]) + 1
+    tiled, k = [], 0
+    while sum(len(a["frames"]) for a, _m in loaded) * k < frames:
+        for n, (arrays, meta) in enumerate(loaded):
+            moved = dict(arrays, frames=arrays["frames"] + k * span)
+            path = Path(out) / f"tile-{k}-{n}.npz"
+            mod.save_part(path, moved, meta)
+            tiled.append(str(path))
+        k += 1
+    seq = Path(out) / "sequence.npz"
+    started = time.perf_counter()
+    done = mod.sequence_task(capture, database, int(loaded[0][1]["window"]["player"]), tiled,
+                             __import__("addon.core.estimate.settings", fromlist=["x"]).EstimateSettings(), str(seq))
+    seconds = time.perf_counter() - started
+    n = len(mod.load_part(seq)[0]["frames"])
+    for path in tiled:
+        Path(path).unlink()
+    return {"frames": n, "seconds": seconds, "error": done.get("error"),
+            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+
+
+def _cluster(workers: int):
+    from distributed import Client, LocalCluster
+
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+    client = Client(cluster)
+    client.run(_warm)
+    return cluster, client
+
+
+def _stage(joints, stage: str) -> dict:
+    return {pid: (np.asarray(s["frames"]), np.asarray(s["positions"])) for pid, s in joints.extra["stages"][stage].items()}
+
+
+def _distances(a, b, stage: str) -> dict:
+    """{player: (common frames, mean joint distance per frame in mm)} between two results' stage."""
+    out = {}
+    sa, sb = _stage(a, stage), _stage(b, stage)
+    for pid, (fa, pa) in sa.items():
+        fb, pb = sb.get(pid, (np.zeros(0, int), None))
+        common = np.intersect1d(fa, fb)
+        out[pid] = (common, np.linalg.norm(pa[np.isin(fa, common)] - pb[np.isin(fb, common)], axis=-1).mean(axis=1) * 1e3)
+    return out
+
+
+def _mpjpe(result, truth, stage: str) -> dict:
+    """{player: pelvis-relative MPJPE (mm)} of a result's stage against the truth."""
+    out = {}
+    for pid, (frames, positions) in _stage(result, stage).items():
+        gt = np.stack([truth.players[pid].at(int(f)) for f in frames])
+        rel = (positions - positions[:, :1]) - (gt - gt[:, :1])
+        out[pid] = float(np.linalg.norm(rel, axis=-1).mean() * 1e3)
+    return out
+
+
+def stages_from_parts(parts: Path, frame_start: int, frame_end: int, halo: int) -> dict:
+    """{kind: {tasks, seconds, frames, read_frames}} from the parts a run wrote (each records its task's seconds;
+    its kind is its name's first word): the same accounting for any version of chunked.py."""
+    from addon.core.estimate.chunked import load_part
+
+    out = {}
+    for path in sorted(parts.glob("*.npz")):
+        loaded = load_part(path)
+        if loaded is None or "seconds" not in loaded[1]:
+            continue
+        arrays, meta = loaded
+        kind = path.name.split("-")[0]
+        row = out.setdefault(kind, {"tasks": 0, "seconds": 0.0, "frames": 0, "read_frames": 0})
+        n = len(arrays.get("frames", []))
+        row["tasks"] += 1
+        row["seconds"] += float(meta["seconds"])
+        row["frames"] += n
+        w = meta.get("window")
+        row["read_frames"] += (min(frame_end, w["end"] + halo) - max(frame_start, w["start"] - halo) + 1
+                               if kind == "initial" and w else n)
+    return out
+
+
+def project(rates: dict, settings: dict, cores: int) -> dict:
+    """Wall seconds of the match on ``cores`` single-threaded workers from the measured ``rates``.
+
+    Per stage (they follow one another; a player's sequence task waits for all his initial windows): its tasks
+    run in ceil(tasks / cores) waves of one task's time (each task's seconds = its rate x its frames, the
+    overhead the bench's own tasks carried included), at the 1-worker rate (``total_s``: cores of their own) and
+    slowed by the 2-worker efficiency measured here (``total_at_measured_efficiency_s``); the scheduler hands out
+    every task one after the other at the measured round trip per trivial task; every worker opens the database
+    once; the client merges the parts and writes result.json at the measured rate per player-frame."""
+    C, O, L, halo = settings["chunk_frames"], settings["overlap"], settings["lengths_frames"], settings["halo"]
+    windows = math.ceil(MATCH_FRAMES / C)
+    lengths_windows = 0 if windows <= 1 or L <= 0 else max(1, min(windows, L // C))
+    eff = rates["efficiency"]
+    if settings.get("initial_frames"):  # one task per time window for every player (each mask decoded once)
+        initial = (math.ceil(MATCH_FRAMES / settings["initial_frames"]),
+                   rates["initial"] * MATCH_PLAYERS * (settings["initial_frames"] + 2 * halo))
+    else:  # one task per player and window
+        initial = (MATCH_PLAYERS * windows, rates["initial"] * (C + 2 * halo))
+    stages = {
+        "initial": initial,
+        "sequence": (MATCH_PLAYERS, rates.get("sequence_match_s") or rates["sequence"] * MATCH_FRAMES),
+        "lengths": (MATCH_PLAYERS * lengths_windows, rates["lengths"] * C),
+        "optimise": (MATCH_PLAYERS * windows, rates["optimise"] * (C + 2 * O)),
+    }
+    out = {"setup_s": rates["setup_s"]}
+    for name, (tasks, each) in stages.items():
+        out[name + "_s"] = math.ceil(tasks / cores) * each if tasks else 0.0
+    n_tasks = sum(t for t, _e in stages.values())
+    out["scheduling_s"] = n_tasks * rates["overhead_s_per_task"]
+    out["merge_s"] = rates["merge"] * MATCH_PLAYER_FRAMES
+    out["total_s"] = sum(out.values())
+    computing = sum(out[name + "_s"] for name in stages)
+    out["total_at_measured_efficiency_s"] = out["total_s"] + computing * (1.0 / eff - 1.0)
+    out["core_seconds"] = sum(t * e for t, e in stages.values()) + cores * rates["setup_s"]
+    out["tasks"] = n_tasks
+    out["sequence_frames"] = MATCH_FRAMES
+    return {k: round(v, 2) if isinstance(v, float) else v for k, v in out.items()}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--database", type=Path, default=REPO / "bench" / "out" / "bench.stpdb")
+    default_db = REPO / "bench" / "out" / "bench.stpdb"
+    if not (default_db / "header.json").is_file():
+        default_db = REPO / "bench" / "out" / "speed" / "heldout.stpdb"
+    parser.add_argument("--database", type=Path, default=default_db)
     parser.add_argument("--players", type=int, default=4)
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--chunk-frames", type=int, default=100)
+    parser.add_argument("--overlap", type=int, default=10)
+    parser.add_argument("--lengths-frames", type=int, default=100)
+    parser.add_argument("--initial-frames", type=int, default=100)
+    parser.add_argument("--module", default="addon.core.estimate.chunked")
+    parser.add_argument("--long-track", type=int, nargs="*", default=[2700, 13500],
+                        help="also time the sequence task of one player over tracks of these many frames (his "
+                             "initial parts repeated) for its rate and memory at a match's length (none: skip)")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "out" / "chunked")
+    parser.add_argument("--no-copy", action="store_true", help="do not copy the report to bench/out/chunked.md")
     args = parser.parse_args(argv)
-    from distributed import Client, LocalCluster
+    global np
+    import numpy as np
 
-    from addon.core.estimate.chunked import quiet_workers, run_chunked
+    from addon.core.capture.format import Capture
+    from addon.core.estimate.matching import frame_ratio, window_offsets
+    from addon.core.estimate.settings import EstimateSettings
+    from addon.core.results.joints import read_joints
     from addon.synthesis import CaptureSpec, PlayerSpec, generate_capture
 
+    chunked = importlib.import_module(args.module)
     if not (args.database / "header.json").is_file():
         print(f"error: no database at {args.database} (make bench builds one, or pass --database)", file=sys.stderr)
         return 2
@@ -56,57 +267,224 @@ def main(argv=None) -> int:
     if not (capture / "capture.json").is_file():
         players = [PlayerSpec(k + 1, CLIPS[k % 4], start_xy=STARTS[k % 4], heading_deg=90.0 * k) for k in range(args.players)]
         generate_capture(CaptureSpec(players, n_frames=args.frames, n_cameras=2, seed=11, footage=None), capture)
-    quiet_workers()
-    rows = {}
+    truth = read_joints(capture / "gt.json")
+    opened = Capture.open(capture)
+    halo = int(np.abs(window_offsets(EstimateSettings().window, frame_ratio(opened.fps, 25.0, EstimateSettings().window))).max())
+    chunked.quiet_workers()
+    database = str(args.database.resolve())
+
+    # 1. one process
+    single_out = args.out / "single" / "result.json"
+    shutil.rmtree(single_out.parent, ignore_errors=True)
+    single_out.parent.mkdir(parents=True)
+    cluster, client = _cluster(1)
+    try:
+        base = client.submit(_one_process, str(capture), str(single_out), database, pure=False).result()
+        base_memory = list(client.run(_memory_now, database).values())[0]
+    finally:
+        client.close()
+        cluster.close()
+    single = read_joints(single_out)
+    player_frames = sum(len(t.frames) for t in single.players.values())
+    base["player_frames"] = player_frames
+    base["s_per_player_frame"] = base["seconds"] / player_frames
+    print(f"one process: {base['seconds']:.1f} s, {base['s_per_player_frame']:.4f} s per player-frame", file=sys.stderr)
+
+    # 2, 3. chunked on 1 and 2 workers
+    kwargs = {"chunk_frames": args.chunk_frames, "overlap": args.overlap}
+    if "lengths_frames" in chunked.run_chunked.__code__.co_varnames:
+        kwargs["lengths_frames"] = args.lengths_frames
+    if "initial_frames" in chunked.run_chunked.__code__.co_varnames:
+        kwargs["initial_frames"] = args.initial_frames
+    rows, summaries = {}, {}
     for workers in (1, 2):
         parts = args.out / f"run-{workers}"
         shutil.rmtree(parts, ignore_errors=True)
         parts.mkdir(parents=True)
-        with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
-                Client(cluster) as client:
-            client.run(lambda: __import__("addon.core.estimate.pipeline"))  # workers warm, as on a cluster that keeps running
+        cluster, client = _cluster(workers)
+        try:
             started = time.perf_counter()
-            summary = run_chunked(capture, parts / "result.json", args.database, client, chunk_frames=args.chunk_frames)
+            summary = chunked.run_chunked(capture, parts / "result.json", args.database, client, **kwargs)
             seconds = time.perf_counter() - started
+            memory = list(client.run(_memory_now, database).values())
             n_trivial = 400
             t0 = time.perf_counter()
             client.gather(client.map(_noop, range(n_trivial), pure=False))
             overhead = (time.perf_counter() - t0) / n_trivial
-        player_frames = sum(len(t.frames) for t in summary["joints"].players.values())
-        rows[workers] = {"seconds": round(seconds, 1), "player_frames": player_frames,
-                         "player_frames_per_s": round(player_frames / seconds, 2), "tasks": summary["tasks"],
-                         "task_seconds": round(summary["task_seconds"], 1), "peak_rss_mb": round(summary["peak_rss_mb"]),
-                         "overhead_ms_per_task": round(1000 * overhead, 2)}
+            setup = max(client.run(_setup_seconds, args.module, database).values())
+        finally:
+            client.close()
+            cluster.close()
+        summaries[workers] = summary
+        fitted = sum(len(t.frames) for t in summary["joints"].players.values())
+        rows[workers] = {"seconds": round(seconds, 1), "player_frames": fitted,
+                         "player_frames_per_s": round(fitted / seconds, 2), "tasks": summary["tasks"],
+                         "task_seconds": round(summary["task_seconds"], 1),
+                         "merge_seconds": round(summary.get("merge_seconds", float("nan")), 2),
+                         "overhead_ms_per_task": round(1000 * overhead, 2), "setup_s": round(setup, 2),
+                         "peak_rss_mb_per_worker": [m["peak_mb"] for m in memory],
+                         "private_mb_per_worker": [m["private_mb"] for m in memory],
+                         "database_mapped_mb_per_worker": [m["database_mapped_mb"] for m in memory],
+                         "stages": {k: {kk: round(vv, 3) if isinstance(vv, float) else vv for kk, vv in v.items()}
+                                    for k, v in stages_from_parts(Path(str(parts / "result.json") + ".parts"),
+                                                                  opened.frame_start, opened.frame_end, halo).items()}}
         print(f"{workers} worker(s): {rows[workers]}", file=sys.stderr)
-    speedup = rows[2]["player_frames_per_s"] / rows[1]["player_frames_per_s"]
-    per_core = rows[1]["player_frames_per_s"]
-    efficiency = speedup / 2
-    tasks_per_pf = rows[1]["tasks"] / rows[1]["player_frames"]
-    projection = {}
-    for cores in (64, 512):
-        compute = MATCH_PLAYER_FRAMES / (per_core * cores * efficiency)
-        scheduling = MATCH_PLAYER_FRAMES * tasks_per_pf * rows[2]["overhead_ms_per_task"] / 1000.0
-        # 22 players x 54 windows of 250 frames ... but never fewer task waves than tasks per core
-        projection[cores] = round((compute + scheduling) / 3600.0, 2)
-    report = {"capture": str(capture), "players": args.players, "frames": args.frames, "chunk_frames": args.chunk_frames,
-              "runs": rows, "speedup_2_workers": round(speedup, 2),
-              "projected_hours_90min_22_players": projection,
-              "assumptions": "25 fps; per-core throughput of the 1-worker run; the 2-worker efficiency; scheduling "
-                             "overhead per task serialised at the scheduler"}
-    (args.out / "report.json").write_text(json.dumps(report, indent=1))
-    lines = ["# Chunked estimation on Dask", "", f"`python -m bench.bench_chunked --database {args.database}`: "
-             f"{args.players} players x {args.frames} frames, 2 cameras, windows of {args.chunk_frames} frames.", "",
-             "| workers | wall s | player-frames/s | tasks | task s (sum) | overhead ms/task | peak MB/worker |",
-             "|---|---|---|---|---|---|---|"]
+
+    # the sequence task over long tracks: one player's track of a whole match is 135,000 frames
+    long_rows = []
+    run1_parts = Path(str(args.out / "run-1" / "result.json") + ".parts")
+    player_parts = sorted(str(p) for p in run1_parts.glob("initial-p1-*.npz"))
+    for n in args.long_track:
+        scratch = args.out / f"long-{n}"
+        shutil.rmtree(scratch, ignore_errors=True)
+        scratch.mkdir(parents=True)
+        cluster, client = _cluster(1)
+        try:
+            row = client.submit(_long_sequence, args.module, str(capture), database, player_parts, n, str(scratch),
+                                pure=False).result()
+        finally:
+            client.close()
+            cluster.close()
+        shutil.rmtree(scratch, ignore_errors=True)
+        long_rows.append(row)
+        print(f"sequence task over {row['frames']} frames: {row}", file=sys.stderr)
+
+    # accuracy: against one process and against the truth (the 1-worker run; both runs write the same parts)
+    joints = summaries[1]["joints"]
+    seams = np.arange(opened.frame_start, opened.frame_end + 1, args.chunk_frames)[1:]
+    accuracy = {}
+    for stage in ("initial", "consistent", "final"):
+        d = _distances(single, joints, stage)
+        row = {"mean_mm": round(float(np.mean(np.concatenate([v for _f, v in d.values()]))), 3),
+               "max_mm": round(float(np.max(np.concatenate([v for _f, v in d.values()]))), 3),
+               "per_player_mean_mm": {pid: round(float(v.mean()), 2) for pid, (_f, v) in d.items()}}
+        if stage == "final" and len(seams):
+            near = {pid: np.min(np.abs(f[:, None] - seams[None] + 0.5), axis=1) <= SEAM_REACH for pid, (f, _v) in d.items()}
+            row["at_seams_mm"] = round(float(np.mean(np.concatenate([v[near[p]] for p, (_f, v) in d.items()]))), 2)
+            row["away_from_seams_mm"] = round(float(np.mean(np.concatenate([v[~near[p]] for p, (_f, v) in d.items()]))), 2)
+        one, many = _mpjpe(single, truth, stage), _mpjpe(joints, truth, stage)
+        row["truth_one_process_mm"] = round(float(np.mean(list(one.values()))), 2)
+        row["truth_chunked_mm"] = round(float(np.mean(list(many.values()))), 2)
+        row["truth_per_player_mm"] = {pid: [round(one[pid], 1), round(many[pid], 1)] for pid in one}
+        accuracy[stage] = row
+    final_lengths = {pid: np.asarray(t.extra["final"]["bone_lengths"]) for pid, t in joints.players.items()}
+    single_lengths = {pid: np.asarray(t.extra["final"]["bone_lengths"]) for pid, t in single.players.items()}
+    accuracy["bone_lengths_mm"] = {pid: round(float(np.abs(final_lengths[pid] - single_lengths[pid]).max() * 1e3), 1)
+                                   for pid in single_lengths if pid in final_lengths}
+
+    # the per-core cost and the projection
+    one = rows[1]
+    ratio = one["seconds"] / base["seconds"]
+    speedup = rows[2]["player_frames_per_s"] / one["player_frames_per_s"]
+    stages = one["stages"]
+
+    def rate(kind: str, key: str = "frames") -> float:
+        row = stages.get(kind)
+        return row["seconds"] / max(row[key], 1) if row else 0.0
+
+    projection, plan = {}, {}
+    if stages:
+        setup = one["setup_s"]
+        rates = {"initial": (stages["initial"]["seconds"] - setup) / max(stages["initial"]["read_frames"], 1),
+                 "sequence": rate("sequence"), "lengths": rate("lengths"), "optimise": rate("optimise"),
+                 "merge": (one["merge_seconds"] if math.isfinite(one["merge_seconds"]) else 0.0) / player_frames,
+                 "setup_s": setup,
+                 "overhead_s_per_task": rows[2]["overhead_ms_per_task"] / 1000.0,
+                 "efficiency": min(1.0, speedup / 2)}
+        if len(long_rows) >= 2:  # the sequence task's time and memory at a match's track, from two long tracks
+            a, b = long_rows[-2], long_rows[-1]
+            slope = (b["seconds"] - a["seconds"]) / (b["frames"] - a["frames"])
+            rates["sequence_match_s"] = b["seconds"] + slope * (MATCH_FRAMES - b["frames"])
+            rates["sequence_match_rss_mb"] = b["rss_mb"] + (b["rss_mb"] - a["rss_mb"]) / (b["frames"] - a["frames"]) * (
+                MATCH_FRAMES - b["frames"])
+        defaults = chunked.run_chunked.__defaults__
+        names = chunked.run_chunked.__code__.co_varnames[:chunked.run_chunked.__code__.co_argcount]
+        given = dict(zip(names[-len(defaults):], defaults))
+        plan = {"chunk_frames": given["chunk_frames"], "overlap": given["overlap"],
+                "initial_frames": given.get("initial_frames"),
+                "lengths_frames": given.get("lengths_frames", given["chunk_frames"] * math.ceil(MATCH_FRAMES / given["chunk_frames"])),
+                "halo": halo}
+        if "lengths_frames" not in given:  # the version before: every window refines the lengths (0 overlap), then the final pass
+            plan["lengths_frames"] = MATCH_FRAMES
+        for cores in (64, 512):
+            projection[cores] = project(rates, plan, cores)
+        match_core_s = projection[512]["core_seconds"] - 512 * rates["setup_s"]
+        projected_ratio = match_core_s / (MATCH_PLAYER_FRAMES * base["s_per_player_frame"])
+    else:
+        rates, projected_ratio = {}, float("nan")
+    report = {"capture": str(capture), "database": database, "players": args.players, "frames": args.frames,
+              "module": args.module, "run_chunked": kwargs, "one_process": {k: round(v, 4) for k, v in base.items()},
+              "one_process_memory": base_memory, "runs": rows, "per_core_cost_ratio": round(ratio, 3),
+              "speedup_2_workers": round(speedup, 2), "accuracy": accuracy, "rates_s_per_frame": rates,
+              "match_plan": plan, "projected_match": projection, "long_tracks": long_rows,
+              "projected_match_per_core_cost_ratio": round(projected_ratio, 3),
+              "load_average": os.getloadavg()}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "report.json").write_text(json.dumps(report, indent=1, default=float))
+    f = accuracy["final"]
+    lines = ["# Chunked estimation on Dask against one process (issue 23, item 5)", "",
+             f"`flock /tmp/cpu.lock .venv/bin/python -m bench.bench_chunked --database {args.database} --players "
+             f"{args.players} --frames {args.frames} --chunk-frames {args.chunk_frames} --overlap {args.overlap} "
+             f"--lengths-frames {args.lengths_frames} --initial-frames {args.initial_frames}` (module `{args.module}`): {args.players} players x {args.frames} "
+             f"frames, 2 cameras, default settings. Every run in fresh single-threaded worker processes; 1-minute "
+             f"load average at the end {os.getloadavg()[0]:.2f} (2 cores, shared).", "",
+             "| run | wall s | s per player-frame | tasks | task s (sum) | peak MB per worker | private MB | database pages MB |",
+             "|---|---|---|---|---|---|---|---|",
+             f"| one process | {base['seconds']:.1f} | {base['s_per_player_frame']:.4f} | 1 | {base['seconds']:.1f} | "
+             f"{base_memory['peak_mb']} | {base_memory['private_mb']} | {base_memory['database_mapped_mb']} |"]
     for w, r in rows.items():
-        lines.append(f"| {w} | {r['seconds']} | {r['player_frames_per_s']} | {r['tasks']} | {r['task_seconds']} | "
-                     f"{r['overhead_ms_per_task']} | {r['peak_rss_mb']} |")
-    lines += ["", f"Speed-up on 2 workers: {speedup:.2f}x.", "",
-              f"One process on one core (`OPENBLAS_NUM_THREADS=1 taskset -c 0 ... addon.cli estimate CAPTURE`) is the "
-              f"baseline to hold the 1-worker rate against.", "",
-              f"Projected wall time of a 90-minute, 22-player match ({MATCH_PLAYER_FRAMES:,} player-frames): "
-              f"{projection[64]} h on 64 cores, {projection[512]} h on 512 cores."]
+        lines.append(f"| chunked, {w} worker{'s' if w > 1 else ''} | {r['seconds']} | {r['seconds'] / r['player_frames'] * w:.4f} "
+                     f"(per core) | {r['tasks']} | {r['task_seconds']} | {', '.join(map(str, r['peak_rss_mb_per_worker']))} | "
+                     f"{', '.join(map(str, r['private_mb_per_worker']))} | {', '.join(map(str, r['database_mapped_mb_per_worker']))} |")
+    lines += ["", f"**Per-core cost: {ratio:.2f}x one process** (the 1-worker run's wall time over the one process's; "
+              f"at the match's window plan below, projected {projected_ratio:.2f}x). Speed-up on 2 workers: {speedup:.2f}x.", ""]
+    if stages:
+        lines += ["| task | tasks | seconds | frames | s per frame |", "|---|---|---|---|---|"]
+        for kind, st in stages.items():
+            lines.append(f"| {kind} | {st['tasks']} | {st['seconds']} | {st['frames']} | {st['seconds'] / max(st['frames'], 1):.4f} |")
+        lines += ["", f"Worker set-up (database memory-mapped, matcher, prior, template; once per worker): {one['setup_s']} s. "
+                  f"Merge and result.json at the client: {one['merge_seconds']} s. Scheduling round trip per task: "
+                  f"{rows[2]['overhead_ms_per_task']} ms.", ""]
+    lines += ["| stage | mean mm to one process | max mm | MPJPE one process | MPJPE chunked |", "|---|---|---|---|---|"]
+    for stage in ("initial", "consistent", "final"):
+        a = accuracy[stage]
+        lines.append(f"| {stage} | {a['mean_mm']} | {a['max_mm']} | {a['truth_one_process_mm']} | {a['truth_chunked_mm']} |")
+    lines += ["", f"Final stage to one process: {f.get('at_seams_mm', '-')} mm within {SEAM_REACH} frames of a seam, "
+              f"{f.get('away_from_seams_mm', '-')} mm away from them; per player {f['per_player_mean_mm']}. Bone lengths "
+              f"against one process's (largest difference, mm): {accuracy['bone_lengths_mm']}. Pelvis-relative MPJPE per "
+              f"player (one process, chunked): {f['truth_per_player_mm']}.", ""]
+    if long_rows:
+        lines += ["| sequence task over | seconds | peak MB of its worker |", "|---|---|---|"]
+        for row in long_rows:
+            lines.append(f"| {row['frames']} frames | {row['seconds']:.1f} | {row['rss_mb']:.0f} |")
+        if "sequence_match_rss_mb" in rates:
+            lines += ["", f"A whole match's track ({MATCH_FRAMES:,} frames), extrapolated linearly: "
+                      f"{rates['sequence_match_s']:.0f} s and {rates['sequence_match_rss_mb']:.0f} MB."]
+        lines.append("")
+    if projection:
+        p = projection
+        lines += [f"Projected wall time of a 90-minute, 22-player match ({MATCH_PLAYER_FRAMES:,} player-frames) with "
+                  f"run_chunked's defaults (initial windows of {plan['initial_frames'] or plan['chunk_frames']} frames, "
+                  f"{'all players in one task' if plan['initial_frames'] else 'one task per player'}; optimisation "
+                  f"windows of {plan['chunk_frames']} frames, overlap {plan['overlap']}, lengths "
+                  f"refined on {plan['lengths_frames']} frames per player, eq. 1's halo {plan['halo']}): "
+                  f"**{p[64]['total_s'] / 3600:.2f} h on 64 cores, {p[512]['total_s'] / 60:.1f} min on 512 cores** "
+                  f"({p[512]['tasks']} tasks); at the 2-worker efficiency measured here ({rates['efficiency']:.2f}, "
+                  f"on 2 shared cores) {p[64]['total_at_measured_efficiency_s'] / 3600:.2f} h and "
+                  f"{p[512]['total_at_measured_efficiency_s'] / 60:.1f} min.", "",
+                  "| cores | set-up s | initial s | sequence s | lengths s | optimise s | scheduling s | merge s | total | "
+                  "at measured efficiency |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for cores, q in p.items():
+            lines.append(f"| {cores} | {q['setup_s']} | {q['initial_s']} | {q['sequence_s']} | {q['lengths_s']} | "
+                         f"{q['optimise_s']} | {q['scheduling_s']} | {q['merge_s']} | {q['total_s'] / 60:.1f} min | "
+                         f"{q['total_at_measured_efficiency_s'] / 60:.1f} min |")
+        lines += ["", "Each stage: ceil(tasks / cores) waves of one task (its rate measured on 1 worker x its frames); "
+                  "the scheduler's round trip per task, serialised; the merge at the client at its measured rate per "
+                  "player-frame; one set-up per worker. The sequence task is one per player over his whole track "
+                  "(135,000 frames)."]
     (args.out / "report.md").write_text("\n".join(lines) + "\n")
+    if not args.no_copy:
+        (REPO / "bench" / "out" / "chunked.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
 

@@ -1,8 +1,9 @@
 """A match in chunks on Dask (addon/core/estimate/chunked.py): a LocalCluster of two workers against one process.
 
 A generated capture with 4 players over 300 frames. The chunked run must equal the single-process run in the
-initial and consistency stages, and be as accurate in the final one; a worker killed mid-run changes nothing; a
-second run does no work; a missing mask fails only its window.
+initial and consistency stages, and be as accurate in the final one (equal to it when a player's track is one
+window); a worker killed mid-run changes nothing; a second run does no work; a missing mask fails only its window;
+the optimisation makes its views from the silhouettes the initial parts kept, without a mask.
 """
 import json
 import os
@@ -17,6 +18,7 @@ CLIPS = ["data/mocap/cmu_mb/01_01.bvh", "data/mocap/cmu_mb/02_05.bvh", "data/moc
          "data/mocap/cmu_mb/02_10.bvh"]  # all 12 s or longer, none in walks_db
 FRAMES = 300
 CHUNK = 100
+OVERLAP = 10
 
 
 @pytest.fixture(scope="module")
@@ -55,10 +57,14 @@ def cluster():
         yield client
 
 
-def _run(client, match, walks_db, settings, out, progress=None):
+def _run(client, match, walks_db, settings, out, progress=None, chunk=CHUNK, lengths_frames=FRAMES):
+    """Windows of CHUNK frames; the bone lengths refined on all of a player's three windows (on this small
+    database one window's lengths leave the fit up to 9 mm less accurate than one process's, measured), the
+    initial stage in windows of CHUNK frames with every player."""
     from addon.core.estimate.chunked import run_chunked
 
-    return run_chunked(match, out, walks_db.path, client, settings, chunk_frames=CHUNK, overlap=20, progress=progress)
+    return run_chunked(match, out, walks_db.path, client, settings, chunk_frames=chunk, overlap=OVERLAP,
+                       progress=progress, lengths_frames=lengths_frames, initial_frames=CHUNK)
 
 
 def _differences(a, b, stage):
@@ -93,9 +99,13 @@ def test_chunked_run_matches_one_process_survives_a_killed_worker_and_resumes(ma
         for pid, (frames, d) in _differences(single, joints, stage).items():
             assert len(frames) == len(single.extra["stages"][stage][pid]["frames"]), (stage, pid)
             assert d.max() < 1e-3, (stage, pid, d.max())
-    # The final stage: windows of eq. 4 do not reach the one-process optimum frame for frame (the whole
-    # sequence's Levenberg-Marquardt takes other steps: measured 11-27 mm apart per frame, at and away from the
-    # seams alike), but they are as accurate: per player, against the truth, within 5 mm of one process.
+    assert summary["stages"]["initial"]["tasks"] == FRAMES // CHUNK  # every player's masks decoded once per window
+    assert summary["stages"]["lengths"]["tasks"] == 12 and summary["stages"]["optimise"]["tasks"] == 12
+    # The final stage: windows of eq. 4 do not reach the one-process optimum frame for frame (one process takes
+    # Levenberg-Marquardt steps over the whole sequence, with one damping and one camera shift per camera for all
+    # of it, and refines the lengths on every frame), but they are as accurate: per player, against the truth,
+    # within 5 mm of one process; and far nearer one process's final fit than its consistent poses are (an
+    # optimisation that did nothing, or another fit, fails that).
     from addon.core.results.joints import read_joints
 
     truth = read_joints(match / "gt.json")
@@ -108,10 +118,21 @@ def test_chunked_run_matches_one_process_survives_a_killed_worker_and_resumes(ma
             gt = np.stack([truth.players[pid].at(f) for f in track.frames])
             rel = (track.positions - track.positions[:, :1]) - (gt - gt[:, :1])
             errors.append(np.linalg.norm(rel, axis=-1).mean() * 1000.0)
+        s_final = single.extra["stages"]["final"][pid]
+        s_cons = single.extra["stages"]["consistent"][pid]
+        keep = np.isin(s_cons["frames"], s_final["frames"])
+        moved = np.linalg.norm(np.asarray(s_cons["positions"])[keep] - np.asarray(s_final["positions"]), axis=-1)
+        moved = moved.mean() * 1000.0  # how far the optimisation moves the poses in one process
         print(f"player {pid}: final vs one process {d[~near].mean():.1f} mm away from seams, {d[near].mean():.1f} mm "
-              f"at seams; pelvis-relative error {errors[0]:.1f} mm in one process, {errors[1]:.1f} mm chunked")
+              f"at seams (the optimisation moves them {moved:.1f} mm); pelvis-relative error {errors[0]:.1f} mm in "
+              f"one process, {errors[1]:.1f} mm chunked")
         assert abs(errors[1] - errors[0]) < 5.0, pid
-        assert d.mean() < 40.0, pid
+        assert d.mean() < 0.5 * moved, (pid, d.mean(), moved)
+        # one skeleton per player: the same bone lengths in every frame of every window
+        from addon.core.skeleton import FIT_SKELETON
+
+        lengths = FIT_SKELETON.segment_lengths(joints.players[pid].positions)
+        assert np.ptp(lengths, axis=0).max() < 1e-5, pid
     # the parts are kept: a second run does no work and writes the same result
     first = out.read_bytes()
     again = _run(cluster, match, walks_db, settings, out)
@@ -134,3 +155,82 @@ def test_a_missing_mask_fails_only_its_window(match, walks_db, settings, cluster
     for pid, track in joints.players.items():
         assert track.frames.min() <= 100 and track.frames.max() >= 201 and not np.isin(150, track.frames)
     assert joints.extra["missing"] and all("reason" in m for m in joints.extra["missing"])
+
+
+def test_a_track_of_one_window_is_the_one_process_fit(match, walks_db, settings, single, cluster, tmp_path):
+    """A player whose track fits in one window is optimised in one pass with the lengths refined, from views made
+    of the initial parts' silhouettes: exactly the one-process optimisation."""
+    summary = _run(cluster, match, walks_db, settings, tmp_path / "result.json", chunk=FRAMES)
+    assert not summary["failed"] and "lengths" not in summary["stages"]
+    joints = summary["joints"]
+    for stage in ("initial", "consistent", "final"):
+        for pid, (frames, d) in _differences(single, joints, stage).items():
+            assert len(frames) == len(single.extra["stages"][stage][pid]["frames"]), (stage, pid)
+            assert d.max() < 1e-3, (stage, pid, d.max())
+    for pid, track in single.players.items():
+        assert np.allclose(joints.players[pid].extra["final"]["bone_lengths"], track.extra["final"]["bone_lengths"])
+
+
+def test_the_optimisation_reads_no_mask(match, walks_db, settings, tmp_path):
+    """The initial part keeps each camera-frame's silhouette: with the masks gone, eq. 4 fits the same poses."""
+    import shutil
+    from pathlib import Path
+
+    from addon.core.estimate.chunked import Window, initial_task, load_part, optimise_task, sequence_task
+
+    capture = tmp_path / "capture"
+    shutil.copytree(match, capture)
+    window = Window(1, 1, 40)
+    init_part, seq_part = str(tmp_path / "initial.npz"), str(tmp_path / "sequence.npz")
+    done = initial_task(str(capture), str(walks_db.path), [window], settings, [init_part])
+    assert not done.get("errors") and done["frames"] == 40
+    assert "error" not in sequence_task(str(capture), str(walks_db.path), 1, [init_part], settings, seq_part)
+    arrays, _meta = load_part(Path(init_part))
+    assert len(arrays["view0_frames"]) == len(arrays["frames"]) and len(arrays["view1_frames"]) > 0
+    with_masks = str(tmp_path / "with.npz")
+    assert "error" not in optimise_task(str(capture), str(walks_db.path), window, 0, [init_part], seq_part, settings,
+                                        with_masks)
+    shutil.rmtree(capture / "masks")
+    without = str(tmp_path / "without.npz")
+    done = optimise_task(str(capture), str(walks_db.path), window, 0, [init_part], seq_part, settings, without)
+    assert "error" not in done, done
+    a, b = load_part(Path(with_masks))[0], load_part(Path(without))[0]
+    assert len(a["frames"]) == len(arrays["frames"]) and np.array_equal(a["positions"], b["positions"])
+
+
+def test_views_from_a_part_equal_views_from_the_masks(match):
+    from addon.core.capture.format import Capture
+    from addon.core.estimate.chunked import pack_views, unpack_views
+    from addon.core.estimate.initial import observe
+    from addon.core.estimate.optimise import prepare_views
+
+    capture = Capture.open(match)
+    frames = np.arange(1, 61)
+    observations = observe(capture, [1, 2], range(1, 61))
+    parts = [pack_views(observations, 2, capture.cameras, frames[:25]),  # two windows' parts
+             pack_views(observations, 2, capture.cameras, frames[25:])]
+    seen = np.ones((len(frames), len(capture.cameras)), bool)
+    from_masks = prepare_views(capture, 2, frames, seen)
+    from_parts = prepare_views(capture, 2, frames, seen, observations=unpack_views(parts, 2, capture.cameras))
+    compared = 0
+    for row_a, row_b in zip(from_masks, from_parts):
+        for a, b in zip(row_a, row_b):
+            assert (a is None) == (b is None)
+            if a is not None:
+                for name in ("dt", "cells", "base_dirs", "shift_dirs"):
+                    assert np.array_equal(getattr(a, name), getattr(b, name)), name
+                assert (a.origin, a.size, a.scale) == (b.origin, b.size, b.scale)
+                compared += 1
+    assert compared > 100
+
+
+def test_lengths_windows_spread_over_the_track():
+    from addon.core.estimate.chunked import Window, lengths_windows
+
+    track = [Window(1, 1 + 100 * k, 100 * (k + 1)) for k in range(10)]
+    assert lengths_windows(track[:1], 1000) == []  # one window: its own optimisation refines the lengths
+    assert lengths_windows(track, 0) == []  # the sequence's robust lengths
+    assert lengths_windows(track, 100) == [track[4]] or lengths_windows(track, 100) == [track[5]]
+    picked = lengths_windows(track, 300)
+    assert len(picked) == 3 and picked[0].start > 1 and picked[-1].end < 1000  # spread, not the first three
+    assert lengths_windows(track, 5000) == track

@@ -1,19 +1,27 @@
-"""A whole match in chunks: one task is one player over one time window, resumable, on a Dask cluster.
+"""A whole match in chunks: tasks over time windows, resumable, on a Dask cluster.
 
-Three kinds of task, each writing its part atomically under ``RESULT.parts/`` keyed by a hash of its inputs and
+Four kinds of task, each writing its part atomically under ``RESULT.parts/`` keyed by a hash of its inputs and
 settings, so that a rerun skips what is done and a task retried on another worker (its worker died) writes the
 same file again, never a second copy:
 
-1. **initial** (player x window): eq. 1 and the triangulation on the window's frames. The window is read with a
+1. **initial** (window of ``initial_frames``, every player): eq. 1 and the triangulation on the window's frames,
+   each mask decoded once for all the players (as in one process), one part per player. The window is read with a
    halo of eq. 1's half window on both sides, so that every reported frame sees exactly the masks it sees in one
-   process: the merged initial stage equals the single-process one.
+   process: the merged initial stage equals the single-process one. Each part keeps the decoded silhouettes of its
+   frames too (each camera-frame's bit-packed crop and grid fit, :func:`pack_views`, a few hundred bytes for a
+   broadcast player), from which the optimisation makes its views: no mask is decoded twice.
 2. **sequence** (player): the sequence-level decisions, once per player over the whole track, from the initial
    parts: the global left/right labelling (the consistency stage's Viterbi over every candidate, as in one process)
-   and the player's bone lengths (:func:`.optimise.robust_lengths` over the consistent poses). Cheap: no masks.
-3. **optimise** (player x window), in two passes: first each window alone refines the bone lengths (as one
-   process refines them over the whole sequence); then eq. 4 on the window plus an overlap on both sides with the
-   lengths fixed to the first pass's frame-weighted mean, so that every window fits the same skeleton. A frame's
-   pose comes from the window it lies deepest in.
+   and the player's robust bone lengths (:func:`.optimise.robust_lengths` over the consistent poses). Cheap: no masks.
+3. **lengths** (a few windows per player, :func:`lengths_windows`): eq. 4 on up to ``lengths_frames`` of the
+   player's frames refines his bone lengths, as one process refines them over the whole sequence.
+4. **optimise** (player x window of ``chunk_frames``): eq. 4 on the window plus ``overlap`` frames on both sides with the lengths fixed
+   to the lengths windows' frame-weighted mean, so that every window fits the same skeleton. A frame's pose comes
+   from the window it lies deepest in. A player whose track is one window is fitted in one pass with the lengths
+   refined, which is the one-process optimisation itself.
+
+Each worker opens the database once (memory-mapped) and makes its matcher, pose prior and template once, for all
+the tasks it runs (:func:`_database`, keyed by the database's path).
 
 The merge writes ``result.json`` as the single-process run does, and names the frames a failed task left out
 (``missing``) with the reason. Nothing here imports Dask: :func:`run_chunked` takes any executor-like ``submit``,
@@ -25,7 +33,6 @@ import hashlib
 import io
 import json
 import os
-import resource
 import time
 import zlib
 from dataclasses import asdict, dataclass
@@ -94,11 +101,13 @@ def save_part(path: Path, arrays: dict, meta: dict) -> None:
     atomic.write_bytes(path, buffer.getvalue())
 
 
-def load_part(path: Path) -> tuple[dict, dict] | None:
-    """(arrays, meta), or None for a part that is missing or damaged (it is then computed again)."""
+def load_part(path: Path, fields=None) -> tuple[dict, dict] | None:
+    """(arrays, meta), or None for a part that is missing or damaged (it is then computed again). ``fields``: read
+    only the arrays it names (an npz reads each array on its own), e.g. no silhouette crops for the sequence task."""
     try:
         with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
+            arrays = {k: data[k] for k in data.files
+                      if fields is None or k in fields or k in ("__meta__", "__crc__")}
     except (OSError, ValueError, EOFError, zlib.error, KeyError):
         return None
     try:
@@ -112,63 +121,152 @@ def load_part(path: Path) -> tuple[dict, dict] | None:
 
 
 def _peak_rss_mb() -> float:
+    try:
+        import resource  # not on Windows: no peak memory there
+    except ImportError:
+        return 0.0
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kilobytes on Linux
 
 
 # -- the tasks ---------------------------------------------------------------------------------------------------- #
+# candidate_prior: E_DB of every candidate under every labelling, which the initial stage computes for its choice and
+# the consistency stage needs again (kept, as one process keeps it: the sequence task does not compute it again)
 _INITIAL_FIELDS = ("frames", "positions", "error", "entries", "shifts", "joints2d", "candidates", "candidate_error",
-                   "candidate_shifts", "candidate_entries", "flips")
+                   "candidate_shifts", "candidate_entries", "flips", "candidate_prior")
+# what the optimisation's views need of each camera-frame, kept in the initial part (``view<c>_<field>``) so that no
+# mask is decoded twice: the silhouette's crop (SilhouetteCrop, bit-packed) and its grid fit
+_VIEW_FIELDS = ("frames", "grid", "valid", "fit", "box", "bits", "offsets")
 
 
-def initial_task(capture_path: str, database: str, window: Window, settings: EstimateSettings, part: str) -> dict:
-    """Task 1: the initial stage of one player on one window (its halo read, not reported)."""
-    from .initial import database_fps
+def pack_views(observations: dict, player: int, cameras, frames) -> dict:
+    """The initial stage's decoded silhouettes of ``player`` (:func:`.initial.observe`'s Observations, with their
+    crops) over ``frames``, as arrays for its part: a few hundred bytes per broadcast camera-frame."""
+    out = {}
+    for c, cam in enumerate(cameras):
+        obs = observations[player, cam.name]
+        keep = [k for k in np.flatnonzero(np.isin(obs.frames, frames))
+                if obs.crops is not None and obs.crops[k] is not None]
+        crops = [obs.crops[k] for k in keep]
+        n = len(keep)
+        grid_bytes = (obs.query.grids.shape[1] * obs.query.grids.shape[2] + 7) // 8
+        out[f"view{c}_frames"] = obs.frames[keep].astype(np.int64)
+        out[f"view{c}_grid"] = (np.packbits(obs.query.grids[keep].reshape(n, -1), axis=1) if n
+                                else np.zeros((0, grid_bytes), np.uint8))
+        out[f"view{c}_valid"] = (np.packbits(obs.query.valid[keep].reshape(n, -1), axis=1) if n
+                                 else np.zeros((0, grid_bytes), np.uint8))
+        out[f"view{c}_fit"] = np.array([np.concatenate([obs.fits[k].origin, obs.fits[k].scale]) for k in keep],
+                                       dtype=np.float64).reshape(n, 4)
+        out[f"view{c}_box"] = np.array([tuple(x.bbox) + tuple(x.origin) + tuple(x.shape) + tuple(x.part) for x in crops],
+                                       dtype=np.int64).reshape(n, 12)
+        out[f"view{c}_bits"] = (np.concatenate([x.packed for x in crops]) if n else np.zeros(0, np.uint8)).astype(np.uint8)
+        out[f"view{c}_offsets"] = np.concatenate([[0], np.cumsum([len(x.packed) for x in crops])]).astype(np.int64)
+    return out
+
+
+def unpack_views(parts: list[dict], player: int, cameras) -> dict:
+    """{(player, camera): Observations} from the arrays of :func:`pack_views` of some initial parts: what
+    :func:`.optimise.prepare_views` makes its views from (the same views as from the masks)."""
+    from ..database.silhouette import GRID_H, GRID_W, GridFit
+    from .initial import Observations
+    from .matching import Query
+    from .optimise import SilhouetteCrop
+
+    out = {}
+    for c, cam in enumerate(cameras):
+        frames, grids, valid, fits, crops = [], [], [], [], []
+        for a in parts:
+            if f"view{c}_frames" not in a:
+                continue
+            n = len(a[f"view{c}_frames"])
+            frames.append(a[f"view{c}_frames"])
+            grids.append(np.unpackbits(a[f"view{c}_grid"], axis=1, count=GRID_H * GRID_W).reshape(n, GRID_H, GRID_W)
+                         .astype(bool))
+            valid.append(np.unpackbits(a[f"view{c}_valid"], axis=1, count=GRID_H * GRID_W).reshape(n, GRID_H, GRID_W)
+                         .astype(bool))
+            off = a[f"view{c}_offsets"]
+            for k in range(n):
+                fit, box = a[f"view{c}_fit"][k], [int(v) for v in a[f"view{c}_box"][k]]
+                fits.append(GridFit(fit[:2].copy(), fit[2:].copy()))
+                crops.append(SilhouetteCrop(tuple(box[0:4]), tuple(box[4:6]), tuple(box[6:8]), tuple(box[8:12]),
+                                            a[f"view{c}_bits"][off[k]:off[k + 1]]))
+        if not frames:
+            continue
+        g = np.concatenate(grids)
+        v = np.concatenate(valid)
+        out[player, cam.name] = Observations(cam, np.concatenate(frames), Query(g, v, v.any(axis=(1, 2))), fits,
+                                             np.zeros(len(fits)), crops)
+    return out
+
+
+def initial_task(capture_path: str, database: str, windows: list[Window], settings: EstimateSettings,
+                 parts: list[str]) -> dict:
+    """Task 1: the initial stage of some players (``windows``, one per player, all over the same frames) on one
+    time window, its halo read, not reported; each player's part at its path in ``parts``. The masks are decoded
+    once for all of them, as one process decodes them; each part keeps the player's decoded silhouettes of its
+    fitted frames too, for the optimisation (:func:`pack_views`)."""
+    from .initial import database_fps, observe
     from .matching import frame_ratio, window_offsets
     from .pipeline import run_initial
 
-    path = Path(part)
-    if load_part(path) is not None:
-        return {"part": part, "skipped": True}
+    todo = [(w, p) for w, p in zip(windows, parts) if load_part(Path(p), fields=()) is None]
+    if not todo:
+        return {"parts": parts, "kind": "initial", "skipped": True}
     started = time.perf_counter()
+    start, end = todo[0][0].start, todo[0][0].end
+    players = [w.player for w, _p in todo]
     try:
         capture = Capture.open(capture_path, check=False)  # a missing mask fails this window, not the match
         db = _database(database)
         ratio = frame_ratio(capture.fps, database_fps(db), settings.window)
         halo = int(np.abs(window_offsets(settings.window, ratio)).max())
-        lo, hi = max(capture.frame_start, window.start - halo), min(capture.frame_end, window.end + halo)
+        lo, hi = max(capture.frame_start, start - halo), min(capture.frame_end, end + halo)
         view = Capture(capture.root, capture.fps, lo, hi, capture.cameras, capture.players, capture.extra)
-        init = run_initial(view, db, window.player, settings, matcher=_matcher(db), prior=_prior(db))
+        observations = observe(view, players)
     except SpacetimeError as exc:
-        return {"part": part, "error": f"player {window.player} frames {window.start}-{window.end}: {exc}"}
-    keep = (init.frames >= window.start) & (init.frames <= window.end)
-    arrays = {}
-    for name in _INITIAL_FIELDS:
-        value = getattr(init, name)
-        if value is not None:
-            arrays[name] = np.asarray(value)[keep]
-    save_part(path, arrays, {"kind": "initial", "window": asdict(window), "cameras": init.cameras,
-                             "seconds": round(time.perf_counter() - started, 3)})
-    return {"part": part, "seconds": time.perf_counter() - started, "frames": int(keep.sum()), "rss_mb": _peak_rss_mb()}
+        return {"parts": parts, "kind": "initial", "errors": [f"player {p} frames {start}-{end}: {exc}" for p in players]}
+    shared = (time.perf_counter() - started) / len(todo)  # the masks' decode, shared by the players
+    frames, errors = 0, []
+    for window, part in todo:
+        begun = time.perf_counter()
+        try:
+            init = run_initial(view, db, window.player, settings, observations, matcher=_matcher(db), prior=_prior(db))
+        except SpacetimeError as exc:
+            errors.append(f"player {window.player} frames {start}-{end}: {exc}")
+            continue
+        keep = (init.frames >= start) & (init.frames <= end)
+        arrays = {}
+        for name in _INITIAL_FIELDS:
+            value = getattr(init, name)
+            if value is not None:
+                arrays[name] = np.asarray(value)[keep]
+        arrays.update(pack_views(observations, window.player, view.cameras, init.frames[keep]))
+        save_part(Path(part), arrays, {"kind": "initial", "window": asdict(window), "cameras": init.cameras,
+                                       "seconds": round(shared + time.perf_counter() - begun, 3)})
+        frames += int(keep.sum())
+    return {"parts": parts, "kind": "initial", "seconds": time.perf_counter() - started, "frames": frames,
+            "read_frames": (hi - lo + 1) * len(todo), "errors": errors, **_memory()}
 
 
-def merged_initial(parts: list[str], player: int):
-    """The InitialResult of a whole track from its window parts (in frame order)."""
+def merged_initial(parts: list[str], player: int, views: bool = False):
+    """The InitialResult of a whole track from its window parts (in frame order); with ``views``, (that result,
+    the parts' arrays) for :func:`unpack_views`."""
     from .initial import InitialResult
     from ..skeleton import FIT_SKELETON
 
-    loaded = [load_part(Path(p)) for p in parts]
+    fields = None if views else _INITIAL_FIELDS
+    loaded = [load_part(Path(p), fields=fields) for p in parts]
     loaded = [x for x in loaded if x is not None and len(x[0].get("frames", []))]
     if not loaded:
-        return None
+        return (None, []) if views else None
     loaded.sort(key=lambda x: int(x[0]["frames"][0]))
-    cat = {name: np.concatenate([a[name] for a, _m in loaded]) for name in loaded[0][0]}
+    cat = {name: np.concatenate([a[name] for a, _m in loaded]) for name in _INITIAL_FIELDS if name in loaded[0][0]}
     init = InitialResult(str(player), cat["frames"], cat["positions"], FIT_SKELETON.inverse(cat["positions"]),
                          cat["error"], list(loaded[0][1]["cameras"]), cat["entries"], cat["shifts"], cat["joints2d"])
-    for name in ("candidates", "candidate_error", "candidate_shifts", "candidate_entries", "flips"):
+    for name in ("candidates", "candidate_error", "candidate_shifts", "candidate_entries", "flips", "candidate_prior"):
         if name in cat:
             setattr(init, name, cat[name])
     init.timings = {"initial_s": sum(m.get("seconds", 0.0) for _a, m in loaded)}
-    return init
+    return (init, [a for a, _m in loaded]) if views else init
 
 
 def sequence_task(capture_path: str, database: str, player: int, initial_parts: list[str],
@@ -176,18 +274,18 @@ def sequence_task(capture_path: str, database: str, player: int, initial_parts: 
     """Task 2: the player's global labelling (consistency over the whole track) and bone lengths."""
     from .optimise import robust_lengths
     from .pipeline import chosen_errors, chosen_shifts, run_consistency
-    from ..database.template import template_from_database
 
     path = Path(part)
-    if load_part(path) is not None:
-        return {"part": part, "skipped": True}
+    if load_part(path, fields=()) is not None:
+        return {"part": part, "kind": "sequence", "skipped": True}
     started = time.perf_counter()
     init = merged_initial(initial_parts, player)
     if init is None:
-        return {"part": part, "error": f"player {player} is not seen by two cameras in any frame: not fitted"}
+        return {"part": part, "kind": "sequence",
+                "error": f"player {player} is not seen by two cameras in any frame: not fitted"}
     capture = Capture.open(capture_path, check=False)
     db = _database(database)
-    cons = run_consistency(capture, init, settings, template_from_database(db), _prior(db))
+    cons = run_consistency(capture, init, settings, _template(db), _prior(db))
     errors = chosen_errors(init, cons)
     lengths = robust_lengths(cons.positions, errors)
     save_part(path, {"frames": cons.frames, "positions": cons.positions, "flips": cons.flips,
@@ -195,66 +293,81 @@ def sequence_task(capture_path: str, database: str, player: int, initial_parts: 
                      "shifts": chosen_shifts(init, cons), "errors": errors, "lengths": lengths},
               {"kind": "sequence", "player": player, "criterion": cons.criterion, "energies": cons.energies,
                "seconds": round(time.perf_counter() - started, 3)})
-    return {"part": part, "seconds": time.perf_counter() - started, "rss_mb": _peak_rss_mb()}
+    return {"part": part, "kind": "sequence", "seconds": time.perf_counter() - started, "frames": len(cons.frames),
+            **_memory()}
 
 
 def optimise_task(capture_path: str, database: str, window: Window, overlap: int, initial_parts: list[str],
                   sequence_part: str, settings: EstimateSettings, part: str,
-                  lengths_parts: list[str] | None = None) -> dict:
-    """Task 3: eq. 4 over one window of the player's consistent track, plus ``overlap`` frames each side.
+                  lengths_parts: list[str] | None = None, kind: str = "optimise") -> dict:
+    """Task 3: eq. 4 over one window of the player's consistent track, plus ``overlap`` frames each side, its
+    views made from the silhouettes its initial parts kept (no mask decoded again).
 
-    Two passes, as one process refines the bone lengths over the whole sequence: the first (``lengths_parts``
-    None) lets each window refine them; the second fixes them to the frame-weighted mean of the first pass's
-    windows, so that every window fits the same skeleton and the seams meet."""
+    The bone lengths: ``lengths_parts`` None refines them in the window (a player's only window, as one process
+    does over the whole sequence, or a window of the lengths pass); a list fixes them to the frame-weighted mean
+    of those parts' (the lengths pass), so that every window fits the same skeleton and the seams meet; an empty
+    list fixes them to the sequence task's robust lengths (eq. 4's start in one process)."""
     from .pipeline import run_optimise
 
     path = Path(part)
-    if load_part(path) is not None:
-        return {"part": part, "skipped": True}
+    if load_part(path, fields=()) is not None:
+        return {"part": part, "kind": kind, "skipped": True}
     started = time.perf_counter()
     seq = load_part(Path(sequence_part))
     if seq is None:
-        return {"part": part, "error": f"player {window.player} frames {window.start}-{window.end}: no sequence part"}
-    init = merged_initial(initial_parts, window.player)
+        return {"part": part, "kind": kind,
+                "error": f"player {window.player} frames {window.start}-{window.end}: no sequence part"}
+    init, init_arrays = merged_initial(initial_parts, window.player, views=True)
     arrays, _meta = seq
     frames = arrays["frames"]
     sel = (frames >= window.start - overlap) & (frames <= window.end + overlap)
     if init is None or not sel.any():  # nothing fitted within reach (its initial window failed: reported there)
-        save_part(path, {"frames": np.zeros(0, np.int64)}, {"kind": "optimise", "window": asdict(window)})
-        return {"part": part, "frames": 0}
+        save_part(path, {"frames": np.zeros(0, np.int64)}, {"kind": kind, "window": asdict(window)})
+        return {"part": part, "kind": kind, "frames": 0}
     from .initial import InitialResult
 
     # the initial parts given are only those the window reaches (its own and its neighbours'): select by frame
     isel = (init.frames >= window.start - overlap) & (init.frames <= window.end + overlap)
     if not np.array_equal(init.frames[isel], frames[sel]):
-        return {"part": part, "error": f"player {window.player} frames {window.start}-{window.end}: the initial "
-                                       f"parts and the sequence part disagree on the fitted frames"}
+        return {"part": part, "kind": kind,
+                "error": f"player {window.player} frames {window.start}-{window.end}: the initial "
+                         f"parts and the sequence part disagree on the fitted frames"}
     sub = InitialResult(init.player, init.frames[isel], init.positions[isel], init.angles[isel], init.error[isel],
                         init.cameras, init.entries[isel], init.shifts[isel], init.joints2d[isel])
     capture = Capture.open(capture_path, check=False)
     db = _database(database)
     lengths = None
-    if lengths_parts is not None:
-        first = [load_part(Path(p)) for p in lengths_parts]
+    if lengths_parts is not None and not lengths_parts:
+        lengths = arrays["lengths"]
+    elif lengths_parts is not None:
+        first = [load_part(Path(p), fields=("frames", "lengths")) for p in lengths_parts]
         first = [a for a, _m in (x for x in first if x is not None) if "lengths" in a and len(a["frames"])]
         if not first:
-            return {"part": part, "error": f"player {window.player} frames {window.start}-{window.end}: no window "
-                                           f"of the first pass was fitted"}
+            return {"part": part, "kind": kind, "error": f"player {window.player} frames {window.start}-{window.end}: "
+                                                         f"no window of the lengths pass was fitted"}
         weights = np.array([len(a["frames"]) for a in first], dtype=np.float64)
         lengths = (np.stack([a["lengths"] for a in first]) * weights[:, None]).sum(axis=0) / weights.sum()
+    observations = unpack_views(init_arrays, window.player, capture.cameras)
+    del init_arrays
     try:
         result = run_optimise(capture, db, window.player, sub, arrays["positions"][sel], settings, lengths=lengths,
-                              shifts=arrays["shifts"][sel], errors=arrays["errors"][sel])
+                              shifts=arrays["shifts"][sel], errors=arrays["errors"][sel], observations=observations)
     except SpacetimeError as exc:
-        return {"part": part, "error": f"player {window.player} frames {window.start}-{window.end}: {exc}"}
+        return {"part": part, "kind": kind, "error": f"player {window.player} frames {window.start}-{window.end}: {exc}"}
     save_part(path, {"frames": result.frames, "positions": result.positions, "E_s": result.silhouette_error,
                      "shifts": result.shifts, "lengths": result.lengths},
-              {"kind": "optimise", "window": asdict(window), "overlap": overlap, "energy_after": result.energy_after,
+              {"kind": kind, "window": asdict(window), "overlap": overlap, "energy_after": result.energy_after,
                "seconds": round(time.perf_counter() - started, 3)})
-    return {"part": part, "seconds": time.perf_counter() - started, "frames": int(sel.sum()), "rss_mb": _peak_rss_mb()}
+    return {"part": part, "kind": kind, "seconds": time.perf_counter() - started, "frames": int(sel.sum()),
+            **_memory()}
 
 
-# per worker process: the database, its matcher and prior are loaded once, not once per task
+def _memory() -> dict:
+    """The worker's process id and peak resident memory (MB; the database's pages it touched included)."""
+    return {"pid": os.getpid(), "rss_mb": _peak_rss_mb()}
+
+
+# per worker process: the database (memory-mapped), its matcher, prior and template are made once, not per task
 _CACHE: dict = {}
 
 
@@ -263,31 +376,74 @@ def _database(path: str):
 
     key = ("db", str(path))
     if key not in _CACHE:
-        _CACHE.clear()
+        _CACHE.clear()  # another database: the last one's matcher and prior go with it
         _CACHE[key] = PoseDatabase.load(path, verify=False)
+    return _CACHE[key]
+
+
+def _cached(kind: str, db, make):
+    key = (kind, str(db.path))
+    if key not in _CACHE:
+        _CACHE[key] = make(db)
     return _CACHE[key]
 
 
 def _matcher(db):
     from .matching import Matcher
 
-    return _CACHE.setdefault(("matcher", str(db.path)), Matcher(db))
+    return _cached("matcher", db, Matcher)
 
 
 def _prior(db):
     from .consistency import PosePrior
 
-    return _CACHE.setdefault(("prior", str(db.path)), PosePrior.from_database(db))
+    return _cached("prior", db, PosePrior.from_database)
+
+
+def _template(db):
+    from ..database.template import template_from_database
+
+    return _cached("template", db, template_from_database)
 
 
 # -- the driver ---------------------------------------------------------------------------------------------------- #
+# The optimisation in windows of 1000 frames (40 s at 25 fps) reaching 10 frames into each neighbour: the overlap
+# costs 2 %, and a 90-minute match still makes some 3,000 tasks for 512 cores. The bone lengths are refined on 5000
+# of a player's frames (5 windows spread over his track: 4 % of a match's optimisation; on the benchmark one window of
+# three left the fit 1-3 mm less accurate than all three), then fixed in every window. The initial stage in windows
+# of 100 frames with every player (1,350 tasks for a match; eq. 1's halo of 2 frames each side costs 4 %).
+DEFAULT_CHUNK_FRAMES = 1000
+DEFAULT_OVERLAP = 10
+DEFAULT_LENGTHS_FRAMES = 5000
+DEFAULT_INITIAL_FRAMES = 100
+
+
+def lengths_windows(windows: list[Window], lengths_frames: int) -> list[Window]:
+    """The windows of one player's track on which the lengths pass refines the bone lengths: as many as
+    ``lengths_frames`` holds (at least one), spread evenly over the track; none for a track of one window (its
+    only optimisation refines them, as one process does) or for ``lengths_frames`` 0 (the sequence's robust
+    lengths are kept)."""
+    if len(windows) <= 1 or lengths_frames <= 0:
+        return []
+    size = max(w.end - w.start + 1 for w in windows)
+    n = max(1, min(len(windows), lengths_frames // size))
+    picks = np.unique(np.round((np.arange(n) + 0.5) * len(windows) / n - 0.5).astype(int))
+    return [windows[k] for k in picks]
+
+
 def run_chunked(capture_path: Path, out: Path, database: Path, client, settings: EstimateSettings | None = None,
-                chunk_frames: int = 250, overlap: int = 20, progress=None) -> dict:
+                chunk_frames: int = DEFAULT_CHUNK_FRAMES, overlap: int = DEFAULT_OVERLAP, progress=None,
+                lengths_frames: int = DEFAULT_LENGTHS_FRAMES, initial_frames: int = DEFAULT_INITIAL_FRAMES) -> dict:
     """Fit the capture's players (``settings.players``; default: all) with every stage in tasks on a Dask client
     (or anything with ``submit`` and ``gather``).
 
-    Returns a summary (tasks done and skipped, seconds, peak memory per worker, missing frames). Writes
-    ``out`` like :func:`.pipeline.run` and keeps the parts under ``<out>.parts/`` for a rerun.
+    Returns a summary (tasks done and skipped, seconds, seconds and frames per kind of task, peak memory per
+    worker, missing frames). Writes ``out`` like :func:`.pipeline.run` and keeps the parts under ``<out>.parts/``
+    for a rerun. ``chunk_frames`` and ``overlap``: the optimisation's windows (per player). ``lengths_frames``: how
+    many of a player's frames the lengths pass refines the bone lengths on (:func:`lengths_windows`).
+    ``initial_frames``: the initial stage's windows (one task for all the players over that many frames, each mask
+    decoded once, as in one process), shorter than the optimisation's so that a match still makes enough tasks for
+    every core.
     """
     started = time.perf_counter()
     settings = (settings or EstimateSettings()).validate()
@@ -307,22 +463,25 @@ def run_chunked(capture_path: Path, out: Path, database: Path, client, settings:
     sdict, cw, odict = (asdict(settings.initial_settings()), asdict(settings.consistency_weights()),
                         asdict(settings.optimise_settings()))
     halo = settings.window  # generous: the fingerprint covers the masks the halo reads
-    init_parts, init_windows, futures = {}, {}, []
-    for w in windows:
+    init_parts, init_windows, futures, groups = {}, {}, [], {}
+    for w in plan_windows(capture, ids, initial_frames):  # the initial stage: one task per time window, all players
         frames = range(max(capture.frame_start, w.start - halo), min(capture.frame_end, w.end + halo) + 1)
-        key = _key("initial", asdict(w), sdict, db_print, capture_fingerprint(capture, frames))
+        key = _key("initial", asdict(w), sdict, db_print, capture_fingerprint(capture, frames), PART_FORMAT, "views",
+                   "prior")
         path = str(parts / f"initial-p{w.player}-f{w.start}-{key}.npz")
         init_parts.setdefault(w.player, []).append(path)
         init_windows.setdefault(w.player, []).append((w, path))
-        futures.append(client.submit(initial_task, str(capture_path), str(database), w, settings, path, pure=False,
-                                     key=f"initial-{key}"))
+        groups.setdefault((w.start, w.end), []).append((w, path))
+    for (start, _end), group in groups.items():
+        key = _key("initial-task", [Path(p).name for _w, p in group])
+        futures.append(client.submit(initial_task, str(capture_path), str(database), [w for w, _p in group], settings,
+                                     [p for _w, p in group], pure=False, key=f"initial-f{start}-{key}"))
     seq_futures, seq_parts = {}, {}
     for pid in ids:
         key = _key("sequence", pid, [Path(p).name for p in init_parts[pid]], settings.evidence, cw)
         path = str(parts / f"sequence-p{pid}-{key}.npz")
         seq_parts[pid] = path
-        deps = [f for f, w in zip(futures, windows) if w.player == pid]
-        seq_futures[pid] = client.submit(_after(sequence_task), deps, str(capture_path), str(database), pid,
+        seq_futures[pid] = client.submit(_after(sequence_task), futures, str(capture_path), str(database), pid,
                                          init_parts[pid], settings, path, pure=False, key=f"sequence-{key}")
 
     def near(w: Window, reach: int) -> list[str]:
@@ -330,30 +489,38 @@ def run_chunked(capture_path: Path, out: Path, database: Path, client, settings:
         whole track: a match's track does not fit in a worker)."""
         return [p for v, p in init_windows[w.player] if v.end >= w.start - reach and v.start <= w.end + reach]
 
-    first_futures, first_parts = {}, {}
-    for w in windows:  # pass 1: each window refines the bone lengths
-        key = _key("lengths", asdict(w), Path(seq_parts[w.player]).name, odict)
-        path = str(parts / f"lengths-p{w.player}-f{w.start}-{key}.npz")
-        first_parts.setdefault(w.player, []).append(path)
-        first_futures.setdefault(w.player, []).append(
-            client.submit(_after(optimise_task), [seq_futures[w.player]], str(capture_path), str(database), w, 0,
-                          near(w, 0), seq_parts[w.player], settings, path, pure=False, key=f"lengths-{key}"))
+    lengths_futures, lengths_parts = {}, {}
+    for pid in ids:  # the lengths pass: a few windows per player refine the bone lengths
+        own = [w for w in windows if w.player == pid]
+        for w in lengths_windows(own, lengths_frames):
+            key = _key("lengths", asdict(w), Path(seq_parts[pid]).name, odict)
+            path = str(parts / f"lengths-p{pid}-f{w.start}-{key}.npz")
+            lengths_parts.setdefault(pid, []).append(path)
+            lengths_futures.setdefault(pid, []).append(
+                client.submit(_after(optimise_task), [seq_futures[pid]], str(capture_path), str(database), w, 0,
+                              near(w, 0), seq_parts[pid], settings, path, None, "lengths", pure=False,
+                              key=f"lengths-{key}"))
     opt_futures, opt_parts = [], {}
-    for w in windows:  # pass 2: the sequence's lengths fixed, windows overlapping
+    for w in windows:  # eq. 4 in every window: one skeleton per player, windows overlapping
+        alone = sum(v.player == w.player for v in windows) == 1
+        fixed = None if alone else lengths_parts.get(w.player, [])
         key = _key("optimise", asdict(w), overlap, Path(seq_parts[w.player]).name, odict,
-                   [Path(p).name for p in first_parts[w.player]])
+                   "alone" if alone else [Path(p).name for p in fixed])
         path = str(parts / f"optimise-p{w.player}-f{w.start}-{key}.npz")
         opt_parts.setdefault(w.player, []).append((w, path))
-        opt_futures.append(client.submit(_after(optimise_task), first_futures[w.player], str(capture_path),
-                                         str(database), w, overlap, near(w, overlap), seq_parts[w.player], settings,
-                                         path, first_parts[w.player], pure=False, key=f"optimise-{key}"))
-    everything = futures + list(seq_futures.values()) + [f for fs in first_futures.values() for f in fs] + opt_futures
+        deps = lengths_futures.get(w.player) or [seq_futures[w.player]]
+        opt_futures.append(client.submit(_after(optimise_task), deps, str(capture_path), str(database), w, overlap,
+                                         near(w, overlap), seq_parts[w.player], settings, path, fixed, "optimise",
+                                         pure=False, key=f"optimise-{key}"))
+    everything = (futures + list(seq_futures.values()) + [f for fs in lengths_futures.values() for f in fs]
+                  + opt_futures)
     summaries = _wait(client, everything, progress)
-    errors = [s["error"] for s in summaries if s and s.get("error")]
+    merging = time.perf_counter()
+    errors = [s["error"] for s in summaries if s and s.get("error")] + [e for s in summaries if s for e in s.get("errors", [])]
     joints, missing = merge(capture, ids, init_parts, seq_parts, opt_parts, overlap, settings, database, errors)
-    for pid in ids:  # windows whose initial stage failed (a missing or damaged mask) are not in any track
+    for pid in ids:  # initial windows that failed (a missing or damaged mask) are not in any track
         for w, path in init_windows[pid]:
-            if load_part(Path(path)) is None:
+            if load_part(Path(path), fields=()) is None:
                 reason = next((e for e in errors if e.startswith(f"player {pid} frames {w.start}-")), "task failed")
                 missing.append({"player": str(pid), "frames": [w.start, w.end], "reason": reason})
     if not joints.players:
@@ -361,16 +528,29 @@ def run_chunked(capture_path: Path, out: Path, database: Path, client, settings:
     seconds = time.perf_counter() - started
     joints.extra["timings"] = {"total_s": round(seconds, 3)}
     joints.extra["chunks"] = {"windows": len(windows), "chunk_frames": chunk_frames, "overlap": overlap,
-                              "parts": str(parts)}
+                              "lengths_frames": lengths_frames, "initial_frames": initial_frames, "parts": str(parts)}
     if missing:
         joints.extra["missing"] = missing
     from ..results.joints import write_joints
 
     write_joints(out, joints)
-    done = [s for s in summaries if s and not s.get("skipped") and not s.get("error")]
+    done = [s for s in summaries if s and not s.get("skipped") and not s.get("error") and "seconds" in s]
+    stages = {}
+    for s in done:
+        row = stages.setdefault(s.get("kind", "?"), {"tasks": 0, "seconds": 0.0, "frames": 0, "read_frames": 0})
+        row["tasks"] += 1
+        row["seconds"] += s.get("seconds", 0.0)
+        row["frames"] += s.get("frames", 0)
+        row["read_frames"] += s.get("read_frames", s.get("frames", 0))
+    workers = {}
+    for s in done:
+        if "pid" in s:
+            workers[s["pid"]] = max(workers.get(s["pid"], 0.0), s.get("rss_mb", 0.0))
     return {"tasks": len(everything), "computed": len(done), "skipped": sum(bool(s and s.get("skipped")) for s in summaries),
             "failed": errors, "seconds": seconds, "task_seconds": sum(s.get("seconds", 0.0) for s in done),
-            "peak_rss_mb": max([s.get("rss_mb", 0.0) for s in done] + [0.0]), "joints": joints, "missing": missing}
+            "stages": stages, "merge_seconds": time.perf_counter() - merging,
+            "peak_rss_mb": max([s.get("rss_mb", 0.0) for s in done] + [0.0]), "worker_peak_rss_mb": workers,
+            "joints": joints, "missing": missing}
 
 
 def _after(function):
