@@ -55,13 +55,13 @@ def candidate_name(candidate: dict) -> str:
 
 
 def candidate_key(candidate: dict) -> str:
-    """The candidate's name and every setting it runs with: a cached result of other defaults is not reused."""
+    """Every setting the candidate runs with: the same settings reuse a result whatever option named them, and a
+    cached result of other defaults is not reused."""
     from dataclasses import asdict
 
     from addon.core.estimate.settings import EstimateSettings
 
-    return candidate_name(candidate) + " | " + json.dumps(asdict(replace(EstimateSettings(), **candidate)),
-                                                         sort_keys=True, default=str)
+    return json.dumps(asdict(replace(EstimateSettings(), **candidate)), sort_keys=True, default=str)
 
 
 def estimate_candidates(plan: dict, candidates: list[dict], cache: dict, log=print) -> dict:

@@ -71,3 +71,24 @@ def test_cached_held_out_database_drops_exactly_the_subject(subject):
     dropped = np.isin(src_clip, sorted(own | donors))
     assert dropped.any()
     assert len(a) == int((~dropped).sum())
+
+
+def test_a_setting_is_chosen_on_the_other_subjects_and_scored_on_the_held_out_one():
+    """bench.heldout_choice: each fold picks the candidate best on the other subjects, so a candidate that is best
+    in-sample only because of one subject is not chosen for that subject, and the held-out score says so."""
+    from bench.heldout_choice import cross_validate, parse_option
+    from addon.core.estimate.settings import EstimateSettings
+
+    def row(subject, rr):
+        return {"subject": subject, "cameras": 3, "rr_mm": rr, "world_mm": rr, "flips_arms": 0.0, "flips_legs": 0.0}
+
+    # "a" is better on subjects 01 and 03 by 1 mm; "b" is much better on 05 alone, enough to win the in-sample mean
+    results = {"a": {"c01": row("01", 50.0), "c03": row("03", 60.0), "c05": row("05", 100.0)},
+               "b": {"c01": row("01", 51.0), "c03": row("03", 61.0), "c05": row("05", 80.0)}}
+    assert np.mean([r["rr_mm"] for r in results["b"].values()]) < np.mean([r["rr_mm"] for r in results["a"].values()])
+    cv = cross_validate(results)
+    assert {s: f["chosen"] for s, f in cv["folds"].items()} == {"01": "b", "03": "b", "05": "a"}
+    assert cv["held_out_rr_mm"] == pytest.approx((51.0 + 61.0 + 100.0) / 3)  # worse than either candidate's mean
+    assert parse_option("body_width=0,1.5", EstimateSettings) == ("body_width", [0.0, 1.5])
+    with pytest.raises(SystemExit):
+        parse_option("no_such_field=1", EstimateSettings)
