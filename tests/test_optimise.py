@@ -213,7 +213,7 @@ def mpjpe_mm(a: np.ndarray, b: np.ndarray) -> float:
 
 def test_the_optimisation_returns_to_the_known_pose_from_a_perturbed_start(known):
     """Five bones of every frame turned 15 degrees off the truth (about 40 mm MPJPE) come back to within 15 mm
-    (measured: 8 mm) in the default six iterations, with the cameras' shifts left near zero."""
+    (measured: 8 mm at six iterations) in the default iterations, with the cameras' shifts left near zero."""
     truth, views, prior = known
     angles = FIT_SKELETON.inverse(truth)
     for joint, axis, sign in PERTURBED:

@@ -91,7 +91,10 @@ class OptimiseSettings:
     w_rot: float = 2.0
     w_p: float = 1.0
     w_l: float = 20.0
-    iterations: int = 6  # Levenberg-Marquardt iterations over the whole sequence (converged by then, measured)
+    # Levenberg-Marquardt iterations over the whole sequence at most (it stops earlier when no step lowers eq. 4).
+    # Chosen by leave-one-subject-out over the held-out suite (bench.heldout_choice --option iterations=6,10,15):
+    # 15 on every fold, 86.6 mm held out against 87.8 for 10 and 89.9 for 6, which had not converged.
+    iterations: int = 15
     lengths: bool = True  # refine the shared bone lengths
     length_start: str = "median"  # "median": robust over the frames the cameras agree on; "mean": of every frame
     shifts: bool = True  # optimise the per-camera shifts
