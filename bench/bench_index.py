@@ -71,26 +71,6 @@ def queries(names: list[str], frames: int) -> list[Query]:
     return out
 
 
-def occlude(qs: list[Query], width: int = 8, seed: int = 0) -> list[Query]:
-    """The queries with a passing occluder: over a random half of each sequence's frames a band ``width`` cells
-    wide crosses the grid from left to right; its cells are possibly occluded and the silhouette there is hidden
-    (the development captures have a single player, so their own masks have no occlusion)."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for q in qs:
-        grids, valid = q.grids.copy(), q.valid.copy()
-        T, W = len(grids), grids.shape[2]
-        span = max(1, T // 2)
-        first = int(rng.integers(0, T - span + 1))
-        for j, t in enumerate(range(first, first + span)):
-            left = int(round(-width + (W + width) * (j + 0.5) / span))
-            band = slice(max(0, left), max(0, left + width))
-            grids[t, :, band] = False
-            valid[t, :, band] = False
-        out.append(Query(grids, valid, q.present & valid.reshape(T, -1).any(axis=1)))
-    return out
-
-
 class Timed:
     """Adds up the seconds spent in ``fn``; with ``window`` and ``views`` (a shortlists function) it also keeps,
     outside the timing, each call's :func:`unions`."""
@@ -264,6 +244,8 @@ def main():
         db = cut(db, args.cut, Path(tmp.name) / "cut.stpdb")
     qs = queries(args.captures.split(","), args.frames)
     if not args.clean:
+        from bench.devset import occlude
+
         qs = occlude(qs, args.occluder)
     n_frames = sum(int(q.present.sum()) for q in qs)
     occluded = np.mean([1 - q.valid[t].mean() for q in qs for t in np.flatnonzero(q.present)])

@@ -130,6 +130,29 @@ def energies(capture, db, player: int, result: dict) -> dict:
     return {"fit": fit_e, "truth": truth_e}
 
 
+def occlude(qs: list, width: int = 8, seed: int = 0) -> list:
+    """The matching queries (:class:`~addon.core.estimate.matching.Query`) with a passing occluder: over a random
+    half of each sequence's frames a band ``width`` cells wide (a silhouette is about 15) crosses the grid from left
+    to right; its cells are possibly occluded and the silhouette there is hidden (the development captures have a
+    single player, so their own masks have no occlusion). Shared by bench/bench_index.py and tests/test_index.py."""
+    from addon.core.estimate.matching import Query
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for q in qs:
+        grids, valid = q.grids.copy(), q.valid.copy()
+        T, W = len(grids), grids.shape[2]
+        span = max(1, T // 2)
+        first = int(rng.integers(0, T - span + 1))
+        for j, t in enumerate(range(first, first + span)):
+            left = int(round(-width + (W + width) * (j + 0.5) / span))
+            band = slice(max(0, left), max(0, left + width))
+            grids[t, :, band] = False
+            valid[t, :, band] = False
+        out.append(Query(grids, valid, q.present & valid.reshape(T, -1).any(axis=1)))
+    return out
+
+
 def run_dev(db, captures: list[Path], window: int = 5, stages=("initial", "consistency", "optimise"),
             single_frame: bool = True, floors: bool = True, log=print, settings=None, matcher=None) -> dict:
     """Per capture: scores of every stage (and the single-frame lookup), naive reference, coverage floors, timings."""

@@ -64,28 +64,11 @@ def exhaustive_top(large_db, queries):
     return top_entries(Matcher(large_db, exhaustive=True), queries)
 
 
-def occluded(queries, width: int = 10, seed: int = 0) -> list[Query]:
-    """The queries with a passing occluder: over a random half of each sequence's frames a band ``width`` cells wide
-    (a silhouette is about 15) crosses the grid from left to right; its cells are possibly occluded and hidden."""
-    rng = np.random.default_rng(seed)
-    out = []
-    for q in queries:
-        grids, valid = q.grids.copy(), q.valid.copy()
-        T, W = len(grids), grids.shape[2]
-        span = max(1, T // 2)
-        first = int(rng.integers(0, T - span + 1))
-        for j, t in enumerate(range(first, first + span)):
-            left = int(round(-width + (W + width) * (j + 0.5) / span))
-            band = slice(max(0, left), max(0, left + width))
-            grids[t, :, band] = False
-            valid[t, :, band] = False
-        out.append(Query(grids, valid, q.present & valid.reshape(T, -1).any(axis=1)))
-    return out
-
-
 @pytest.fixture(scope="module")
 def occluded_queries(queries):
-    return occluded(queries)
+    from bench.devset import occlude
+
+    return occlude(queries, width=10)
 
 
 @pytest.fixture(scope="module")
