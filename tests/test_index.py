@@ -15,7 +15,7 @@ from addon.core.database.format import save_database
 from addon.core.database.index import INDEX_ARRAYS, INDEX_MIN_ENTRIES, SilhouetteIndex, build_index
 from addon.core.database.silhouette import GRID_CELLS, GRID_H, GRID_W, pack, unpack
 from addon.core.estimate.initial import observe
-from addon.core.estimate.matching import Matcher, Query
+from addon.core.estimate.matching import Matcher
 from addon.core.skeleton import FIT_SKELETON
 
 TOP = 2  # what the initial stage keeps of eq. 1's ranking (its two hypotheses)
