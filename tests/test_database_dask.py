@@ -47,7 +47,7 @@ def test_a_build_on_dask_equals_the_one_process_build_and_resumes(tmp_path):
     seen = []
     steps = build_steps(_config(), out, progress=lambda done, total: seen.append(done), log=lambda _l: None,
                         scheduler="local:2")
-    while not seen:  # a clip's chunk is back (mostly the short one alone: the long one is still rendering)
+    while not seen:  # a clip's chunk is back: the build yields after each, even when both come back at once
         next(steps)
     steps.close()  # what Esc in the operator and Ctrl-C on the command line do
     assert not _spawned_workers(), "the LocalCluster's worker processes outlived the cancelled build"

@@ -365,6 +365,7 @@ def _render_on_dask(config, digest, clips, plan, todo, frames_of, finished, sche
                     raise DatabaseError(f"rendering {clips[i].name} on {scheduler} failed: {text}")
                 finished(i, future.result())
                 future.release()
+                yield  # after every clip, even when several came back at once: a cancel then keeps exactly those
             if futures:
                 time.sleep(0.2)
                 yield
