@@ -91,7 +91,10 @@ def estimate_candidates(plan: dict, candidates: list[dict], cache: dict, log=pri
             cache.setdefault(candidate_key(candidate), {})[entry[0]] = {
                 "subject": subject, "cameras": entry[4], "rr_mm": s["rr_mpjpe_mm"], "world_mm": s["mpjpe_mm"],
                 "flips_arms": s["flip_rate_arms"], "flips_legs": s["flip_rate_legs"],
-                "seconds": time.perf_counter() - started}
+                "seconds": time.perf_counter() - started,
+                # how the optimisation ran, per player: iterations done and eq. 4 per frame after each
+                "iterations": {p: r["optimise"].iterations for p, r in fitted.items()},
+                "energy_history": {p: r["optimise"].energies for p, r in fitted.items()}}
             log(f"{candidate_name(candidate)}: {entry[0]} {s['rr_mpjpe_mm']:.1f} mm")
             CACHE.write_text(json.dumps(cache, indent=1))
         del db, matcher

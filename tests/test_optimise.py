@@ -229,6 +229,26 @@ def test_the_optimisation_returns_to_the_known_pose_from_a_perturbed_start(known
     assert np.allclose(result.lengths, FIT_SKELETON.segment_lengths(truth)[0], atol=0.01)
 
 
+def test_the_iterations_stop_once_eq4_stops_falling(known):
+    """energy_history is eq. 4 per frame before the first iteration and after each kept one (falling, ending at
+    energy_after); stop_gain ends the run at the first iteration that gains less than that share."""
+    truth, views, prior = known
+    angles = FIT_SKELETON.inverse(truth)
+    for joint, axis, sign in PERTURBED:
+        angles.swing[:, FIT_JOINTS.index(joint), axis] += sign * np.radians(15.0)
+    start, shifts = FIT_SKELETON.forward(angles), np.zeros((len(KNOWN_FRAMES), 3, 2))
+    full = optimise(KNOWN_FRAMES, start, shifts, views, prior, OptimiseSettings(iterations=8))
+    history = np.array(full.extra()["energy_history"])
+    assert len(history) == full.iterations + 1 and full.iterations >= 4
+    assert np.all(np.diff(history) < 0) and history[-1] == pytest.approx(full.energy_after, rel=1e-4)
+    gains = -np.diff(history) / history[:-1]
+    threshold = float(np.sort(gains)[len(gains) // 2]) * 1.0001  # about half the iterations gain less than this
+    expected = int(np.argmax(gains < threshold)) + 1  # the first that does is the last run
+    stopped = optimise(KNOWN_FRAMES, start, shifts, views, prior, OptimiseSettings(iterations=8, stop_gain=threshold))
+    assert stopped.iterations == expected < full.iterations
+    assert np.allclose(stopped.energies, full.energies[:expected + 1])
+
+
 def test_the_temporal_residuals_square_to_the_temporal_energy(known):
     """The step's model of E_rot and E_p is the energy's own: one scaling to rates in time for both (E_rot at any
     frame rate; E_p reweighted, |m| ~ |m|^2 / max(|m0|, floor), at 25 fps, where a rate is a change per frame)."""

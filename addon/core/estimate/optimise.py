@@ -95,6 +95,9 @@ class OptimiseSettings:
     # Chosen by leave-one-subject-out over the held-out suite (bench.heldout_choice --option iterations=6,10,15):
     # 15 on every fold, 86.6 mm held out against 87.8 for 10 and 89.9 for 6, which had not converged.
     iterations: int = 15
+    # stop once an iteration lowers eq. 4 by less than this share of it (0: run all ``iterations``); a sequence
+    # that has converged then stops paying for iterations that move it by nothing
+    stop_gain: float = 0.0
     lengths: bool = True  # refine the shared bone lengths
     length_start: str = "median"  # "median": robust over the frames the cameras agree on; "mean": of every frame
     shifts: bool = True  # optimise the per-camera shifts
@@ -147,6 +150,7 @@ class OptimiseResult:
     silhouette_error: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (F,) E_s per frame, final
     iterations: int = 0
     body_width: float = 1.0  # the factor on the capsule radii eq. 6 used (OptimiseSettings.body_width)
+    energies: list = field(default_factory=list)  # eq. 4 per frame before the first iteration and after each
 
     def extra(self) -> dict:
         return {"energy_before": round(self.energy_before, 5), "energy_after": round(self.energy_after, 5),
@@ -154,7 +158,8 @@ class OptimiseResult:
                 "terms_before": self.terms_before, "terms_after": self.terms_after,
                 "bone_lengths": np.round(self.lengths, 4).tolist(), "seconds": round(self.seconds, 3),
                 "iterations": self.iterations, "shifts": np.round(self.shifts, 3).tolist(),
-                "body_width": round(self.body_width, 4)}
+                "body_width": round(self.body_width, 4),
+                "energy_history": [round(e, 6) for e in self.energies]}
 
 
 def prepare_views(capture: Capture, player: int, frames: np.ndarray, seen: np.ndarray, cell_stride: int = 3,
@@ -1148,6 +1153,7 @@ def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, view
     energy = energy_before
     damping = settings.damping
     done = 0
+    history = [energy / max(F, 1)]
     for _ in range(settings.iterations):
         normal = seq.normal_equations()  # the state only changes when a step is kept: one linearisation per iteration
         for _attempt in range(STEP_ATTEMPTS):
@@ -1161,8 +1167,11 @@ def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, view
         else:
             break  # no step lowers the energy: a minimum
         done += 1
+        history.append(energy / max(F, 1))
         if on_iteration:
             on_iteration(done)
+        if history[-2] - history[-1] < settings.stop_gain * history[-2]:
+            break  # converged: the next iterations would move the fit by next to nothing
     energy_after, terms_after = seq.energy(per_term=True)
     pose = problem.unpack(seq.states, seq.lengths)
     final = FIT_SKELETON.forward(pose)
@@ -1170,7 +1179,7 @@ def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, view
     out_shifts = np.where(seen[..., None], seq.shifts[None], 0.0)
     return OptimiseResult(np.asarray(frames), final, FIT_SKELETON.inverse(final), seq.lengths, out_shifts,
                           energy_before / max(F, 1), energy_after / max(F, 1), time.perf_counter() - started,
-                          terms_before, terms_after, e_s, done, width)
+                          terms_before, terms_after, e_s, done, width, history)
 
 
 def _body_width(settings: OptimiseSettings, views, positions: np.ndarray, camera_shifts: np.ndarray) -> float:

@@ -160,6 +160,8 @@ class EstimateSettings:
     w_l: float = _weight("optimise", "w_l", "w_l", "Eq. 4: bone length constancy (eq. 9)", 1.0)
     iterations: int = _field(Spec("Levenberg-Marquardt iterations of the optimisation over the whole sequence",
                                   "int", "optimise", "iterations", 0, 200, cli=True, panel="Iterations"))
+    stop_gain: float = _field(Spec("stop the iterations once one lowers eq. 4 by less than this share of it (0: "
+                                   "run them all)", "float", "optimise", "stop_gain", 0.0, 1.0))
     refine_lengths: bool = _field(Spec("refine the player's shared bone lengths", "bool", "optimise", "lengths"))
     length_start: str = _field(Spec("where the bone lengths start: the robust median over the frames the cameras "
                                     "agree on, or the mean of every frame", "choice", "optimise", "length_start",
