@@ -62,9 +62,10 @@ def _best_heading_errors(truth_rel: np.ndarray, cand_rel: np.ndarray) -> np.ndar
     return np.linalg.norm(turned - truth_rel[None], axis=-1).mean(axis=1)
 
 
-def coverage_floor(db, truth: np.ndarray, block: int = 20000) -> tuple[float, float]:
+def coverage_floor(db, truth: np.ndarray, block: int = 20000, per_frame: bool = False):
     """(mm, mm): mean over truth frames of the nearest database pose's pelvis-relative error, with the database's
-    own bone lengths and with the subject's (the truth's mean lengths on the database pose's angles)."""
+    own bone lengths and with the subject's (the truth's mean lengths on the database pose's angles); with
+    ``per_frame`` the two (F,) arrays of every frame's error (mm) instead of their means."""
     from addon.core.skeleton import FIT_SKELETON
 
     poses = db.angle_poses()
@@ -79,8 +80,26 @@ def coverage_floor(db, truth: np.ndarray, block: int = 20000) -> tuple[float, fl
             chunk = rel[start:start + block]
             for t, pose in enumerate(truth):
                 best[t] = min(best[t], _best_heading_errors(pose - pose[0], chunk).min())
-        out.append(float(best.mean() * 1000))
+        out.append(best * 1000 if per_frame else float(best.mean() * 1000))
     return out[0], out[1]
+
+
+def frame_errors_mm(gt, fitted: dict, ids) -> np.ndarray:
+    """Pelvis-relative error (mm, the 15 joints' mean, the pelvis counting 0) of the fit in every truth frame of
+    the players ``ids`` in order, NaN where the fit has no such frame: the truth's frame order of coverage_floor."""
+    out = []
+    for p in ids:
+        track, fit = gt.players[str(p)], fitted.get(str(p))
+        errors = np.full(len(track.frames), np.nan)
+        if fit is not None and len(fit.frames):
+            frames, positions = np.asarray(fit.frames), np.asarray(fit.positions)
+            at = np.clip(np.searchsorted(frames, track.frames), 0, len(frames) - 1)
+            has = frames[at] == np.asarray(track.frames)
+            truth = np.asarray(track.positions)[has]
+            mine = positions[at[has]]
+            errors[has] = np.linalg.norm((mine - mine[:, :1]) - (truth - truth[:, :1]), axis=-1).mean(axis=1) * 1000
+        out.append(errors)
+    return np.concatenate(out) if out else np.zeros(0)
 
 
 def calibration_floor(capture_path: Path) -> float | None:
@@ -190,7 +209,12 @@ def run_dev(db, captures: list[Path], window: int = 5, stages=("initial", "consi
         row["naive"] = naive_reference(path)
         if floors:
             truth = np.concatenate([gt.players[str(p)].positions for p in ids])
-            row["floor_db_lengths_mm"], row["floor_subject_lengths_mm"] = coverage_floor(db, truth)
+            floor_db, floor_subject = coverage_floor(db, truth, per_frame=True)
+            row["floor_db_lengths_mm"], row["floor_subject_lengths_mm"] = float(floor_db.mean()), float(floor_subject.mean())
+            if "optimise" in stages:  # issue 22, item 5: how often the fit goes below the nearest database pose
+                final = frame_errors_mm(gt, {p: r["optimise"] for p, r in full.items()}, ids)
+                fitted = np.isfinite(final)
+                row["below_floor_share"] = float(np.mean(final[fitted] < floor_db[fitted])) if fitted.any() else None
         row["calibration_floor_mm"] = calibration_floor(path)
         if "optimise" in stages:
             row["energy"] = energies(capture, db, ids[0], full[str(ids[0])])

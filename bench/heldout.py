@@ -241,6 +241,10 @@ def verdict(row: dict) -> dict:
     return {"target_rr_mm": target, "checks": checks, "pass": all(checks.values())}
 
 
+def _share(value) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
 def report(done: dict, wall: float | None) -> str:
     from addon.core import atomic
 
@@ -267,8 +271,9 @@ def report(done: dict, wall: float | None) -> str:
               f"with 2; arm and leg flip rates <= {TARGET_FLIPS:.0%}; world MPJPE <= calibration floor + "
               f"{TARGET_WORLD_OVER_FLOOR_MM:.0f} mm.", "",
               "| capture | subject | motion | cams | calibration | mask noise | frames | final pelvis-rel mm | world mm "
-              "(calib floor) | flips arms / legs | coverage floor mm (DB / subject lengths) | pass |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "(calib floor) | flips arms / legs | coverage floor mm (DB / subject lengths) | frames below the floor "
+              "| pass |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     n_pass = 0
     for subject, d in done.items():
         for name, r in d["captures"].items():
@@ -283,8 +288,16 @@ def report(done: dict, wall: float | None) -> str:
                 f"{f['rr_mpjpe_mm']:.1f} | {f['mpjpe_mm']:.1f} ({calib:.1f}) | "
                 f"{f['flip_rate_arms']:.3f} / {f['flip_rate_legs']:.3f} | "
                 f"{r['floor_db_lengths_mm']:.1f} / {r['floor_subject_lengths_mm']:.1f} | "
+                f"{_share(r.get('below_floor_share'))} | "
                 f"{'pass' if v['pass'] else 'FAIL (' + ', '.join(failed) + ')'} |")
     lines += ["", f"**{n_pass} of {n_caps} captures pass every target.**", ""]
+    below = [r["below_floor_share"] for d in done.values() for r in d["captures"].values()
+             if r.get("below_floor_share") is not None]
+    if below:
+        lines += ["Frames below the floor: the share of a capture's fitted frames whose final pelvis-relative error "
+                  "is under that of the database pose nearest the truth in that frame (database lengths, best "
+                  f"heading: a floor no lookup goes under). Over the captures: mean {np.mean(below):.2f}, "
+                  f"{sum(b > 0.5 for b in below)} of {len(below)} captures above half (issue 22, item 5).", ""]
     finals = [r["scores"]["final"] for d in done.values() for r in d["captures"].values()]
     if finals:
         lines += [f"Mean over the captures, final: pelvis-relative {np.mean([f['rr_mpjpe_mm'] for f in finals]):.1f} mm, "

@@ -92,3 +92,21 @@ def test_a_setting_is_chosen_on_the_other_subjects_and_scored_on_the_held_out_on
     assert parse_option("body_width=0,1.5", EstimateSettings) == ("body_width", [0.0, 1.5])
     with pytest.raises(SystemExit):
         parse_option("no_such_field=1", EstimateSettings)
+
+
+def test_frame_errors_follow_the_truths_frames_and_leave_unfitted_ones_out():
+    """bench.devset.frame_errors_mm: per truth frame the fit's pelvis-relative error in the metric's units (mm, the
+    15 joints' mean with the pelvis at 0), NaN where the fit has no frame; a translated copy of the truth scores 0."""
+    from addon.core.results.joints import JointsFile, PlayerTrack
+    from bench.devset import frame_errors_mm
+
+    rng = np.random.default_rng(3)
+    truth = rng.normal(size=(6, 15, 3))
+    gt = JointsFile({"1": PlayerTrack(np.arange(10, 16), truth)})
+    moved = truth[[0, 2, 3, 5]] + np.array([1.0, 2.0, 0.5])  # the whole pose moved: no pelvis-relative error
+    moved[1, 4] += np.array([0.0, 0.0, 0.15])  # frame 12: one joint 150 mm off, 10 mm over the 15 joints
+    fit = PlayerTrack(np.array([10, 12, 13, 15]), moved)
+    errors = frame_errors_mm(gt, {"1": fit}, [1])
+    assert errors.shape == (6,) and np.isnan(errors[[1, 4]]).all()
+    assert np.allclose(errors[[0, 3, 5]], 0.0, atol=1e-9) and errors[2] == pytest.approx(10.0)
+    assert np.isnan(frame_errors_mm(gt, {}, [1])).all()  # a player the fit lost: every frame unfitted
