@@ -26,9 +26,9 @@ synthetic occluder (:func:`occlude`, ``--occluder`` cells wide) crosses half of 
 of it in each setting's top-2, over all frames, the clean and the occluded ones. Times are per camera-frame on one
 thread (OPENBLAS_NUM_THREADS=1 and faiss.omp_set_num_threads(1), set here before numpy loads): candidate generation
 (the shortlists, the query's projection and its occlusion terms) and the whole ``candidates`` call, the faster of two
-runs; the build column is each faiss index's one-time construction (the own index is stored in the database).
-``--cut N`` runs on the database's first ~N entries (re-indexed) for development; ``--methods own`` skips faiss
-(which is then not needed). Writes ``bench/out/index.md``.
+runs after a warm-up pass; the build column is each faiss index's one-time construction (the own index is stored in
+the database). ``--cut N`` runs on the database's first ~N entries (re-indexed) for development; ``--methods own``
+skips faiss (which is then not needed). Writes ``bench/out/index.md``.
 """
 import argparse
 import os
@@ -279,7 +279,8 @@ def main():
     loads = [os.getloadavg()[0]]
 
     def measure(name, setting, build_s, shortlists, rerank=None):
-        run(matcher, qs[:1], args.window, shortlists, project, rerank)  # warm the memory map and caches
+        # a whole pass first: warms the memory map and caches, so that the first setting measured is not the slower
+        run(matcher, qs, args.window, shortlists, project, rerank)
         _found, t_gen, t_total = run(matcher, qs, args.window, shortlists, project, rerank)
         found, t_gen2, t_total2 = run(matcher, qs, args.window, shortlists, project, rerank)  # the faster of two
         t_gen, t_total = min(t_gen, t_gen2), min(t_total, t_total2)
@@ -293,7 +294,8 @@ def main():
 
     defaults = (own.probe, own.shortlist)
     rerank_default = Matcher._indexed_candidates.__defaults__[1]
-    for probe, shortlist in [defaults, (16, 768), (64, 768), (32, 384), (32, 1536)] if "own" in methods else []:
+    own_settings = [defaults, (16, 768), (32, 768), (64, 768), (24, 384), (24, 1536)]
+    for probe, shortlist in own_settings if "own" in methods else []:
         own.probe, own.shortlist = min(probe, len(own.centroids)), shortlist
         default = (f" (default; exact eq. 1 on the best {rerank_default} pre-ranked)"
                    if (probe, shortlist) == defaults else "")
@@ -304,7 +306,7 @@ def main():
         measure("own index (numpy)", "defaults without the occlusion term (occluded cells charged at the mean)",
                 "stored", own_shortlists)
         own.hidden = project[1]
-    for rerank in (128, 512) if "own" in methods else []:
+    for rerank in (128, 256, 512) if "own" in methods else []:
         measure("own index (numpy)", f"defaults, exact eq. 1 on the best {rerank} pre-ranked (not {rerank_default})",
                 "stored", own_shortlists, rerank=rerank)
     if "own" in methods:

@@ -110,6 +110,26 @@ def test_indexed_search_finds_the_exhaustive_top_two(large_db, walks_db, queries
     assert np.nanmedian(truth_cost) < 0.5 * np.nanmedian(some[np.isfinite(some)])
 
 
+def test_indexed_search_on_the_small_real_database(walks_db, queries, occluded_queries):
+    """The same recall on the real builder's small database (below the size threshold, so it stores no index: one is
+    built here from its silhouettes), clean and through the passing occluder, while a trivial answer fails it."""
+    assert walks_db.n_entries < INDEX_MIN_ENTRIES and SilhouetteIndex.of(walks_db) is None
+    exhaustive = Matcher(walks_db, exhaustive=True)
+    indexed = Matcher(walks_db)
+    indexed.index = SilhouetteIndex(build_index(np.asarray(walks_db.bits)))
+    assert indexed.index.probe < len(indexed.index.centroids)  # a part of the clusters is searched, not all
+    for qs in (queries, occluded_queries):
+        truth, truth_cost = top_entries(exhaustive, qs)
+        found, found_cost = top_entries(indexed, qs)
+        assert len(truth) >= 150 and (truth >= 0).all()
+        assert recall(truth, found) >= 0.99
+        assert (found_cost >= truth_cost - 1e-5).all()
+        rng = np.random.default_rng(2)
+        assert recall(truth, rng.integers(0, walks_db.n_entries, size=truth.shape)) < 0.05
+        # nor does one frame's answer repeated over the sequence
+        assert recall(truth, np.repeat(truth[len(truth) // 2][None], len(truth), axis=0)) < 0.2
+
+
 def test_a_scrambled_index_is_caught(large_db, queries, exhaustive_top):
     """The recall above fails for an index that points at the wrong entries."""
     matcher = Matcher(large_db)

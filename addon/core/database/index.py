@@ -89,20 +89,24 @@ class SilhouetteIndex:
     frame (``|B_O c|^2 ~ |H^T c|^2``, H of rank <= k) and both :meth:`shortlists` and :meth:`distances` take it off.
     """
 
-    def __init__(self, arrays: dict, probe: int = 32, shortlist: int = 768, pool: int = 4096):
+    def __init__(self, arrays: dict, probe: int = 24, shortlist: int = 768, pool: int = 4096):
         self.mean = np.asarray(arrays["index_mean"], np.float32)
         self.basis = np.asarray(arrays["index_basis"], np.float32)
         # (N, k) in cluster order. Stored float32 (databases built since) it is used as it is, memory-mapped; stored
         # float16 (databases built before) it is converted once here, which takes a second at the default size.
         stored = arrays["index_coords"]
         self._coords = np.asarray(stored, np.float32)  # a plain view of the memory map when float32
-        self._sq = np.empty(len(stored), np.float32)  # squared norms, made a cluster at a time when first probed
+        self._sq = np.empty(len(stored), np.float32)  # squared norms: 40 ms at the default size, once
+        for start in range(0, len(stored), 1 << 16):
+            x = self._coords[start:start + (1 << 16)]
+            self._sq[start:start + len(x)] = np.einsum("ij,ij->i", x, x)
         self.centroids = np.asarray(arrays["index_centroids"], np.float32)
-        self._ready = np.zeros(len(self.centroids), bool)
         self.order = np.asarray(arrays["index_order"], np.int64)
         self.offsets = np.asarray(arrays["index_offsets"], np.int64)
         self.position = np.array(arrays["index_position"], np.int32)  # a copy: tests scramble it
         self.centroid_sq = (self.centroids ** 2).sum(axis=1)
+        # 24 rather than 32 clusters find the same exhaustive top-2 at the default size (bench/out/index.md): what the
+        # shortlists miss, they miss by the PCA distance's ranking, not in the clusters left unprobed
         self.probe = min(probe, len(self.centroids))
         self.shortlist = shortlist
         self.pool = pool  # an occluded frame's survivors of the plain distance, re-scored with the occlusion term
@@ -118,13 +122,6 @@ class SilhouetteIndex:
     def sorted_coords(self) -> np.ndarray:
         """(N, k) float32 PCA coordinates in cluster order."""
         return np.asarray(self._coords)
-
-    def _norms(self, clusters: np.ndarray) -> None:
-        """Make the clusters' squared norms."""
-        for c in clusters[~self._ready[clusters]]:
-            x = self._coords[self.offsets[c]:self.offsets[c + 1]]
-            self._sq[self.offsets[c]:self.offsets[c + 1]] = np.einsum("ij,ij->i", x, x)
-            self._ready[c] = True
 
     def project(self, grids: np.ndarray, valid: np.ndarray) -> np.ndarray:
         """(T, k) PCA coordinates of query silhouettes; occluded cells take the database mean."""
@@ -181,7 +178,6 @@ class SilhouetteIndex:
             if hidden[t] is not None:
                 d_centroid[n] -= np.einsum("ij,ij->i", *(2 * [self.centroids @ hidden[t]]))
         nearest = np.sort(np.argpartition(d_centroid, self.probe - 1, axis=1)[:, :self.probe], axis=1)
-        self._norms(np.unique(nearest))
         sizes = self.offsets[nearest + 1] - self.offsets[nearest]  # (F, probe)
         ends = np.cumsum(sizes, axis=1)
         starts = ends - sizes
@@ -207,8 +203,7 @@ class SilhouetteIndex:
             d = dist[n, :ends[n, -1]]
             if hidden[t] is not None:  # the best pool by the plain distance, re-scored with the occlusion term
                 cols = _smallest(d, self.pool)
-                h = self._coords[self._positions(nearest[n], starts[n], ends[n], cols)] @ hidden[t]
-                d = d[cols] - np.einsum("ij,ij->i", h, h)
+                d = self._plain_or_hidden(zf[n], self._positions(nearest[n], starts[n], ends[n], cols), hidden[t])
             else:
                 cols = np.arange(len(d))
             keep = _smallest(d, self.shortlist)
@@ -227,13 +222,18 @@ class SilhouetteIndex:
         its occlusion term ``hidden`` (:meth:`hidden`); the constant is ``offset`` (:meth:`offset`), else |z|^2."""
         pos = self.position[entries]
         safe = np.maximum(pos, 0)
-        c = self._coords[safe]
-        d = np.einsum("...k,...k->...", c, c - 2.0 * z)
-        if hidden is not None and hidden.shape[1]:
-            h = c @ hidden
-            d -= np.einsum("...k,...k->...", h, h)
+        d = self._plain_or_hidden(z, safe.ravel(), hidden).reshape(pos.shape)
         d += float(z @ z) if offset is None else offset
         return np.where(pos >= 0, d, np.inf)
+
+    def _plain_or_hidden(self, z: np.ndarray, positions: np.ndarray, hidden: np.ndarray | None) -> np.ndarray:
+        """|c|^2 - 2 z.c - |H^T c|^2 of the entries at ``positions`` (cluster order, (n,)): one gather of their
+        coordinates and one product with [-2 z | H]."""
+        c = np.take(self._coords, positions, axis=0)
+        if hidden is None or not hidden.shape[1]:
+            return self._sq[positions] + c @ (-2.0 * z)
+        p = c @ np.concatenate([-2.0 * z[:, None], hidden], axis=1).astype(np.float32)
+        return self._sq[positions] + p[:, 0] - np.einsum("ij,ij->i", p[:, 1:], p[:, 1:])
 
 
 def _smallest(d: np.ndarray, k: int) -> np.ndarray:

@@ -208,7 +208,7 @@ class Matcher:
         return entries + k * self.db.n_views, ok
 
     def _indexed_candidates(self, query: Query, window: int, count: int, frame_ratio: float, frame_block: int = 16,
-                            rerank: int = 256, union: bool = True, neighbour_shortlist: int = 768,
+                            rerank: int = 192, union: bool = True, neighbour_shortlist: int = 768,
                             pre_span: int = 3):
         """Eq. 1 over the index's survivors (see :mod:`.index`).
 
