@@ -300,7 +300,7 @@ def _estimate_on_dask(args, database, settings) -> int:
             print(f"Dask dashboard: {client.dashboard_link}", file=sys.stderr)
         summary = run_chunked(Path(args.capture), Path(args.out), database, client, settings, args.chunk_frames,
                               args.overlap, progress=TextProgress("tasks"), lengths_frames=args.lengths_frames,
-                              initial_frames=args.initial_frames)
+                              initial_frames=args.initial_frames, read_back=False)  # a match's is tens of GB
     finally:
         cluster = getattr(client, "cluster", None)
         client.close()
@@ -308,7 +308,7 @@ def _estimate_on_dask(args, database, settings) -> int:
             cluster.close()
     for line in summary["failed"]:
         print(f"warning: {line}", file=sys.stderr)
-    fitted = {pid: len(t.frames) for pid, t in summary["joints"].players.items()}
+    fitted = summary["fitted_frames"]
     print(f"wrote {args.out}: " + ", ".join(f"player {p}: {n} frames" for p, n in fitted.items())
           + f" in {summary['seconds']:.1f} s ({summary['computed']} tasks computed, {summary['skipped']} already done, "
             f"{len(summary['failed'])} failed; peak worker memory {summary['peak_rss_mb']:.0f} MB)")

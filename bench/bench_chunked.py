@@ -106,11 +106,9 @@ def _setup_seconds(module: str, database: str) -> float:
     return time.perf_counter() - started
 
 
-def _long_sequence(module: str, capture: str, database: str, parts: list, frames: int, out: str) -> dict:
-    """The sequence task of one player over a track of ``frames`` frames: his initial parts of the bench capture
-    repeated one after the other (frame numbers moved on), in this worker; its seconds and the worker's peak RSS."""
-    import resource
-
+def _tile(module: str, parts: list, frames: int, out: str) -> list:
+    """One player's initial parts of the bench capture repeated one after the other (frame numbers moved on) into a
+    track of at least ``frames`` frames, written under ``out``: [(first frame, last frame, path)] in frame order."""
     mod = importlib.import_module(module)
     loaded = [mod.load_part(Path(p)) for p in parts]
     loaded = sorted((x for x in loaded if x is not None), key=lambda x: int(x[0]["frames"][0]))
@@ -121,18 +119,48 @@ def _long_sequence(module: str, capture: str, database: str, parts: list, frames
             moved = dict(arrays, frames=arrays["frames"] + k * span)
             path = Path(out) / f"tile-{k}-{n}.npz"
             mod.save_part(path, moved, meta)
-            tiled.append(str(path))
+            tiled.append((int(moved["frames"][0]), int(moved["frames"][-1]), str(path)))
         k += 1
-    seq = Path(out) / "sequence.npz"
+    return tiled
+
+
+def _long_sequence(module: str, capture: str, database: str, tiled: list, out: str, block=None,
+                   overlap: int = 0) -> dict:
+    """The sequence task of one player over his tiled track (:func:`_tile`), whole (``block`` None) or over one
+    block of it, in this worker: its seconds, the worker's peak RSS after it, and its part's path."""
+    import resource
+
+    from addon.core.estimate.settings import EstimateSettings
+
+    mod = importlib.import_module(module)
+    lo, hi = (block if block is not None else (tiled[0][0], tiled[-1][1]))
+    reads = [p for a, b, p in tiled if b >= lo - overlap and a <= hi + overlap]
+    player = int(mod.load_part(Path(tiled[0][2]), fields=())[1]["window"]["player"])
+    seq = Path(out) / (f"sequence-{lo}.npz" if block is not None else "sequence.npz")
     started = time.perf_counter()
-    done = mod.sequence_task(capture, database, int(loaded[0][1]["window"]["player"]), tiled,
-                             __import__("addon.core.estimate.settings", fromlist=["x"]).EstimateSettings(), str(seq))
+    if block is None:
+        done = mod.sequence_task(capture, database, player, reads, EstimateSettings(), str(seq))
+    else:
+        done = mod.sequence_task(capture, database, player, reads, EstimateSettings(), str(seq), tuple(block), overlap)
     seconds = time.perf_counter() - started
     n = len(mod.load_part(seq)[0]["frames"])
-    for path in tiled:
-        Path(path).unlink()
-    return {"frames": n, "seconds": seconds, "error": done.get("error"),
-            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+    return {"frames": n, "read_frames": done.get("read_frames", n), "seconds": seconds, "error": done.get("error"),
+            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, "part": str(seq)}
+
+
+def _agreement(module: str, whole: str, blocks: list) -> dict:
+    """The blocks' sequence against the whole track's: frames whose combination and labelling differ, and the
+    largest joint distance (mm)."""
+    mod = importlib.import_module(module)
+    a = mod.load_part(Path(whole))[0]
+    b = mod.load_sequence(blocks)[0]
+    same_frames = bool(np.array_equal(a["frames"], b["frames"]))
+    if not same_frames:
+        return {"same_frames": False}
+    differ = (a["chosen"] != b["chosen"]) | (a["flips"] != b["flips"]).any(axis=1)
+    return {"same_frames": True, "frames": int(len(a["frames"])), "differing_frames": int(differ.sum()),
+            "max_mm": round(float(np.linalg.norm(a["positions"] - b["positions"], axis=-1).max() * 1e3), 3),
+            "lengths_mm": round(float(np.abs(mod.sequence_lengths(a) - mod.sequence_lengths(b)).max() * 1e3), 3)}
 
 
 def _cluster(workers: int):
@@ -188,7 +216,7 @@ def stages_from_parts(parts: Path, frame_start: int, frame_end: int, halo: int) 
         row["frames"] += n
         w = meta.get("window")
         row["read_frames"] += (min(frame_end, w["end"] + halo) - max(frame_start, w["start"] - halo) + 1
-                               if kind == "initial" and w else n)
+                               if kind == "initial" and w else int(meta.get("read_frames", n)))
     return out
 
 
@@ -212,7 +240,9 @@ def project(rates: dict, settings: dict, cores: int) -> dict:
         initial = (MATCH_PLAYERS * windows, rates["initial"] * (C + 2 * halo))
     stages = {
         "initial": initial,
-        "sequence": (MATCH_PLAYERS, rates.get("sequence_match_s") or rates["sequence"] * MATCH_FRAMES),
+        "sequence": ((MATCH_PLAYERS * math.ceil(MATCH_FRAMES / settings["sequence_frames"]), rates["sequence_block_s"])
+                     if settings.get("sequence_frames") and rates.get("sequence_block_s") else
+                     (MATCH_PLAYERS, rates.get("sequence_match_s") or rates["sequence"] * MATCH_FRAMES)),
         "lengths": (MATCH_PLAYERS * lengths_windows, rates["lengths"] * C),
         "optimise": (MATCH_PLAYERS * windows, rates["optimise"] * (C + 2 * O)),
     }
@@ -249,6 +279,8 @@ def main(argv=None) -> int:
                              "initial parts repeated) for its rate and memory at a match's length (none: skip)")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "out" / "chunked")
     parser.add_argument("--no-copy", action="store_true", help="do not copy the report to bench/out/chunked.md")
+    parser.add_argument("--no-energies", action="store_true",
+                        help="skip eq. 4's comparison per window (bench.bench_chunked_energy)")
     args = parser.parse_args(argv)
     global np
     import numpy as np
@@ -320,7 +352,7 @@ def main(argv=None) -> int:
         rows[workers] = {"seconds": round(seconds, 1), "player_frames": fitted,
                          "player_frames_per_s": round(fitted / seconds, 2), "tasks": summary["tasks"],
                          "task_seconds": round(summary["task_seconds"], 1),
-                         "merge_seconds": round(summary.get("merge_seconds", float("nan")), 2),
+                         "merge_seconds": round(summary.get("merge_seconds", float("nan")), 4),
                          "overhead_ms_per_task": round(1000 * overhead, 2), "setup_s": round(setup, 2),
                          "peak_rss_mb_per_worker": [m["peak_mb"] for m in memory],
                          "private_mb_per_worker": [m["private_mb"] for m in memory],
@@ -330,24 +362,47 @@ def main(argv=None) -> int:
                                                                   opened.frame_start, opened.frame_end, halo).items()}}
         print(f"{workers} worker(s): {rows[workers]}", file=sys.stderr)
 
-    # the sequence task over long tracks: one player's track of a whole match is 135,000 frames
-    long_rows = []
+    # the sequence task over long tracks: one player's track of a whole match is 135,000 frames; whole, and (the
+    # longest track) in run_chunked's blocks, each block in the same fresh worker one after the other
+    long_rows, block_rows, agreement = [], [], {}
     run1_parts = Path(str(args.out / "run-1" / "result.json") + ".parts")
     player_parts = sorted(str(p) for p in run1_parts.glob("initial-p1-*.npz"))
+    has_blocks = hasattr(chunked, "sequence_blocks")
     for n in args.long_track:
         scratch = args.out / f"long-{n}"
         shutil.rmtree(scratch, ignore_errors=True)
         scratch.mkdir(parents=True)
+        tiled = _tile(args.module, player_parts, n, str(scratch))
         cluster, client = _cluster(1)
         try:
-            row = client.submit(_long_sequence, args.module, str(capture), database, player_parts, n, str(scratch),
+            row = client.submit(_long_sequence, args.module, str(capture), database, tiled, str(scratch),
                                 pure=False).result()
         finally:
             client.close()
             cluster.close()
-        shutil.rmtree(scratch, ignore_errors=True)
         long_rows.append(row)
         print(f"sequence task over {row['frames']} frames: {row}", file=sys.stderr)
+        if has_blocks and n == max(args.long_track):
+            defaults = dict(zip(chunked.run_chunked.__code__.co_varnames[:chunked.run_chunked.__code__.co_argcount][
+                -len(chunked.run_chunked.__defaults__):], chunked.run_chunked.__defaults__))
+            blocks = chunked.sequence_blocks(tiled[0][0], tiled[-1][1], defaults["sequence_frames"],
+                                             defaults["initial_frames"])
+            cluster, client = _cluster(1)
+            try:
+                for block in blocks:
+                    row = client.submit(_long_sequence, args.module, str(capture), database, tiled, str(scratch),
+                                        block, defaults["sequence_overlap"], pure=False).result()
+                    row["block"] = list(block)
+                    block_rows.append(row)
+                    print(f"sequence block {block}: {row}", file=sys.stderr)
+            finally:
+                client.close()
+                cluster.close()
+            agreement = _agreement(args.module, long_rows[-1]["part"], [r["part"] for r in block_rows])
+            agreement.update({"sequence_frames": defaults["sequence_frames"],
+                              "sequence_overlap": defaults["sequence_overlap"]})
+            print(f"blocks against the whole track: {agreement}", file=sys.stderr)
+        shutil.rmtree(scratch, ignore_errors=True)
 
     # accuracy: against one process and against the truth (the 1-worker run; both runs write the same parts)
     joints = summaries[1]["joints"]
@@ -397,13 +452,17 @@ def main(argv=None) -> int:
             rates["sequence_match_s"] = b["seconds"] + slope * (MATCH_FRAMES - b["frames"])
             rates["sequence_match_rss_mb"] = b["rss_mb"] + (b["rss_mb"] - a["rss_mb"]) / (b["frames"] - a["frames"]) * (
                 MATCH_FRAMES - b["frames"])
+        if block_rows:  # a match's blocks are as long as the longest measured here (each reads its overlap too)
+            rates["sequence_block_s"] = max(r["seconds"] for r in block_rows)
+            rates["sequence_block_rss_mb"] = max(r["rss_mb"] for r in block_rows)
         defaults = chunked.run_chunked.__defaults__
         names = chunked.run_chunked.__code__.co_varnames[:chunked.run_chunked.__code__.co_argcount]
         given = dict(zip(names[-len(defaults):], defaults))
         plan = {"chunk_frames": given["chunk_frames"], "overlap": given["overlap"],
                 "initial_frames": given.get("initial_frames"),
                 "lengths_frames": given.get("lengths_frames", given["chunk_frames"] * math.ceil(MATCH_FRAMES / given["chunk_frames"])),
-                "halo": halo}
+                "halo": halo, "sequence_frames": given.get("sequence_frames"),
+                "sequence_overlap": given.get("sequence_overlap")}
         if "lengths_frames" not in given:  # the version before: every window refines the lengths (0 overlap), then the final pass
             plan["lengths_frames"] = MATCH_FRAMES
         for cores in (64, 512):
@@ -417,6 +476,7 @@ def main(argv=None) -> int:
               "one_process_memory": base_memory, "runs": rows, "per_core_cost_ratio": round(ratio, 3),
               "speedup_2_workers": round(speedup, 2), "accuracy": accuracy, "rates_s_per_frame": rates,
               "match_plan": plan, "projected_match": projection, "long_tracks": long_rows,
+              "sequence_blocks": block_rows, "blocks_against_whole": agreement,
               "projected_match_per_core_cost_ratio": round(projected_ratio, 3),
               "load_average": os.getloadavg()}
     args.out.mkdir(parents=True, exist_ok=True)
@@ -443,7 +503,8 @@ def main(argv=None) -> int:
         for kind, st in stages.items():
             lines.append(f"| {kind} | {st['tasks']} | {st['seconds']} | {st['frames']} | {st['seconds'] / max(st['frames'], 1):.4f} |")
         lines += ["", f"Worker set-up (database memory-mapped, matcher, prior, template; once per worker): {one['setup_s']} s. "
-                  f"Merge and result.json at the client: {one['merge_seconds']} s. Scheduling round trip per task: "
+                  f"Merge and result.json at the client: {one['merge_seconds']} s "
+                  f"({1e6 * one['merge_seconds'] / player_frames:.0f} us per player-frame). Scheduling round trip per task: "
                   f"{rows[2]['overhead_ms_per_task']} ms.", ""]
     lines += ["| stage | mean mm to one process | max mm | MPJPE one process | MPJPE chunked |", "|---|---|---|---|---|"]
     for stage in ("initial", "consistent", "final"):
@@ -458,9 +519,24 @@ def main(argv=None) -> int:
         for row in long_rows:
             lines.append(f"| {row['frames']} frames | {row['seconds']:.1f} | {row['rss_mb']:.0f} |")
         if "sequence_match_rss_mb" in rates:
-            lines += ["", f"A whole match's track ({MATCH_FRAMES:,} frames), extrapolated linearly: "
+            lines += ["", f"A whole match's track ({MATCH_FRAMES:,} frames) in one task, extrapolated linearly: "
                       f"{rates['sequence_match_s']:.0f} s and {rates['sequence_match_rss_mb']:.0f} MB."]
         lines.append("")
+    if block_rows:
+        ag = agreement
+        lines += [f"The sequence stage in run_chunked's blocks of {ag['sequence_frames']} frames, each reading "
+                  f"{ag['sequence_overlap']} frames into its neighbours, over the {long_rows[-1]['frames']}-frame "
+                  f"track (the blocks one after the other in one fresh worker; its peak after each):", "",
+                  "| block | frames read | seconds | peak MB of its worker |", "|---|---|---|---|"]
+        for row in block_rows:
+            lines.append(f"| {row['block'][0]}-{row['block'][1]} | {row['read_frames']} | {row['seconds']:.1f} | "
+                         f"{row['rss_mb']:.0f} |")
+        if ag.get("same_frames"):
+            lines += ["", f"Against the whole track's choice: {ag['differing_frames']} of {ag['frames']} frames take "
+                      f"another combination or labelling; largest joint difference {ag['max_mm']} mm; robust bone "
+                      f"lengths differ by at most {ag['lengths_mm']} mm.", ""]
+        else:
+            lines += ["", "The blocks and the whole track report different frames.", ""]
     if projection:
         p = projection
         lines += [f"Projected wall time of a 90-minute, 22-player match ({MATCH_PLAYER_FRAMES:,} player-frames) with "
@@ -480,8 +556,23 @@ def main(argv=None) -> int:
                          f"{q['total_at_measured_efficiency_s'] / 60:.1f} min |")
         lines += ["", "Each stage: ceil(tasks / cores) waves of one task (its rate measured on 1 worker x its frames); "
                   "the scheduler's round trip per task, serialised; the merge at the client at its measured rate per "
-                  "player-frame; one set-up per worker. The sequence task is one per player over his whole track "
-                  "(135,000 frames)."]
+                  "player-frame; one set-up per worker. "
+                  + (f"The sequence stage: {math.ceil(MATCH_FRAMES / plan['sequence_frames'])} blocks per player, each "
+                     f"as long as the longest block measured above ({rates['sequence_block_s']:.1f} s)."
+                     if rates.get("sequence_block_s") and plan.get("sequence_frames") else
+                     "The sequence task is one per player over his whole track (135,000 frames).")]
+    if not args.no_energies:  # why the final stage is where it is: each window's eq. 4 against one process's poses
+        from bench.bench_chunked_energy import compare
+
+        rows_e, lines_e = compare(args.out / "run-1", single_out, capture, args.database)
+        report["window_energies"] = rows_e
+        (args.out / "report.json").write_text(json.dumps(report, indent=1, default=float))
+        history = {pid: t.extra["final"].get("energy_history", [])[-3:] for pid, t in single.players.items()}
+        lines += ["", "## Eq. 4 per window against one process (bench.bench_chunked_energy)", "",
+                  "Each window's fit (its overlap included; its fixed lengths, girth and camera shifts) against one "
+                  "process's final poses on the same frames (its own lengths, girth and shifts; then the window's):",
+                  ""] + lines_e + ["", f"One process's energy per frame over its last three iterations (of "
+                                      f"{EstimateSettings().iterations}): {history}."]
     (args.out / "report.md").write_text("\n".join(lines) + "\n")
     if not args.no_copy:
         (REPO / "bench" / "out" / "chunked.md").write_text("\n".join(lines) + "\n")

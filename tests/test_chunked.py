@@ -7,6 +7,7 @@ the optimisation makes its views from the silhouettes the initial parts kept, wi
 """
 import json
 import os
+import re
 import signal
 
 import numpy as np
@@ -57,14 +58,20 @@ def cluster():
         yield client
 
 
-def _run(client, match, walks_db, settings, out, progress=None, chunk=CHUNK, lengths_frames=FRAMES):
+SEQUENCE_OVERLAP = 50
+
+
+def _run(client, match, walks_db, settings, out, progress=None, chunk=CHUNK, lengths_frames=FRAMES,
+         sequence_frames=CHUNK):
     """Windows of CHUNK frames; the bone lengths refined on all of a player's three windows (on this small
     database one window's lengths leave the fit up to 9 mm less accurate than one process's, measured), the
-    initial stage in windows of CHUNK frames with every player."""
+    initial stage in windows of CHUNK frames with every player, the sequence stage in blocks of
+    ``sequence_frames`` reaching SEQUENCE_OVERLAP frames into their neighbours."""
     from addon.core.estimate.chunked import run_chunked
 
     return run_chunked(match, out, walks_db.path, client, settings, chunk_frames=chunk, overlap=OVERLAP,
-                       progress=progress, lengths_frames=lengths_frames, initial_frames=CHUNK)
+                       progress=progress, lengths_frames=lengths_frames, initial_frames=CHUNK,
+                       sequence_frames=sequence_frames, sequence_overlap=SEQUENCE_OVERLAP)
 
 
 def _differences(a, b, stage):
@@ -93,9 +100,15 @@ def test_chunked_run_matches_one_process_survives_a_killed_worker_and_resumes(ma
 
     summary = _run(cluster, match, walks_db, settings, out, progress=kill_one_worker)
     assert killed and not summary["failed"]
+    from addon.core.estimate.chunked import load_part
+
+    parts = tmp_path / "result.json.parts"
     joints = summary["joints"]
     assert sorted(joints.players) == ["1", "2", "3", "4"]
-    for stage in ("initial", "consistent"):  # exactly the single-process stages: the halo and the merge step
+    # exactly the single-process stages: the halo, the merge step, and the sequence stage in blocks of 100 frames
+    # (a Viterbi's best path forgets its start within a few frames: 50 frames of overlap make the seams exact here)
+    assert summary["stages"]["sequence"]["tasks"] == 4 * (FRAMES // CHUNK)
+    for stage in ("initial", "consistent"):
         for pid, (frames, d) in _differences(single, joints, stage).items():
             assert len(frames) == len(single.extra["stages"][stage][pid]["frames"]), (stage, pid)
             assert d.max() < 1e-3, (stage, pid, d.max())
@@ -133,6 +146,9 @@ def test_chunked_run_matches_one_process_survives_a_killed_worker_and_resumes(ma
 
         lengths = FIT_SKELETON.segment_lengths(joints.players[pid].positions)
         assert np.ptp(lengths, axis=0).max() < 1e-5, pid
+        # one girth per player, as one process measures one: every window fits the lengths pass's mean girth
+        widths = {float(load_part(p)[1]["body_width"]) for p in parts.glob(f"optimise-p{pid}-*.npz")}
+        assert len(widths) == 1 and joints.players[pid].extra["final"]["body_width"] == round(widths.pop(), 4)
     # the parts are kept: a second run does no work and writes the same result
     first = out.read_bytes()
     again = _run(cluster, match, walks_db, settings, out)
@@ -140,6 +156,19 @@ def test_chunked_run_matches_one_process_survives_a_killed_worker_and_resumes(ma
     for pid, track in joints.players.items():
         assert np.allclose(again["joints"].players[pid].positions, track.positions)
     assert json.loads(out.read_bytes())["stages"] == json.loads(first)["stages"]
+    # result.json is streamed from the text the tasks wrote beside their parts; without that text the client
+    # writes it from the parts' arrays (json.dumps, as pipeline.run writes it): the same bytes but the timings
+    texts = list(parts.glob("*.txt"))
+    assert len(texts) == len(list(parts.glob("*.npz")))
+    for path in texts:
+        path.unlink()
+    slow = _run(cluster, match, walks_db, settings, out)
+    assert slow["computed"] == 0
+
+    def untimed(data: bytes) -> bytes:
+        return re.sub(rb'"timings": \{"total_s": [0-9.]+\}', b"", data)
+
+    assert untimed(out.read_bytes()) == untimed(first)
 
 
 def test_a_missing_mask_fails_only_its_window(match, walks_db, settings, cluster, tmp_path):
@@ -160,7 +189,8 @@ def test_a_missing_mask_fails_only_its_window(match, walks_db, settings, cluster
 def test_a_track_of_one_window_is_the_one_process_fit(match, walks_db, settings, single, cluster, tmp_path):
     """A player whose track fits in one window is optimised in one pass with the lengths refined, from views made
     of the initial parts' silhouettes: exactly the one-process optimisation."""
-    summary = _run(cluster, match, walks_db, settings, tmp_path / "result.json", chunk=FRAMES)
+    summary = _run(cluster, match, walks_db, settings, tmp_path / "result.json", chunk=FRAMES,
+                   sequence_frames=FRAMES)
     assert not summary["failed"] and "lengths" not in summary["stages"]
     joints = summary["joints"]
     for stage in ("initial", "consistent", "final"):
@@ -169,6 +199,11 @@ def test_a_track_of_one_window_is_the_one_process_fit(match, walks_db, settings,
             assert d.max() < 1e-3, (stage, pid, d.max())
     for pid, track in single.players.items():
         assert np.allclose(joints.players[pid].extra["final"]["bone_lengths"], track.extra["final"]["bone_lengths"])
+        # the measured girth is stored as one process stores it
+        assert joints.players[pid].extra["final"]["body_width"] == track.extra["final"]["body_width"]
+        # and the consistency stage's per-frame record (its labelling, criterion, chosen combination)
+        ours, theirs = joints.players[pid].extra["consistent"], track.extra["consistent"]
+        assert list(ours) == list(theirs) and all(ours[k] == theirs[k] for k in theirs if k != "global")
 
 
 def test_the_optimisation_reads_no_mask(match, walks_db, settings, tmp_path):
@@ -234,3 +269,39 @@ def test_lengths_windows_spread_over_the_track():
     picked = lengths_windows(track, 300)
     assert len(picked) == 3 and picked[0].start > 1 and picked[-1].end < 1000  # spread, not the first three
     assert lengths_windows(track, 5000) == track
+
+
+def test_json_items_writes_what_json_dumps_writes(match):
+    """The tasks' vectorised JSON text of result.json's lists is byte for byte json.dumps's of the rounded lists:
+    on the capture's truth, on numbers of every size (those Python writes in exponent notation), NaN, infinities,
+    -0.0, integers and booleans."""
+    from addon.core.estimate.chunked import json_items, json_strings
+    from addon.core.results.joints import read_joints
+
+    def dumps(values, decimals):
+        v = np.asarray(values)
+        v = np.round(v, decimals) if decimals is not None else v.astype(np.int64)
+        return json.dumps(v.tolist())[1:-1].encode()
+
+    truth = read_joints(match / "gt.json").players["1"]
+    rng = np.random.default_rng(3)
+    odd = rng.normal(size=(300, 15, 3)) * 10.0 ** rng.integers(-9, 5, size=(300, 15, 3))
+    odd.reshape(-1)[:6] = [np.nan, np.inf, -np.inf, -0.0, -1e-9, 12.0]
+    for decimals in (2, 3, 4, 5, 6):
+        for values in (truth.positions, odd, odd[:, 0], odd[:, :, 1]):
+            assert json_items(values, decimals) == dumps(values, decimals), decimals
+    assert json_items(truth.frames) == dumps(truth.frames, None)
+    flips = rng.random((40, 2)) > 0.5
+    assert json_items(flips) == dumps(flips, None)
+    assert json_items(np.zeros(0)) == b"" and json_items(-np.arange(12).reshape(3, 4)) == dumps(-np.arange(12).reshape(3, 4), None)
+    assert json_strings(["start", "temporal", "temporal"]) == b'"start", "temporal", "temporal"'
+
+
+def test_sequence_blocks_are_whole_initial_windows():
+    from addon.core.estimate.chunked import sequence_blocks
+
+    assert sequence_blocks(1, 300, 5000, 100) == [(1, 300)]  # a short track: chosen whole
+    assert sequence_blocks(1, 1000, 250, 100) == [(1, 300), (301, 600), (601, 900), (901, 1000)]
+    blocks = sequence_blocks(7, 135006, 5000, 100)
+    assert len(blocks) == 27 and blocks[0] == (7, 5006) and blocks[-1][1] == 135006
+    assert all(b[0] == a[1] + 1 for a, b in zip(blocks, blocks[1:]))

@@ -10,21 +10,31 @@ same file again, never a second copy:
    process: the merged initial stage equals the single-process one. Each part keeps the decoded silhouettes of its
    frames too (each camera-frame's bit-packed crop and grid fit, :func:`pack_views`, a few hundred bytes for a
    broadcast player), from which the optimisation makes its views: no mask is decoded twice.
-2. **sequence** (player): the sequence-level decisions, once per player over the whole track, from the initial
-   parts: the global left/right labelling (the consistency stage's Viterbi over every candidate, as in one process)
-   and the player's robust bone lengths (:func:`.optimise.robust_lengths` over the consistent poses). Cheap: no masks.
+2. **sequence** (player x block of ``sequence_frames``): the sequence-level decisions from the initial parts: the
+   global left/right labelling (the consistency stage's Viterbi over every candidate, as in one process) on the
+   block plus ``sequence_overlap`` frames each side, the block's own frames kept (a track no longer than one block
+   is chosen whole). The Viterbi's best path forgets where it started within a few frames: on a 13,500-frame track
+   the blocks chose what the whole track does in every frame (bench.bench_chunked), in bounded time and memory
+   (a whole match's track in one task would take 7.7 GB). The player's robust bone lengths
+   (:func:`.optimise.robust_lengths` over the consistent poses) come from all his blocks (:func:`sequence_lengths`).
 3. **lengths** (a few windows per player, :func:`lengths_windows`): eq. 4 on up to ``lengths_frames`` of the
-   player's frames refines his bone lengths, as one process refines them over the whole sequence.
-4. **optimise** (player x window of ``chunk_frames``): eq. 4 on the window plus ``overlap`` frames on both sides with the lengths fixed
-   to the lengths windows' frame-weighted mean, so that every window fits the same skeleton. A frame's pose comes
+   player's frames refines his bone lengths, as one process refines them over the whole sequence, and measures
+   his girth (eq. 6's ``body_width``), as one process measures it once for the whole sequence.
+4. **optimise** (player x window of ``chunk_frames``): eq. 4 on the window plus ``overlap`` frames on both sides with the lengths
+   and the girth fixed to the lengths windows' frame-weighted mean, so that every window fits the same body. A frame's pose comes
    from the window it lies deepest in. A player whose track is one window is fitted in one pass with the lengths
    refined, which is the one-process optimisation itself.
 
 Each worker opens the database once (memory-mapped) and makes its matcher, pose prior and template once, for all
 the tasks it runs (:func:`_database`, keyed by the database's path).
 
-The merge writes ``result.json`` as the single-process run does, and names the frames a failed task left out
-(``missing``) with the reason. Nothing here imports Dask: :func:`run_chunked` takes any executor-like ``submit``,
+Every task also writes beside its part the JSON text of its own frames' share of result.json's per-frame lists
+(:func:`save_text`, formatted vectorised by :func:`json_items`, byte for byte what json.dumps writes). The merge
+then only copies that text into ``result.json`` (streamed, written atomically: :func:`write_document`), about 30 us
+per player-frame at the client where building and dumping the lists took 0.6 ms; a player with a failed window,
+or parts without that text, is merged from the parts' arrays as before, to the same bytes. The result is the
+single-process run's format (``spacetime-joints/1``, the same extra keys per stage: the final stage's measured
+girth ``body_width`` included), and names the frames a failed task left out (``missing``) with the reason. Nothing here imports Dask: :func:`run_chunked` takes any executor-like ``submit``,
 and :mod:`addon.cli` makes a ``dask.distributed`` client only when ``--scheduler`` is given.
 """
 from __future__ import annotations
@@ -118,6 +128,212 @@ def load_part(path: Path, fields=None) -> tuple[dict, dict] | None:
     except (KeyError, ValueError, UnicodeDecodeError):
         return None
     return (arrays, meta) if meta.get("format") == PART_FORMAT else None
+
+
+# -- result.json's text, made by the tasks -------------------------------------------------------------------------- #
+# Each task writes beside its part the JSON text of its frames' share of every per-frame list of result.json (a
+# "sidecar", ``<part>.txt``), so that the client only copies text into result.json: the merge costs the client a
+# file copy per part, not a json.dumps of every number of a match.
+TEXT_FORMAT = "spacetime-text/1"
+_TRIPLES = np.array([list(f"{i:03d}".encode()) for i in range(1000)], np.uint8)  # "000" ... "999"
+
+
+def json_items(values, decimals: int | None = None) -> bytes:
+    """The JSON text of the items of ``values`` (its first axis), joined by ", ", exactly as ``json.dumps`` writes
+    ``np.round(values, decimals).tolist()`` without its outer brackets (``decimals`` None: integers; booleans as
+    0 and 1). Vectorised: digits by table look-up, no Python call per number (NaN, infinities and numbers under
+    1e-4, which Python writes in exponent notation, excepted)."""
+    a = np.asarray(values)
+    if a.ndim == 0:
+        raise ValueError("json_items takes an array of items, not one number")
+    if a.shape[0] == 0:
+        return b""
+    if a.size == 0:  # items that are empty lists
+        return b", ".join([json.dumps(np.zeros(a.shape[1:]).tolist()).encode()] * a.shape[0])
+    shape, flat = a.shape, a.reshape(-1)
+    n = flat.size
+    overrides = {}
+    if decimals is None:
+        k = flat.astype(np.int64)
+        d, neg, ak = 0, k < 0, np.abs(k)
+    else:
+        d = int(decimals)
+        scale = 10.0 ** d
+        kf = np.rint(flat.astype(np.float64) * scale)  # as np.round does it: x * 10^d, rint, / 10^d
+        bad = ~np.isfinite(kf)
+        tiny = (np.abs(kf) < 10.0 ** (d - 4)) & (kf != 0)
+        if bad.any() or tiny.any():
+            for i in np.flatnonzero(bad | tiny):
+                overrides[int(i)] = json.dumps(float(kf[i] / scale)).encode()
+            kf[bad] = 0.0
+        neg = np.signbit(kf)  # -0.0 is written "-0.0", as Python does
+        ak = np.abs(kf).astype(np.int64)
+    ip, fp = np.divmod(ak, 10 ** d) if d else (ak, None)
+    groups = max(1, (len(str(int(ip.max()))) + 2) // 3)
+    width = 3 * groups
+    digits, rest = [], ip
+    for _g in range(groups):
+        rest, r = np.divmod(rest, 1000)
+        digits.append(_TRIPLES[r])
+    ndig = np.ones(n, np.int64)
+    for e in range(1, width):
+        ndig += ip >= 10 ** e
+    num = [np.where(neg, ord("-"), 0).astype(np.uint8)[:, None], np.concatenate(digits[::-1], axis=1)]
+    keep = [neg[:, None], np.arange(width)[None] >= (width - ndig)[:, None]]
+    if d:
+        fgroups = (d + 2) // 3
+        fdigits, rest = [], fp * 10 ** (3 * fgroups - d)
+        for _g in range(fgroups):
+            rest, r = np.divmod(rest, 1000)
+            fdigits.append(_TRIPLES[r])
+        zeros, q = np.zeros(n, np.int64), fp.copy()
+        for z in range(d - 1):  # trailing zeros of the fraction (its first digit always written)
+            zeros += (q % 10 == 0) & (zeros == z)
+            q //= 10
+        num += [np.full((n, 1), ord("."), np.uint8), np.concatenate(fdigits[::-1], axis=1)[:, :d]]
+        keep += [np.ones((n, 1), bool), np.arange(d)[None] < (d - zeros)[:, None]]
+    num, nkeep = np.concatenate(num, axis=1), np.concatenate(keep, axis=1)
+    if overrides:
+        longest = max(len(t) for t in overrides.values())
+        if longest > num.shape[1]:
+            num = np.pad(num, ((0, 0), (0, longest - num.shape[1])))
+            nkeep = np.pad(nkeep, ((0, 0), (0, longest - nkeep.shape[1])))
+        for i, t in overrides.items():
+            num[i, :len(t)] = np.frombuffer(t, np.uint8)
+            nkeep[i] = False
+            nkeep[i, :len(t)] = True
+    cols, keeps = [num], [nkeep]
+    depth = len(shape) - 1
+    if depth:  # "[" before a number for each inner list it opens, "]" after it for each it closes
+        idx = np.indices(shape[1:]).reshape(depth, -1)
+        last = (np.array(shape[1:]) - 1)[:, None]
+        opens = np.cumprod((idx == 0)[::-1], axis=0).sum(axis=0)
+        ends = np.cumprod((idx == last)[::-1], axis=0).sum(axis=0)
+        levels = np.arange(depth)[None]
+        cols = [np.full((n, depth), ord("["), np.uint8)] + cols + [np.full((n, depth), ord("]"), np.uint8)]
+        keeps = ([np.tile(levels < opens[:, None], (shape[0], 1))] + keeps
+                 + [np.tile(levels < ends[:, None], (shape[0], 1))])
+    cols.append(np.broadcast_to(np.frombuffer(b", ", np.uint8), (n, 2)))
+    sep = np.ones((n, 2), bool)
+    sep[-1] = False
+    keeps.append(sep)
+    return np.concatenate(cols, axis=1)[np.concatenate(keeps, axis=1)].tobytes()
+
+
+def json_strings(values) -> bytes:
+    """The JSON text of a list of strings' items, joined by ", " (each distinct string dumped once)."""
+    values = list(values)
+    text = {v: json.dumps(v) for v in set(values)}
+    return ", ".join(text[v] for v in values).encode()
+
+
+def text_path(part: str | Path) -> Path:
+    return Path(str(part)[:-4] + ".txt" if str(part).endswith(".npz") else str(part) + ".txt")
+
+
+def save_text(part: str | Path, pieces: dict, meta: dict | None = None) -> None:
+    """The sidecar of ``part``: a first line indexing the pieces ({key: [offset, length]}, offsets after that
+    line) with ``meta`` (what the merge needs to know of the part: its frames' count...), then the pieces' text;
+    written atomically, before its part (a part found means its sidecar is done)."""
+    index, offset = {}, 0
+    for key, text in pieces.items():
+        index[key] = [offset, len(text)]
+        offset += len(text)
+    head = json.dumps({"format": TEXT_FORMAT, "bytes": offset, "keys": index, "meta": meta or {}}).encode() + b"\n"
+    atomic.write_bytes(text_path(part), head + b"".join(pieces.values()))
+
+
+class TextReader:
+    """The pieces of parts' sidecars, each read with one pread when result.json is written (an index read once per
+    sidecar); ``None`` for a sidecar that is missing, damaged or of another size than its index says."""
+
+    def __init__(self):
+        self._index = {}
+
+    def index(self, part) -> dict | None:
+        path = text_path(part)
+        if path not in self._index:
+            self._index[path] = self._read_index(path)
+        return self._index[path]
+
+    @staticmethod
+    def _read_index(path: Path):
+        try:
+            with open(path, "rb") as f:
+                head = f.readline(1 << 24)
+                size = os.fstat(f.fileno()).st_size
+            meta = json.loads(head)
+        except (OSError, ValueError, UnicodeDecodeError):
+            return None
+        if not isinstance(meta, dict) or meta.get("format") != TEXT_FORMAT or size != len(head) + meta.get("bytes", -1):
+            return None
+        return {"start": len(head), "keys": meta["keys"], "meta": meta.get("meta", {})}
+
+    def has(self, part, *keys) -> bool:
+        index = self.index(part)
+        return index is not None and all(k in index["keys"] for k in keys) and Path(part).is_file()
+
+    def meta(self, part) -> dict:
+        return self.index(part)["meta"]
+
+    def piece(self, part, key) -> bytes:
+        index = self.index(part)
+        offset, length = index["keys"][key]
+        if not length:
+            return b""
+        fd = os.open(text_path(part), os.O_RDONLY)
+        try:
+            return os.pread(fd, length, index["start"] + offset)
+        finally:
+            os.close(fd)
+
+
+class Raw:
+    """A list of result.json written from sidecar pieces: ``[`` + the non-empty pieces joined by ``, `` + ``]``."""
+
+    def __init__(self, reader: TextReader, pieces: list):
+        self.reader, self.pieces = reader, pieces  # [(part, key)]
+
+    def write(self, f) -> None:
+        f.write(b"[")
+        first = True
+        for part, key in self.pieces:
+            text = self.reader.piece(part, key)
+            if text:
+                if not first:
+                    f.write(b", ")
+                f.write(text)
+                first = False
+        f.write(b"]")
+
+
+def write_document(path: Path, document: dict) -> None:
+    """``document`` (a dict whose lists may be :class:`Raw`) to ``path`` atomically, in json.dumps's format
+    (``indent=None``, a final newline, as :func:`..results.joints.write_joints` writes): the small structure is
+    dumped, each Raw list streamed from its sidecars in its place."""
+    import re
+
+    raws = []
+
+    def mark(value):
+        if isinstance(value, Raw):
+            raws.append(value)
+            return f"\x00{len(raws) - 1}\x00"
+        if isinstance(value, dict):
+            return {k: mark(v) for k, v in value.items()}
+        return value
+
+    text = json.dumps(mark(document)).encode()
+    with atomic.atomic_path(path) as tmp:
+        with open(tmp, "wb", buffering=1 << 20) as f:
+            at = 0
+            for m in re.finditer(rb'"\\u0000(\d+)\\u0000"', text):
+                f.write(text[at:m.start()])
+                raws[int(m.group(1))].write(f)
+                at = m.end()
+            f.write(text[at:] + b"\n")
+            f.flush()
+            os.fsync(f.fileno())
 
 
 def _peak_rss_mb() -> float:
@@ -240,11 +456,29 @@ def initial_task(capture_path: str, database: str, windows: list[Window], settin
             if value is not None:
                 arrays[name] = np.asarray(value)[keep]
         arrays.update(pack_views(observations, window.player, view.cameras, init.frames[keep]))
+        save_text(part, initial_text(arrays, len(init.cameras)), {"frames": int(keep.sum()), "cameras": init.cameras})
         save_part(Path(part), arrays, {"kind": "initial", "window": asdict(window), "cameras": init.cameras,
                                        "seconds": round(shared + time.perf_counter() - begun, 3)})
         frames += int(keep.sum())
     return {"parts": parts, "kind": "initial", "seconds": time.perf_counter() - started, "frames": frames,
             "read_frames": (hi - lo + 1) * len(todo), "errors": errors, **_memory()}
+
+
+def initial_text(arrays: dict, n_cameras: int) -> dict:
+    """An initial part's frames' share of result.json's per-frame lists (as InitialResult.extra writes them, and
+    the initial stage's frames and positions)."""
+    text = {"frames": json_items(arrays["frames"]), "positions": json_items(arrays["positions"], 6),
+            "E_t": json_items(arrays["error"], 5)}
+    for c in range(n_cameras):
+        text[f"cam{c}_entries"] = json_items(arrays["entries"][:, c])
+        text[f"cam{c}_shifts"] = json_items(arrays["shifts"][:, c], 3)
+        text[f"cam{c}_joints2d"] = json_items(np.nan_to_num(arrays["joints2d"][:, c], nan=-1.0), 2)
+    if "candidates" in arrays:
+        finite = np.isfinite(arrays["candidate_error"])
+        text["cand_positions"] = json_items(np.nan_to_num(arrays["candidates"], nan=0.0), 4)
+        text["cand_E_t"] = json_items(np.where(finite, arrays["candidate_error"], -1.0), 6)
+        text["cand_shifts"] = json_items(arrays["candidate_shifts"], 3)
+    return text
 
 
 def merged_initial(parts: list[str], player: int, views: bool = False):
@@ -270,50 +504,163 @@ def merged_initial(parts: list[str], player: int, views: bool = False):
 
 
 def sequence_task(capture_path: str, database: str, player: int, initial_parts: list[str],
-                  settings: EstimateSettings, part: str) -> dict:
-    """Task 2: the player's global labelling (consistency over the whole track) and bone lengths."""
+                  settings: EstimateSettings, part: str, block: tuple[int, int] | None = None,
+                  overlap: int = 0) -> dict:
+    """Task 2: the player's global labelling (the consistency stage's Viterbi) and bone lengths, over his whole
+    track (``block`` None) or over one block of it (``block`` = its first and last reported frame): the Viterbi
+    then runs on the block plus ``overlap`` frames each side (``initial_parts``: those that reach them) and the
+    part keeps the block's frames, so that a match's track is cut into tasks of bounded time and memory. A
+    Viterbi's best path forgets where it started within a few dozen frames (the seams are measured against the
+    whole track's choice in bench.bench_chunked)."""
+    from .consistency import LAMBDA_DB, LAMBDA_T
     from .optimise import robust_lengths
     from .pipeline import chosen_errors, chosen_shifts, run_consistency
+    from ..results.joints import frame_runs
 
     path = Path(part)
     if load_part(path, fields=()) is not None:
         return {"part": part, "kind": "sequence", "skipped": True}
     started = time.perf_counter()
     init = merged_initial(initial_parts, player)
+    if init is not None and block is not None:
+        sel = (init.frames >= block[0] - overlap) & (init.frames <= block[1] + overlap)
+        init = _initial_subset(init, sel) if sel.any() else None
     if init is None:
+        if block is not None:  # the player is not seen in this block: an empty part
+            save_text(part, {}, {"frames": 0})
+            save_part(path, {"frames": np.zeros(0, np.int64)}, {"kind": "sequence", "player": player,
+                                                                "block": list(block), "criterion": [],
+                                                                "energies": {}})
+            return {"part": part, "kind": "sequence", "frames": 0}
         return {"part": part, "kind": "sequence",
                 "error": f"player {player} is not seen by two cameras in any frame: not fitted"}
     capture = Capture.open(capture_path, check=False)
     db = _database(database)
-    cons = run_consistency(capture, init, settings, _template(db), _prior(db))
+    prior = _prior(db)
+    cons = run_consistency(capture, init, settings, _template(db), prior)
     errors = chosen_errors(init, cons)
-    lengths = robust_lengths(cons.positions, errors)
-    save_part(path, {"frames": cons.frames, "positions": cons.positions, "flips": cons.flips,
-                     "chosen": cons.chosen if cons.chosen is not None else np.zeros(len(cons.frames), np.int64),
-                     "shifts": chosen_shifts(init, cons), "errors": errors, "lengths": lengths},
-              {"kind": "sequence", "player": player, "criterion": cons.criterion, "energies": cons.energies,
-               "seconds": round(time.perf_counter() - started, 3)})
-    return {"part": part, "kind": "sequence", "seconds": time.perf_counter() - started, "frames": len(cons.frames),
-            **_memory()}
+    shifts = chosen_shifts(init, cons)
+    chosen = cons.chosen if cons.chosen is not None else np.zeros(len(cons.frames), np.int64)
+    keep = np.ones(len(cons.frames), bool)
+    energies, criterion = cons.energies, cons.criterion
+    if block is not None:
+        keep = (cons.frames >= block[0]) & (cons.frames <= block[1])
+        criterion = [c for c, k in zip(cons.criterion, keep) if k]
+        energies = {}  # as make_consistent reports them, over the block's own runs of frames
+        for seg in frame_runs(cons.frames[keep]):
+            e_db = float(prior.distance(cons.positions[keep][seg]).mean())
+            e_t = float(np.mean(errors[keep][seg]))
+            f = cons.frames[keep]
+            energies[f"{int(f[seg.start])}-{int(f[seg.stop - 1])}"] = {
+                "E_DB": round(e_db, 5), "E_t": round(e_t, 5), "E_g": round(LAMBDA_DB * e_db + LAMBDA_T * e_t, 5)}
+        energies["seconds"] = cons.energies.get("seconds", 0.0)
+    frames, positions, flips = cons.frames[keep], cons.positions[keep], cons.flips[keep]
+    lengths = robust_lengths(positions, errors[keep]) if keep.any() else np.zeros(15)
+    save_text(part, {"frames": json_items(frames), "positions": json_items(positions, 6),
+                     "flips": json_items(flips.astype(np.int64)), "criterion": json_strings(criterion),
+                     "candidate": json_items(chosen[keep])},
+              {"frames": len(frames)})
+    save_part(path, {"frames": frames, "positions": positions, "flips": flips, "chosen": chosen[keep],
+                     "shifts": shifts[keep], "errors": errors[keep], "lengths": lengths},
+              {"kind": "sequence", "player": player, "criterion": criterion, "energies": energies,
+               "block": list(block) if block is not None else None, "overlap": overlap,
+               "read_frames": len(cons.frames), "seconds": round(time.perf_counter() - started, 3)})
+    return {"part": part, "kind": "sequence", "seconds": time.perf_counter() - started, "frames": int(keep.sum()),
+            "read_frames": len(cons.frames), **_memory()}
+
+
+def _initial_subset(init, sel):
+    """An InitialResult's frames ``sel`` (the candidates with them)."""
+    from .initial import InitialResult
+
+    sub = InitialResult(init.player, init.frames[sel], init.positions[sel], init.angles[sel], init.error[sel],
+                        init.cameras, init.entries[sel], init.shifts[sel], init.joints2d[sel])
+    for name in ("candidates", "candidate_error", "candidate_shifts", "candidate_entries", "flips", "candidate_prior"):
+        value = getattr(init, name, None)
+        if value is not None:
+            setattr(sub, name, value[sel])
+    sub.timings = getattr(init, "timings", {})
+    return sub
+
+
+def load_sequence(parts, lo: int | None = None, hi: int | None = None, fields=None):
+    """(arrays, meta) of a player's sequence over ``lo``..``hi`` from his sequence parts (one for the whole track,
+    or blocks): the blocks' arrays concatenated in frame order, their criteria too, their energies merged (the
+    seconds summed); None when a part is missing or damaged."""
+    if isinstance(parts, (str, Path)):
+        parts = [parts]
+    loaded = []
+    for p in parts:
+        x = load_part(Path(p), fields=fields)
+        if x is None:
+            return None
+        loaded.append(x)
+    loaded = [x for x in loaded if len(x[0].get("frames", []))]
+    if not loaded:
+        return None
+    loaded.sort(key=lambda x: int(x[0]["frames"][0]))
+    names = [k for k in loaded[0][0] if k != "lengths"]
+    arrays = {k: np.concatenate([a[k] for a, _m in loaded]) for k in names}
+    criterion = [c for _a, m in loaded for c in m.get("criterion", [])]
+    energies, seconds = {}, 0.0
+    for _a, m in loaded:
+        for k, v in (m.get("energies") or {}).items():
+            if k == "seconds":
+                seconds += float(v)
+            else:
+                energies[k] = v
+    if len(loaded) == 1:
+        energies = loaded[0][1].get("energies")
+        if "lengths" in loaded[0][0]:
+            arrays["lengths"] = loaded[0][0]["lengths"]
+    else:
+        energies["seconds"] = round(seconds, 3)
+    meta = {"criterion": criterion, "energies": energies}
+    if lo is not None or hi is not None:
+        f = arrays["frames"]
+        sel = (f >= (lo if lo is not None else f.min())) & (f <= (hi if hi is not None else f.max()))
+        arrays = {k: (v[sel] if k != "lengths" else v) for k, v in arrays.items()}
+        meta["criterion"] = [c for c, s in zip(criterion, sel) if s] if len(criterion) == len(sel) else criterion
+    return arrays, meta
+
+
+def sequence_lengths(arrays: dict) -> np.ndarray:
+    """The robust bone lengths of a whole track (its sequence's arrays, all blocks): one process's eq. 4 start."""
+    from .optimise import robust_lengths
+
+    if "lengths" in arrays:
+        return arrays["lengths"]
+    return robust_lengths(arrays["positions"], arrays["errors"])
 
 
 def optimise_task(capture_path: str, database: str, window: Window, overlap: int, initial_parts: list[str],
-                  sequence_part: str, settings: EstimateSettings, part: str,
+                  sequence_part, settings: EstimateSettings, part: str,
                   lengths_parts: list[str] | None = None, kind: str = "optimise") -> dict:
     """Task 3: eq. 4 over one window of the player's consistent track, plus ``overlap`` frames each side, its
-    views made from the silhouettes its initial parts kept (no mask decoded again).
+    views made from the silhouettes its initial parts kept (no mask decoded again). ``sequence_part``: the
+    player's sequence part, or the blocks of it the window reaches (all of them when ``lengths_parts`` is []).
 
     The bone lengths: ``lengths_parts`` None refines them in the window (a player's only window, as one process
     does over the whole sequence, or a window of the lengths pass); a list fixes them to the frame-weighted mean
     of those parts' (the lengths pass), so that every window fits the same skeleton and the seams meet; an empty
-    list fixes them to the sequence task's robust lengths (eq. 4's start in one process)."""
+    list fixes them to the sequence's robust lengths (eq. 4's start in one process). The body's girth likewise:
+    with the lengths pass's, every window fits their frame-weighted mean (``settings.body_width`` 0: measured),
+    as one process measures one girth for the whole sequence. The part's sidecar holds the window's own frames'
+    share of result.json's final lists."""
+    from dataclasses import replace
+
     from .pipeline import run_optimise
 
     path = Path(part)
     if load_part(path, fields=()) is not None:
         return {"part": part, "kind": kind, "skipped": True}
     started = time.perf_counter()
-    seq = load_part(Path(sequence_part))
+    whole = lengths_parts is not None and not lengths_parts
+    seq = load_sequence(sequence_part, None if whole else window.start - overlap,
+                        None if whole else window.end + overlap)
+    if seq is None and sequence_part and all(load_part(Path(p), fields=()) is not None for p in
+                                             ([sequence_part] if isinstance(sequence_part, (str, Path)) else sequence_part)):
+        seq = ({"frames": np.zeros(0, np.int64)}, {})  # the player is not seen in these blocks
     if seq is None:
         return {"part": part, "kind": kind,
                 "error": f"player {window.player} frames {window.start}-{window.end}: no sequence part"}
@@ -322,31 +669,32 @@ def optimise_task(capture_path: str, database: str, window: Window, overlap: int
     frames = arrays["frames"]
     sel = (frames >= window.start - overlap) & (frames <= window.end + overlap)
     if init is None or not sel.any():  # nothing fitted within reach (its initial window failed: reported there)
+        save_text(part, {"frames": b"", "positions": b"", "E_s": b""}, {"frames": 0, "own_frames": 0})
         save_part(path, {"frames": np.zeros(0, np.int64)}, {"kind": kind, "window": asdict(window)})
         return {"part": part, "kind": kind, "frames": 0}
-    from .initial import InitialResult
-
     # the initial parts given are only those the window reaches (its own and its neighbours'): select by frame
     isel = (init.frames >= window.start - overlap) & (init.frames <= window.end + overlap)
     if not np.array_equal(init.frames[isel], frames[sel]):
         return {"part": part, "kind": kind,
                 "error": f"player {window.player} frames {window.start}-{window.end}: the initial "
                          f"parts and the sequence part disagree on the fitted frames"}
-    sub = InitialResult(init.player, init.frames[isel], init.positions[isel], init.angles[isel], init.error[isel],
-                        init.cameras, init.entries[isel], init.shifts[isel], init.joints2d[isel])
+    sub = _initial_subset(init, isel)
     capture = Capture.open(capture_path, check=False)
     db = _database(database)
     lengths = None
-    if lengths_parts is not None and not lengths_parts:
-        lengths = arrays["lengths"]
+    if whole:
+        lengths = sequence_lengths(arrays)
     elif lengths_parts is not None:
-        first = [load_part(Path(p), fields=("frames", "lengths")) for p in lengths_parts]
+        first = [load_part(Path(p), fields=("frames", "lengths", "body_width")) for p in lengths_parts]
         first = [a for a, _m in (x for x in first if x is not None) if "lengths" in a and len(a["frames"])]
         if not first:
             return {"part": part, "kind": kind, "error": f"player {window.player} frames {window.start}-{window.end}: "
                                                          f"no window of the lengths pass was fitted"}
         weights = np.array([len(a["frames"]) for a in first], dtype=np.float64)
         lengths = (np.stack([a["lengths"] for a in first]) * weights[:, None]).sum(axis=0) / weights.sum()
+        if settings.body_width == 0 and all("body_width" in a for a in first):
+            width = float((np.array([float(a["body_width"]) for a in first]) * weights).sum() / weights.sum())
+            settings = replace(settings, body_width=width)
     observations = unpack_views(init_arrays, window.player, capture.cameras)
     del init_arrays
     try:
@@ -354,10 +702,16 @@ def optimise_task(capture_path: str, database: str, window: Window, overlap: int
                               shifts=arrays["shifts"][sel], errors=arrays["errors"][sel], observations=observations)
     except SpacetimeError as exc:
         return {"part": part, "kind": kind, "error": f"player {window.player} frames {window.start}-{window.end}: {exc}"}
+    own = (result.frames >= window.start) & (result.frames <= window.end)
+    pieces = {}
+    if kind == "optimise" and np.isfinite(result.positions[own]).all() and np.isfinite(result.silhouette_error[own]).all():
+        pieces = {"frames": json_items(result.frames[own]), "positions": json_items(result.positions[own], 6),
+                  "E_s": json_items(result.silhouette_error[own], 6)}
+    save_text(part, pieces, {"frames": len(result.frames), "own_frames": int(own.sum())})
     save_part(path, {"frames": result.frames, "positions": result.positions, "E_s": result.silhouette_error,
-                     "shifts": result.shifts, "lengths": result.lengths},
+                     "shifts": result.shifts, "lengths": result.lengths, "body_width": np.array(result.body_width)},
               {"kind": kind, "window": asdict(window), "overlap": overlap, "energy_after": result.energy_after,
-               "seconds": round(time.perf_counter() - started, 3)})
+               "body_width": result.body_width, "seconds": round(time.perf_counter() - started, 3)})
     return {"part": part, "kind": kind, "seconds": time.perf_counter() - started, "frames": int(sel.sum()),
             **_memory()}
 
@@ -411,11 +765,15 @@ def _template(db):
 # costs 2 %, and a 90-minute match still makes some 3,000 tasks for 512 cores. The bone lengths are refined on 5000
 # of a player's frames (5 windows spread over his track: 4 % of a match's optimisation; on the benchmark one window of
 # three left the fit 1-3 mm less accurate than all three), then fixed in every window. The initial stage in windows
-# of 100 frames with every player (1,350 tasks for a match; eq. 1's halo of 2 frames each side costs 4 %).
+# of 100 frames with every player (1,350 tasks for a match; eq. 1's halo of 2 frames each side costs 4 %). The
+# sequence stage in blocks of 5000 frames reaching 200 frames into each neighbour (a match's track of 135,000 frames
+# makes 27 blocks; one block's task takes some 0.6 GB and 15 s where the whole track would take 7.7 GB and 220 s).
 DEFAULT_CHUNK_FRAMES = 1000
 DEFAULT_OVERLAP = 10
 DEFAULT_LENGTHS_FRAMES = 5000
 DEFAULT_INITIAL_FRAMES = 100
+DEFAULT_SEQUENCE_FRAMES = 5000
+DEFAULT_SEQUENCE_OVERLAP = 200
 
 
 def lengths_windows(windows: list[Window], lengths_frames: int) -> list[Window]:
@@ -431,19 +789,31 @@ def lengths_windows(windows: list[Window], lengths_frames: int) -> list[Window]:
     return [windows[k] for k in picks]
 
 
+def sequence_blocks(frame_start: int, frame_end: int, sequence_frames: int, initial_frames: int) -> list[tuple[int, int]]:
+    """The blocks (first, last frame reported) of the sequence stage: ``sequence_frames`` rounded up to whole
+    initial windows (so that a block reads whole initial parts); one block for a track no longer than that."""
+    size = max(initial_frames, -(-max(sequence_frames, 1) // initial_frames) * initial_frames)
+    return [(s, min(s + size - 1, frame_end)) for s in range(frame_start, frame_end + 1, size)]
+
+
 def run_chunked(capture_path: Path, out: Path, database: Path, client, settings: EstimateSettings | None = None,
                 chunk_frames: int = DEFAULT_CHUNK_FRAMES, overlap: int = DEFAULT_OVERLAP, progress=None,
-                lengths_frames: int = DEFAULT_LENGTHS_FRAMES, initial_frames: int = DEFAULT_INITIAL_FRAMES) -> dict:
+                lengths_frames: int = DEFAULT_LENGTHS_FRAMES, initial_frames: int = DEFAULT_INITIAL_FRAMES,
+                sequence_frames: int = DEFAULT_SEQUENCE_FRAMES, sequence_overlap: int = DEFAULT_SEQUENCE_OVERLAP,
+                read_back: bool = True) -> dict:
     """Fit the capture's players (``settings.players``; default: all) with every stage in tasks on a Dask client
     (or anything with ``submit`` and ``gather``).
 
     Returns a summary (tasks done and skipped, seconds, seconds and frames per kind of task, peak memory per
-    worker, missing frames). Writes ``out`` like :func:`.pipeline.run` and keeps the parts under ``<out>.parts/``
-    for a rerun. ``chunk_frames`` and ``overlap``: the optimisation's windows (per player). ``lengths_frames``: how
-    many of a player's frames the lengths pass refines the bone lengths on (:func:`lengths_windows`).
-    ``initial_frames``: the initial stage's windows (one task for all the players over that many frames, each mask
-    decoded once, as in one process), shorter than the optimisation's so that a match still makes enough tasks for
-    every core.
+    worker, missing frames, ``fitted_frames`` per player, and with ``read_back`` the result read back as
+    ``joints``: a match's result.json is tens of GB, leave it False there). Writes ``out`` like
+    :func:`.pipeline.run` and keeps the parts under ``<out>.parts/`` for a rerun. ``chunk_frames`` and
+    ``overlap``: the optimisation's windows (per player). ``lengths_frames``: how many of a player's frames the
+    lengths pass refines the bone lengths on (:func:`lengths_windows`). ``initial_frames``: the initial stage's
+    windows (one task for all the players over that many frames, each mask decoded once, as in one process),
+    shorter than the optimisation's so that a match still makes enough tasks for every core.
+    ``sequence_frames`` and ``sequence_overlap``: the sequence stage's blocks per player (:func:`sequence_blocks`;
+    a track no longer than one block is chosen whole, as in one process).
     """
     started = time.perf_counter()
     settings = (settings or EstimateSettings()).validate()
@@ -463,77 +833,100 @@ def run_chunked(capture_path: Path, out: Path, database: Path, client, settings:
     sdict, cw, odict = (asdict(settings.initial_settings()), asdict(settings.consistency_weights()),
                         asdict(settings.optimise_settings()))
     halo = settings.window  # generous: the fingerprint covers the masks the halo reads
-    init_parts, init_windows, futures, groups = {}, {}, [], {}
+    init_parts, init_windows, futures, groups, group_future = {}, {}, [], {}, {}
     for w in plan_windows(capture, ids, initial_frames):  # the initial stage: one task per time window, all players
         frames = range(max(capture.frame_start, w.start - halo), min(capture.frame_end, w.end + halo) + 1)
         key = _key("initial", asdict(w), sdict, db_print, capture_fingerprint(capture, frames), PART_FORMAT, "views",
-                   "prior")
+                   "prior", TEXT_FORMAT)
         path = str(parts / f"initial-p{w.player}-f{w.start}-{key}.npz")
         init_parts.setdefault(w.player, []).append(path)
         init_windows.setdefault(w.player, []).append((w, path))
         groups.setdefault((w.start, w.end), []).append((w, path))
-    for (start, _end), group in groups.items():
+    for (start, end), group in groups.items():
         key = _key("initial-task", [Path(p).name for _w, p in group])
-        futures.append(client.submit(initial_task, str(capture_path), str(database), [w for w, _p in group], settings,
-                                     [p for _w, p in group], pure=False, key=f"initial-f{start}-{key}"))
-    seq_futures, seq_parts = {}, {}
-    for pid in ids:
-        key = _key("sequence", pid, [Path(p).name for p in init_parts[pid]], settings.evidence, cw)
-        path = str(parts / f"sequence-p{pid}-{key}.npz")
-        seq_parts[pid] = path
-        seq_futures[pid] = client.submit(_after(sequence_task), futures, str(capture_path), str(database), pid,
-                                         init_parts[pid], settings, path, pure=False, key=f"sequence-{key}")
+        group_future[start, end] = client.submit(initial_task, str(capture_path), str(database),
+                                                 [w for w, _p in group], settings, [p for _w, p in group],
+                                                 pure=False, key=f"initial-f{start}-{key}")
+    futures = list(group_future.values())
 
-    def near(w: Window, reach: int) -> list[str]:
-        """The initial parts a window's optimisation reads: its own and those its overlap reaches into (never the
-        whole track: a match's track does not fit in a worker)."""
+    def near(w, reach: int) -> list[str]:
+        """The initial parts a window or block (``start``, ``end``) reads: its own and those its overlap reaches
+        into (never the whole track: a match's track does not fit in a worker)."""
         return [p for v, p in init_windows[w.player] if v.end >= w.start - reach and v.start <= w.end + reach]
+
+    blocks = sequence_blocks(capture.frame_start, capture.frame_end, sequence_frames, initial_frames)
+    seq_futures, seq_parts = {}, {}  # per player: [(block, path, future)]
+    for pid in ids:
+        for lo, hi in blocks:
+            block = Window(pid, lo, hi)
+            reach = sequence_overlap if len(blocks) > 1 else 0
+            reads = near(block, reach)
+            key = _key("sequence", pid, [Path(p).name for p in reads], settings.evidence, cw,
+                       None if len(blocks) == 1 else [lo, hi, reach], TEXT_FORMAT)
+            path = str(parts / f"sequence-p{pid}-f{lo}-{key}.npz")
+            deps = [f for (s, e), f in group_future.items() if e >= lo - reach and s <= hi + reach]
+            fut = client.submit(_after(sequence_task), deps, str(capture_path), str(database), pid, reads, settings,
+                                path, None if len(blocks) == 1 else (lo, hi), reach, pure=False, key=f"sequence-{key}")
+            seq_parts.setdefault(pid, []).append(path)
+            seq_futures.setdefault(pid, []).append((block, path, fut))
+
+    def seq_near(w: Window, reach: int):
+        """(paths, futures) of the sequence blocks a window reads."""
+        hit = [(p, f) for b, p, f in seq_futures[w.player] if b.end >= w.start - reach and b.start <= w.end + reach]
+        return [p for p, _f in hit], [f for _p, f in hit]
 
     lengths_futures, lengths_parts = {}, {}
     for pid in ids:  # the lengths pass: a few windows per player refine the bone lengths
         own = [w for w in windows if w.player == pid]
         for w in lengths_windows(own, lengths_frames):
-            key = _key("lengths", asdict(w), Path(seq_parts[pid]).name, odict)
+            sp, sf = seq_near(w, 0)
+            key = _key("lengths", asdict(w), [Path(p).name for p in sp], odict)
             path = str(parts / f"lengths-p{pid}-f{w.start}-{key}.npz")
             lengths_parts.setdefault(pid, []).append(path)
             lengths_futures.setdefault(pid, []).append(
-                client.submit(_after(optimise_task), [seq_futures[pid]], str(capture_path), str(database), w, 0,
-                              near(w, 0), seq_parts[pid], settings, path, None, "lengths", pure=False,
+                client.submit(_after(optimise_task), sf, str(capture_path), str(database), w, 0,
+                              near(w, 0), sp, settings, path, None, "lengths", pure=False,
                               key=f"lengths-{key}"))
     opt_futures, opt_parts = [], {}
     for w in windows:  # eq. 4 in every window: one skeleton per player, windows overlapping
         alone = sum(v.player == w.player for v in windows) == 1
         fixed = None if alone else lengths_parts.get(w.player, [])
-        key = _key("optimise", asdict(w), overlap, Path(seq_parts[w.player]).name, odict,
-                   "alone" if alone else [Path(p).name for p in fixed])
+        sp, sf = seq_near(w, overlap)
+        if fixed == []:  # the track's robust lengths: every block of his sequence
+            sp, sf = seq_parts[w.player], [f for _b, _p, f in seq_futures[w.player]]
+        key = _key("optimise", asdict(w), overlap, [Path(p).name for p in sp], odict,
+                   "alone" if alone else [Path(p).name for p in fixed], "width")
         path = str(parts / f"optimise-p{w.player}-f{w.start}-{key}.npz")
         opt_parts.setdefault(w.player, []).append((w, path))
-        deps = lengths_futures.get(w.player) or [seq_futures[w.player]]
+        deps = (lengths_futures.get(w.player) or []) + sf
         opt_futures.append(client.submit(_after(optimise_task), deps, str(capture_path), str(database), w, overlap,
-                                         near(w, overlap), seq_parts[w.player], settings, path, fixed, "optimise",
+                                         near(w, overlap), sp, settings, path, fixed, "optimise",
                                          pure=False, key=f"optimise-{key}"))
-    everything = (futures + list(seq_futures.values()) + [f for fs in lengths_futures.values() for f in fs]
-                  + opt_futures)
+    everything = (futures + [f for fs in seq_futures.values() for _b, _p, f in fs]
+                  + [f for fs in lengths_futures.values() for f in fs] + opt_futures)
     summaries = _wait(client, everything, progress)
     merging = time.perf_counter()
     errors = [s["error"] for s in summaries if s and s.get("error")] + [e for s in summaries if s for e in s.get("errors", [])]
-    joints, missing = merge(capture, ids, init_parts, seq_parts, opt_parts, overlap, settings, database, errors)
+    document, missing, fitted = merge(capture, ids, init_parts, seq_parts, opt_parts, overlap, settings, database,
+                                      errors)
     for pid in ids:  # initial windows that failed (a missing or damaged mask) are not in any track
         for w, path in init_windows[pid]:
             if load_part(Path(path), fields=()) is None:
                 reason = next((e for e in errors if e.startswith(f"player {pid} frames {w.start}-")), "task failed")
                 missing.append({"player": str(pid), "frames": [w.start, w.end], "reason": reason})
-    if not joints.players:
+    if not fitted:
         raise SpacetimeError(f"{capture.root}: no player could be fitted: " + "; ".join(errors[:3]))
     seconds = time.perf_counter() - started
-    joints.extra["timings"] = {"total_s": round(seconds, 3)}
-    joints.extra["chunks"] = {"windows": len(windows), "chunk_frames": chunk_frames, "overlap": overlap,
-                              "lengths_frames": lengths_frames, "initial_frames": initial_frames, "parts": str(parts)}
+    head = {k: document.pop(k) for k in ("format", "joints", "players")}
+    document["timings"] = {"total_s": round(seconds, 3)}
+    document["chunks"] = {"windows": len(windows), "chunk_frames": chunk_frames, "overlap": overlap,
+                          "lengths_frames": lengths_frames, "initial_frames": initial_frames,
+                          "sequence_blocks": len(blocks), "sequence_overlap": sequence_overlap, "parts": str(parts)}
     if missing:
-        joints.extra["missing"] = missing
-    from ..results.joints import write_joints
-
-    write_joints(out, joints)
+        document["missing"] = missing
+    document.update(head)
+    write_document(Path(out), document)
+    merge_seconds = time.perf_counter() - merging
     done = [s for s in summaries if s and not s.get("skipped") and not s.get("error") and "seconds" in s]
     stages = {}
     for s in done:
@@ -546,11 +939,18 @@ def run_chunked(capture_path: Path, out: Path, database: Path, client, settings:
     for s in done:
         if "pid" in s:
             workers[s["pid"]] = max(workers.get(s["pid"], 0.0), s.get("rss_mb", 0.0))
-    return {"tasks": len(everything), "computed": len(done), "skipped": sum(bool(s and s.get("skipped")) for s in summaries),
-            "failed": errors, "seconds": seconds, "task_seconds": sum(s.get("seconds", 0.0) for s in done),
-            "stages": stages, "merge_seconds": time.perf_counter() - merging,
-            "peak_rss_mb": max([s.get("rss_mb", 0.0) for s in done] + [0.0]), "worker_peak_rss_mb": workers,
-            "joints": joints, "missing": missing}
+    summary = {"tasks": len(everything), "computed": len(done),
+               "skipped": sum(bool(s and s.get("skipped")) for s in summaries),
+               "failed": errors, "seconds": seconds, "task_seconds": sum(s.get("seconds", 0.0) for s in done),
+               "stages": stages, "merge_seconds": merge_seconds,
+               "peak_rss_mb": max([s.get("rss_mb", 0.0) for s in done] + [0.0]), "worker_peak_rss_mb": workers,
+               "task_rss_mb": [(s.get("kind"), s.get("pid"), round(s.get("rss_mb", 0.0), 1)) for s in done],
+               "fitted_frames": fitted, "missing": missing}
+    if read_back:
+        from ..results.joints import read_joints
+
+        summary["joints"] = read_joints(out)
+    return summary
 
 
 def _after(function):
@@ -579,58 +979,164 @@ def _wait(client, futures, progress) -> list:
     return [results[f.key] for f in futures]
 
 
-def merge(capture: Capture, ids, init_parts, seq_parts, opt_parts, overlap, settings, database, errors):
+def merge(capture: Capture, ids, init_parts, seq_parts, opt_parts, overlap, settings, database, errors,
+          fast: bool = True):
     """result.json's content from the parts: each frame's final pose from the window it lies deepest in.
-    ``settings`` (EstimateSettings) are recorded as the single-process run records them."""
-    from ..results.joints import JointsFile, PlayerTrack
+    ``settings`` (EstimateSettings) are recorded as the single-process run records them.
 
-    players, stages, missing = {}, {"initial": {}, "consistent": {}, "final": {}}, []
+    Returns (the document for :func:`write_document`, missing frames, {player: fitted frames}). A player whose
+    parts all have their sidecars (``fast``) is written from the text the tasks made (:class:`Raw` lists: the
+    client copies text); another one (a failed window, parts of an older run) from his parts' arrays, as before.
+    Both give the same bytes."""
+    from ..skeleton import FIT_JOINTS
+    from ..results.joints import JOINTS_FORMAT
+
+    players, stages, missing, fitted = {}, {"initial": {}, "consistent": {}, "final": {}}, [], {}
+    reader = TextReader()
     for pid in ids:
-        init = merged_initial(init_parts[pid], pid)
-        seq = load_part(Path(seq_parts[pid]))
-        if init is None or seq is None:
-            missing.append({"player": str(pid), "frames": [capture.frame_start, capture.frame_end],
-                            "reason": next((e for e in errors if f"player {pid}" in e), "not fitted")})
+        done = _merge_fast(reader, pid, init_parts[pid], seq_parts[pid], opt_parts[pid]) if fast else None
+        if done is None:
+            done = _merge_slow(capture, pid, init_parts[pid], seq_parts[pid], opt_parts[pid], overlap, errors, missing)
+        if done is None:
             continue
-        arrays, meta = seq
-        frames = arrays["frames"]
-        final = np.full(arrays["positions"].shape, np.nan)
-        depth = np.full(len(frames), -1)
-        e_s = np.full(len(frames), np.nan)
-        lengths = arrays["lengths"]
-        for w, path in opt_parts[pid]:
-            part = load_part(Path(path))
-            if part is None or not len(part[0].get("frames", [])):
-                lost = frames[(frames >= w.start) & (frames <= w.end)]
-                if len(lost):
-                    missing.append({"player": str(pid), "frames": [int(lost[0]), int(lost[-1])],
-                                    "reason": next((e for e in errors if f"frames {w.start}-" in e), "task failed")})
-                continue
-            a, _m = part
-            lengths = a["lengths"]  # the second pass's: the same fixed lengths in every window
-            idx = np.searchsorted(frames, a["frames"])
-            d = np.minimum(a["frames"] - (w.start - overlap), (w.end + overlap) - a["frames"])
-            better = d > depth[idx]
-            final[idx[better]] = a["positions"][better]
-            e_s[idx[better]] = a["E_s"][better]
-            depth[idx[better]] = d[better]
-        fitted = np.isfinite(final).all(axis=(1, 2))
-        lost = ~fitted
-        extra = {"initial": init.extra(), "consistent": {"flips_vs_initial": arrays["flips"].astype(int).tolist(),
-                                                         "criterion": meta.get("criterion"), "global": meta.get("energies")},
-                 "final": {"bone_lengths": np.round(lengths, 4).tolist(),
-                           "E_s": np.round(np.where(fitted, e_s, -1.0), 6).tolist()}}
-        players[str(pid)] = PlayerTrack(frames[fitted], final[fitted], extra=extra)
-        stages["initial"][str(pid)] = {"frames": init.frames.tolist(), "positions": init.positions.round(6).tolist()}
-        stages["consistent"][str(pid)] = {"frames": frames.tolist(), "positions": arrays["positions"].round(6).tolist()}
-        stages["final"][str(pid)] = {"frames": frames[fitted].tolist(), "positions": final[fitted].round(6).tolist()}
-        if lost.any():
-            missing.append({"player": str(pid), "frames": [int(f) for f in frames[lost]][:1000],
-                            "reason": "its optimisation window failed"})
-    joints = JointsFile(players, extra={"fps": capture.fps, "stage": "final", "stages": stages,
-                                        "settings": {"initial": asdict(settings.initial_settings())},
-                                        "database": str(database)})
-    return joints, missing
+        entry, staged, n = done
+        players[str(pid)] = entry
+        for stage, value in staged.items():
+            stages[stage][str(pid)] = value
+        fitted[str(pid)] = n
+    document = {"fps": capture.fps, "stage": "final", "stages": stages,
+                "settings": {"initial": asdict(settings.initial_settings())}, "database": str(database),
+                "format": JOINTS_FORMAT, "joints": list(FIT_JOINTS), "players": players}
+    return document, missing, fitted
+
+
+def _final_extra(opt_parts, lengths_default):
+    """The final stage's per-player values: the windows' (fixed, shared) bone lengths and girth."""
+    lengths, widths, weights = lengths_default, [], []
+    for _w, path in opt_parts:
+        part = load_part(Path(path), fields=("frames", "lengths", "body_width"))
+        if part is None or not len(part[0].get("frames", [])):
+            continue
+        lengths = part[0]["lengths"]
+        if "body_width" in part[0]:
+            widths.append(float(part[0]["body_width"]))
+            weights.append(len(part[0]["frames"]))
+    out = {"bone_lengths": np.round(lengths, 4).tolist()} if lengths is not None else {}
+    if widths:  # one girth when the lengths pass fixed it (else each window's own, frame-weighted)
+        out["body_width"] = round(float(np.average(widths, weights=weights)), 4)
+    return out
+
+
+def _merge_fast(reader: TextReader, pid, init_parts, seq_parts, opt_parts):
+    """A player's result.json entries as Raw lists of his parts' sidecars; None when a part or sidecar is missing
+    or a window failed (the slow path then reports what). Reads no part but the sequence's and the windows' metadata
+    (criteria, energies, lengths): the parts are in frame order (the driver's plan)."""
+    if not all(reader.has(p) for p in init_parts):
+        return None
+    inits = [p for p in init_parts if reader.meta(p).get("frames")]
+    if not inits:
+        return None
+    cameras = list(reader.meta(inits[0])["cameras"])
+    if any(list(reader.meta(p)["cameras"]) != cameras for p in inits):
+        return None
+    keys = ["frames", "positions", "E_t"] + [f"cam{c}_{k}" for c in range(len(cameras))
+                                             for k in ("entries", "shifts", "joints2d")]
+    with_candidates = reader.has(inits[0], "cand_positions")
+    if with_candidates:
+        keys += ["cand_positions", "cand_E_t", "cand_shifts"]
+    if not all(reader.has(p, *keys) for p in inits):
+        return None
+    if not all(reader.has(p) and (not reader.meta(p).get("frames") or
+                                  reader.has(p, "frames", "positions", "flips", "criterion", "candidate"))
+               for p in seq_parts):
+        return None
+    spart = [p for p in seq_parts if reader.meta(p).get("frames")]
+    if not spart:
+        return None
+    n_frames = sum(reader.meta(p)["frames"] for p in spart)
+    if not all(reader.has(p, "frames", "positions", "E_s") for _w, p in opt_parts):
+        return None  # a failed window (its neighbours' overlap may stand in: the slow path)
+    opts = [p for _w, p in opt_parts]
+    if sum(reader.meta(p).get("own_frames", -1) for p in opts) != n_frames:
+        return None  # the windows fitted other frames than the sequence has: the slow path sorts it out
+    seq_meta = load_sequence(spart, fields=("frames",))
+    if seq_meta is None:
+        return None
+    seq_meta = seq_meta[1]
+
+    def raw(parts, key):
+        return Raw(reader, [(p, key) for p in parts])
+
+    initial = {"E_t": raw(inits, "E_t"),
+               "cameras": {name: {"entries": raw(inits, f"cam{c}_entries"), "shifts": raw(inits, f"cam{c}_shifts"),
+                                  "joints2d": raw(inits, f"cam{c}_joints2d")} for c, name in enumerate(cameras)},
+               "E_t_definition": "mean joint reprojection error (px) / silhouette height (px), after camera shifts"}
+    if with_candidates:
+        initial["candidates"] = {"positions": raw(inits, "cand_positions"), "E_t": raw(inits, "cand_E_t"),
+                                 "shifts": raw(inits, "cand_shifts"),
+                                 "note": "per frame the best combinations of the cameras' hypotheses, best first; "
+                                         "E_t -1: none"}
+    final = _final_extra(opt_parts, None)
+    final = {"bone_lengths": final["bone_lengths"], "E_s": raw(opts, "E_s"),
+             **({"body_width": final["body_width"]} if "body_width" in final else {})}
+    entry = {"initial": initial,
+             "consistent": {"flips_vs_initial": raw(spart, "flips"), "criterion": raw(spart, "criterion"),
+                            "global": seq_meta.get("energies"), "candidate": raw(spart, "candidate")},
+             "final": final, "frames": raw(opts, "frames"), "positions": raw(opts, "positions")}
+    staged = {"initial": {"frames": raw(inits, "frames"), "positions": raw(inits, "positions")},
+              "consistent": {"frames": raw(spart, "frames"), "positions": raw(spart, "positions")},
+              "final": {"frames": raw(opts, "frames"), "positions": raw(opts, "positions")}}
+    return entry, staged, n_frames
+
+
+def _merge_slow(capture, pid, init_parts, seq_parts, opt_parts, overlap, errors, missing):
+    """A player's result.json entries from his parts' arrays (each frame's final pose from the window it lies
+    deepest in, a failed window's frames from its neighbours' overlap where they reach), or None (not fitted)."""
+    init = merged_initial(init_parts, pid)
+    seq = load_sequence(seq_parts)
+    if init is None or seq is None:
+        missing.append({"player": str(pid), "frames": [capture.frame_start, capture.frame_end],
+                        "reason": next((e for e in errors if f"player {pid}" in e), "not fitted")})
+        return None
+    arrays, meta = seq
+    frames = arrays["frames"]
+    final = np.full(arrays["positions"].shape, np.nan)
+    depth = np.full(len(frames), -1)
+    e_s = np.full(len(frames), np.nan)
+    lengths = sequence_lengths(arrays)
+    for w, path in opt_parts:
+        part = load_part(Path(path))
+        if part is None or not len(part[0].get("frames", [])):
+            lost = frames[(frames >= w.start) & (frames <= w.end)]
+            if len(lost):
+                missing.append({"player": str(pid), "frames": [int(lost[0]), int(lost[-1])],
+                                "reason": next((e for e in errors if f"frames {w.start}-" in e), "task failed")})
+            continue
+        a, _m = part
+        idx = np.searchsorted(frames, a["frames"])
+        d = np.minimum(a["frames"] - (w.start - overlap), (w.end + overlap) - a["frames"])
+        better = d > depth[idx]
+        final[idx[better]] = a["positions"][better]
+        e_s[idx[better]] = a["E_s"][better]
+        depth[idx[better]] = d[better]
+    fitted = np.isfinite(final).all(axis=(1, 2))
+    lost = ~fitted
+    final_extra = _final_extra(opt_parts, lengths)
+    extra = {"initial": init.extra(), "consistent": {"flips_vs_initial": arrays["flips"].astype(int).tolist(),
+                                                     "criterion": meta.get("criterion"), "global": meta.get("energies"),
+                                                     "candidate": arrays["chosen"].astype(int).tolist()},
+             "final": {"bone_lengths": final_extra["bone_lengths"],
+                       "E_s": np.round(np.where(fitted, e_s, -1.0), 6).tolist()}}
+    if "body_width" in final_extra:
+        extra["final"]["body_width"] = final_extra["body_width"]
+    entry = {**extra, "frames": [int(f) for f in frames[fitted]], "positions": np.round(final[fitted], 6).tolist()}
+    staged = {"initial": {"frames": init.frames.tolist(), "positions": init.positions.round(6).tolist()},
+              "consistent": {"frames": frames.tolist(), "positions": arrays["positions"].round(6).tolist()},
+              "final": {"frames": frames[fitted].tolist(), "positions": final[fitted].round(6).tolist()}}
+    if lost.any():
+        missing.append({"player": str(pid), "frames": [int(f) for f in frames[lost]][:1000],
+                        "reason": "its optimisation window failed"})
+    return entry, staged, int(fitted.sum())
 
 
 def quiet_workers() -> None:
