@@ -87,17 +87,22 @@ class OptimiseSettings:
 
     w_s: float = 9.0
     w_f: float = 15.0
-    w_db: float = 0.05
+    # chosen by leave-one-subject-out (bench.heldout_choice --option w_db=0.0125,0.025,0.05,0.1): 0.025 on 8 of 8
+    # folds against 0.05 (86.9 mm held out against 89.0) and on 6 of 8 against 0.0125; where the database holds no
+    # close pose a lighter pull towards it lets the silhouettes take the fit below the coverage floor
+    w_db: float = 0.025
     w_rot: float = 2.0
     w_p: float = 1.0
     w_l: float = 20.0
     # Levenberg-Marquardt iterations over the whole sequence at most (it stops earlier when no step lowers eq. 4).
-    # Chosen by leave-one-subject-out over the held-out suite (bench.heldout_choice --option iterations=6,10,15):
-    # 15 on every fold, 86.6 mm held out against 87.8 for 10 and 89.9 for 6, which had not converged.
-    iterations: int = 15
-    # stop once an iteration lowers eq. 4 by less than this share of it (0: run all ``iterations``); a sequence
-    # that has converged then stops paying for iterations that move it by nothing
-    stop_gain: float = 0.0
+    # Chosen by leave-one-subject-out over the held-out suite (bench.heldout_choice): 15 against 10 and 6 on every
+    # fold (86.6, 87.8, 89.9 mm held out), then 25 against 15 on every fold (87.8 against 89.0 at w_db 0.05)
+    iterations: int = 25
+    # stop once an iteration lowers eq. 4 by less than this share of it (0: run all ``iterations``): a converged
+    # sequence stops paying for iterations that move it by next to nothing. At 0.005 the suite runs 368 iterations
+    # in all against 473 without the stop, for 86.05 mm held out against 85.75 (w_db 0.025, 25 iterations): the
+    # 0.3 mm buys back the time the 25 iterations cost (issue 23's 0.1 s per player-frame)
+    stop_gain: float = 0.005
     lengths: bool = True  # refine the shared bone lengths
     length_start: str = "median"  # "median": robust over the frames the cameras agree on; "mean": of every frame
     shifts: bool = True  # optimise the per-camera shifts

@@ -4,7 +4,7 @@ A weight set (``weights.json``)::
 
     {"format": "spacetime-weights/1",
      "consistency": {"t": 1.0, "db": 0.5, "motion": 1.0, "heading": 0.5, "flow": 1.0},
-     "optimise": {"w_s": 9.0, "w_f": 15.0, "w_db": 0.05, "w_rot": 2.0, "w_p": 1.0, "w_l": 20.0},
+     "optimise": {"w_s": 9.0, "w_f": 15.0, "w_db": 0.025, "w_rot": 2.0, "w_p": 1.0, "w_l": 20.0},
      "tuned": {...how it was made: captures, objective, cross-validation...}}
 
 ``consistency`` are :class:`~addon.core.estimate.consistency.ConsistencyWeights` (dimensionless, each term divided by a
