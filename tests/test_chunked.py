@@ -196,7 +196,9 @@ def test_a_track_of_one_window_is_the_one_process_fit(match, walks_db, settings,
     for stage in ("initial", "consistent", "final"):
         for pid, (frames, d) in _differences(single, joints, stage).items():
             assert len(frames) == len(single.extra["stages"][stage][pid]["frames"]), (stage, pid)
-            assert d.max() < 1e-3, (stage, pid, d.max())
+            # d is in mm: 10 um is float noise between a worker and this process (up to 1.6 um measured with w_DB
+            # 0.025, 1 um the bound before), while any real difference in the optimisation is millimetres
+            assert d.max() < 1e-2, (stage, pid, d.max())
     for pid, track in single.players.items():
         assert np.allclose(joints.players[pid].extra["final"]["bone_lengths"], track.extra["final"]["bone_lengths"])
         # the measured girth is stored as one process stores it
