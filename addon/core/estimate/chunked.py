@@ -29,7 +29,7 @@ Each worker opens the database once (memory-mapped) and makes its matcher, pose 
 the tasks it runs (:func:`_database`, keyed by the database's path).
 
 Every task also writes beside its part the JSON text of its own frames' share of result.json's per-frame lists
-(:func:`save_text`, formatted vectorised by :func:`json_items`, byte for byte what json.dumps writes). The merge
+(:func:`save_text`, :func:`json_items`: what json.dumps writes of them). The merge
 then only copies that text into ``result.json`` (streamed, written atomically: :func:`write_document`), about 30 us
 per player-frame at the client where building and dumping the lists took 0.6 ms; a player with a failed window,
 or parts without that text, is merged from the parts' arrays as before, to the same bytes. The result is the
@@ -135,89 +135,18 @@ def load_part(path: Path, fields=None) -> tuple[dict, dict] | None:
 # "sidecar", ``<part>.txt``), so that the client only copies text into result.json: the merge costs the client a
 # file copy per part, not a json.dumps of every number of a match.
 TEXT_FORMAT = "spacetime-text/1"
-_TRIPLES = np.array([list(f"{i:03d}".encode()) for i in range(1000)], np.uint8)  # "000" ... "999"
 
 
 def json_items(values, decimals: int | None = None) -> bytes:
-    """The JSON text of the items of ``values`` (its first axis), joined by ", ", exactly as ``json.dumps`` writes
-    ``np.round(values, decimals).tolist()`` without its outer brackets (``decimals`` None: integers; booleans as
-    0 and 1). Vectorised: digits by table look-up, no Python call per number (NaN, infinities and numbers under
-    1e-4, which Python writes in exponent notation, excepted)."""
+    """The JSON text of the items of ``values`` (its first axis), joined by ", ": what ``json.dumps`` writes for
+    ``np.round(values, decimals).tolist()`` without its outer brackets (``decimals`` None: integers; booleans as 0
+    and 1). It runs in the tasks, in parallel: a vectorised formatter measured 1.3x faster than json.dumps on 1000
+    frames of candidates (0.12 against 0.16 s), under 0.1 % of a task's time, so json.dumps it is."""
     a = np.asarray(values)
     if a.ndim == 0:
         raise ValueError("json_items takes an array of items, not one number")
-    if a.shape[0] == 0:
-        return b""
-    if a.size == 0:  # items that are empty lists
-        return b", ".join([json.dumps(np.zeros(a.shape[1:]).tolist()).encode()] * a.shape[0])
-    shape, flat = a.shape, a.reshape(-1)
-    n = flat.size
-    overrides = {}
-    if decimals is None:
-        k = flat.astype(np.int64)
-        d, neg, ak = 0, k < 0, np.abs(k)
-    else:
-        d = int(decimals)
-        scale = 10.0 ** d
-        kf = np.rint(flat.astype(np.float64) * scale)  # as np.round does it: x * 10^d, rint, / 10^d
-        bad = ~np.isfinite(kf)
-        tiny = (np.abs(kf) < 10.0 ** (d - 4)) & (kf != 0)
-        if bad.any() or tiny.any():
-            for i in np.flatnonzero(bad | tiny):
-                overrides[int(i)] = json.dumps(float(kf[i] / scale)).encode()
-            kf[bad] = 0.0
-        neg = np.signbit(kf)  # -0.0 is written "-0.0", as Python does
-        ak = np.abs(kf).astype(np.int64)
-    ip, fp = np.divmod(ak, 10 ** d) if d else (ak, None)
-    groups = max(1, (len(str(int(ip.max()))) + 2) // 3)
-    width = 3 * groups
-    digits, rest = [], ip
-    for _g in range(groups):
-        rest, r = np.divmod(rest, 1000)
-        digits.append(_TRIPLES[r])
-    ndig = np.ones(n, np.int64)
-    for e in range(1, width):
-        ndig += ip >= 10 ** e
-    num = [np.where(neg, ord("-"), 0).astype(np.uint8)[:, None], np.concatenate(digits[::-1], axis=1)]
-    keep = [neg[:, None], np.arange(width)[None] >= (width - ndig)[:, None]]
-    if d:
-        fgroups = (d + 2) // 3
-        fdigits, rest = [], fp * 10 ** (3 * fgroups - d)
-        for _g in range(fgroups):
-            rest, r = np.divmod(rest, 1000)
-            fdigits.append(_TRIPLES[r])
-        zeros, q = np.zeros(n, np.int64), fp.copy()
-        for z in range(d - 1):  # trailing zeros of the fraction (its first digit always written)
-            zeros += (q % 10 == 0) & (zeros == z)
-            q //= 10
-        num += [np.full((n, 1), ord("."), np.uint8), np.concatenate(fdigits[::-1], axis=1)[:, :d]]
-        keep += [np.ones((n, 1), bool), np.arange(d)[None] < (d - zeros)[:, None]]
-    num, nkeep = np.concatenate(num, axis=1), np.concatenate(keep, axis=1)
-    if overrides:
-        longest = max(len(t) for t in overrides.values())
-        if longest > num.shape[1]:
-            num = np.pad(num, ((0, 0), (0, longest - num.shape[1])))
-            nkeep = np.pad(nkeep, ((0, 0), (0, longest - nkeep.shape[1])))
-        for i, t in overrides.items():
-            num[i, :len(t)] = np.frombuffer(t, np.uint8)
-            nkeep[i] = False
-            nkeep[i, :len(t)] = True
-    cols, keeps = [num], [nkeep]
-    depth = len(shape) - 1
-    if depth:  # "[" before a number for each inner list it opens, "]" after it for each it closes
-        idx = np.indices(shape[1:]).reshape(depth, -1)
-        last = (np.array(shape[1:]) - 1)[:, None]
-        opens = np.cumprod((idx == 0)[::-1], axis=0).sum(axis=0)
-        ends = np.cumprod((idx == last)[::-1], axis=0).sum(axis=0)
-        levels = np.arange(depth)[None]
-        cols = [np.full((n, depth), ord("["), np.uint8)] + cols + [np.full((n, depth), ord("]"), np.uint8)]
-        keeps = ([np.tile(levels < opens[:, None], (shape[0], 1))] + keeps
-                 + [np.tile(levels < ends[:, None], (shape[0], 1))])
-    cols.append(np.broadcast_to(np.frombuffer(b", ", np.uint8), (n, 2)))
-    sep = np.ones((n, 2), bool)
-    sep[-1] = False
-    keeps.append(sep)
-    return np.concatenate(cols, axis=1)[np.concatenate(keeps, axis=1)].tobytes()
+    items = a.astype(np.int64) if decimals is None else np.round(a.astype(np.float64), int(decimals))
+    return json.dumps(items.tolist()).encode()[1:-1]
 
 
 def json_strings(values) -> bytes:
