@@ -441,10 +441,9 @@ def sequence_task(capture_path: str, database: str, player: int, initial_parts: 
     part keeps the block's frames, so that a match's track is cut into tasks of bounded time and memory. A
     Viterbi's best path forgets where it started within a few dozen frames (the seams are measured against the
     whole track's choice in bench.bench_chunked)."""
-    from .consistency import LAMBDA_DB, LAMBDA_T
+    from .consistency import segment_energies
     from .optimise import robust_lengths
     from .pipeline import chosen_errors, chosen_shifts, run_consistency
-    from ..results.joints import frame_runs
 
     path = Path(part)
     if load_part(path, fields=()) is not None:
@@ -475,13 +474,8 @@ def sequence_task(capture_path: str, database: str, player: int, initial_parts: 
     if block is not None:
         keep = (cons.frames >= block[0]) & (cons.frames <= block[1])
         criterion = [c for c, k in zip(cons.criterion, keep) if k]
-        energies = {}  # as make_consistent reports them, over the block's own runs of frames
-        for seg in frame_runs(cons.frames[keep]):
-            e_db = float(prior.distance(cons.positions[keep][seg]).mean())
-            e_t = float(np.mean(errors[keep][seg]))
-            f = cons.frames[keep]
-            energies[f"{int(f[seg.start])}-{int(f[seg.stop - 1])}"] = {
-                "E_DB": round(e_db, 5), "E_t": round(e_t, 5), "E_g": round(LAMBDA_DB * e_db + LAMBDA_T * e_t, 5)}
+        # as make_consistent reports them, over the block's own runs of frames
+        energies = segment_energies(cons.frames[keep], cons.positions[keep], errors[keep], prior)
         energies["seconds"] = cons.energies.get("seconds", 0.0)
     frames, positions, flips = cons.frames[keep], cons.positions[keep], cons.flips[keep]
     lengths = robust_lengths(positions, errors[keep]) if keep.any() else np.zeros(15)

@@ -484,15 +484,23 @@ def make_consistent(frames: np.ndarray, positions: np.ndarray, error: np.ndarray
         base = positions
     out = np.stack([(relabel(p, *st) if len(st) == 3 else swap(p, *st)) for p, st in zip(base, states)]) \
         if len(base) else positions.copy()
+    result = ConsistencyResult(np.asarray(frames), out, states, how,
+                               segment_energies(frames, out, error, prior, lambda_db, lambda_t))
+    result.chosen = chosen
+    return result
+
+
+def segment_energies(frames, positions: np.ndarray, error: np.ndarray, prior: "PosePrior",
+                     lambda_db: float = LAMBDA_DB, lambda_t: float = LAMBDA_T) -> dict:
+    """{"first-last": {E_DB, E_t, E_g}} per run of consecutive ``frames`` of the chosen poses: what
+    make_consistent reports."""
     energies = {}
     for seg in segments(frames):
-        e_db = float(prior.distance(out[seg]).mean())
+        e_db = float(prior.distance(positions[seg]).mean())
         e_t = float(np.mean(error[seg])) if len(error) else 0.0
         energies[f"{int(frames[seg.start])}-{int(frames[seg.stop - 1])}"] = {
             "E_DB": round(e_db, 5), "E_t": round(e_t, 5), "E_g": round(lambda_db * e_db + lambda_t * e_t, 5)}
-    result = ConsistencyResult(np.asarray(frames), out, states, how, energies)
-    result.chosen = chosen
-    return result
+    return energies
 
 
 def _box(camera: Camera, vertex_sets, shift, margin: int = 6):
