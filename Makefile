@@ -4,7 +4,7 @@ PYTHON := $(VENV)/bin/python
 # bpy writes its user configuration here instead of ~/.config/blender.
 export BLENDER_USER_RESOURCES ?= $(CURDIR)/.cache/blender-user
 
-.PHONY: setup test test-bpy5 demo extension database bench-database bench bench-quick bench-heldout bench-stability bench-prepare bench-framerate bench-speed bench-lab bench-billboards bench-real readme-picture person-segmenter clean
+.PHONY: setup test test-bpy5 demo extension database bench-database bench bench-quick bench-heldout bench-stability bench-energy-bias bench-prepare bench-framerate bench-speed bench-lab bench-billboards bench-real readme-picture person-segmenter clean
 
 $(VENV)/.ready: requirements.txt packaging/setup.sh
 	bash packaging/setup.sh
@@ -68,6 +68,11 @@ bench-lab: $(VENV)/.ready
 bench-stability: $(VENV)/.ready
 	[ -f bench/out/dev_heldout.stpdb/header.json ] || $(PYTHON) -m database_builder.build --from .cache/databases/default.stpdb --exclude '02_*' '09_*' --out bench/out/dev_heldout.stpdb
 	$(PYTHON) -m bench.bench_stability --database bench/out/dev_heldout.stpdb
+
+# The held-out suite's fits beside the optimisation run from the truth: what eq. 4 itself costs against what the
+# search loses (bench/out/energy_bias.md; needs `make database`, reuses bench-heldout's databases and captures).
+bench-energy-bias: $(VENV)/.ready
+	$(PYTHON) -m bench.energy_bias
 
 # Articulated billboards against one flat card in a held-out camera, 10 seeds of varied bodies (bench/out/billboards.md).
 bench-billboards: $(VENV)/.ready
