@@ -12,7 +12,8 @@ import pytest
 from addon.core.capture.format import Capture
 from addon.core.database.assemble import Segment, database_arrays, database_segments
 from addon.core.database.format import save_database
-from addon.core.database.index import INDEX_ARRAYS, INDEX_MIN_ENTRIES, SilhouetteIndex, build_index
+from addon.core.database.index import (HIDDEN_FLOOR, INDEX_ARRAYS, INDEX_MIN_ENTRIES, SilhouetteIndex, _smallest,
+                                       build_index)
 from addon.core.database.silhouette import GRID_CELLS, GRID_H, GRID_W, pack, unpack
 from addon.core.estimate.initial import observe
 from addon.core.estimate.matching import Matcher
@@ -203,8 +204,10 @@ def test_a_float16_index_still_searches(large_db, queries, exhaustive_top):
 
 
 def test_occlusion_term_is_the_valid_cells_distance(large_db):
-    """With every eigenvalue kept, |V(q - m - B c)|^2 = distances(z, hidden, offset) for any entry coordinates c:
-    the PCA distance over the valid cells to the entry's reconstruction. The default floor keeps it close."""
+    """With the whole factor (floor 0), |V(q - m - B c)|^2 = distances(z, hidden, offset) for any entry coordinates
+    c: the PCA distance over the valid cells to the entry's reconstruction. The default floor's pivoted Cholesky
+    leaves out a positive semi-definite rest whose diagonal is below the floor, so the distances it gives are never
+    below that one and exceed it by at most floor |c|_1^2; on average they stay close."""
     index = SilhouetteIndex(large_db.arrays)
     rng = np.random.default_rng(5)
     q = rng.random((1, GRID_H, GRID_W)) < 0.3
@@ -218,11 +221,36 @@ def test_occlusion_term_is_the_valid_cells_distance(large_db):
     want = ((q.reshape(1, -1)[:, v] - recon[:, v]) ** 2).sum(axis=1)
     exact = index.distances(z, entries, index.hidden(valid, floor=0.0)[0], index.offset(q, valid)[0])
     assert np.allclose(exact, want, rtol=1e-4, atol=1e-2)
-    close = index.distances(z, entries, index.hidden(valid)[0], index.offset(q, valid)[0])
-    assert np.abs(close - want).max() < 0.05 * np.median(want)
+    h = index.hidden(valid)[0]
+    b = index.basis[~v]
+    rest = b.T @ b - h @ h.T
+    assert 0 < h.shape[1] < index.basis.shape[1]  # a truncation, not the whole of G
+    assert np.linalg.eigvalsh(rest.astype(np.float64)).min() > -1e-4 and np.diagonal(rest).max() < HIDDEN_FLOOR
+    close = index.distances(z, entries, h, index.offset(q, valid)[0])
+    assert (close >= want - 1e-2).all()
+    assert (close - want <= HIDDEN_FLOOR * np.abs(c).sum(axis=1) ** 2 + 1e-2).all()
+    assert np.mean(close - want) < 0.03 * np.median(want)
     plain = index.distances(z, entries)  # no occlusion term: far off
-    assert np.abs(plain - want).max() > 0.2 * np.median(want)
+    assert np.mean(np.abs(plain - want)) > 0.1 * np.median(want)
     assert index.hidden(np.ones((2, GRID_H, GRID_W), bool)) == [None, None]
+
+
+def test_smallest_selects_the_k_smallest(large_db):
+    """The sampled bound of ``_smallest`` selects what a full partition selects: on an index's real PCA distances at
+    a shortlist's and a pool's size, and where the strided sample holds the smallest values, so that its bound
+    falls short and the whole array is partitioned."""
+    index = SilhouetteIndex(large_db.arrays)
+    coords = index.sorted_coords[:27000]
+    d = np.einsum("ij,ij->i", coords, coords) - 2.0 * coords @ coords[123]
+    skewed = np.ones(27000, np.float32)
+    skewed[::32] = 0.0  # 844 zeros where the sample looks, every other value 1 or more
+    skewed[1::32] = np.arange(1, 845) / 1000.0
+    for values in (d, skewed):
+        for k in (768, 4096):
+            got = _smallest(values, k)
+            assert len(got) == k == len(np.unique(got))
+            assert np.array_equal(np.sort(values[got]), np.sort(values)[:k])
+    assert np.array_equal(np.sort(_smallest(d[:500], 768)), np.arange(500))  # fewer than k: all of them
 
 
 def test_shortlists_are_the_nearest_members_of_the_probed_clusters(large_db, occluded_queries):

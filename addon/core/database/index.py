@@ -23,7 +23,7 @@ import numpy as np
 from .silhouette import GRID_CELLS, unpack
 
 COMPONENTS = 64
-HIDDEN_FLOOR = 0.2  # eigenvalues of the occlusion term below this are left out (SilhouetteIndex.hidden)
+HIDDEN_FLOOR = 0.2  # the occlusion term's factor stops where less than this is left (SilhouetteIndex.hidden)
 INDEX_MIN_ENTRIES = 60000  # below this the exhaustive scan is fast enough (about 2 ms per camera-frame)
 INDEX_ARRAYS = ("index_mean", "index_basis", "index_coords", "index_centroids", "index_order", "index_offsets",
                 "index_position")
@@ -132,8 +132,14 @@ class SilhouetteIndex:
 
     def hidden(self, valid: np.ndarray, present: np.ndarray | None = None, floor: float = HIDDEN_FLOOR) -> list:
         """Per query frame, None when nothing is occluded (or the frame is not ``present``, or has no valid cell),
-        else H (k, r) with ``|H^T c|^2 ~ |B_O c|^2``: the eigenvectors of ``B_O^T B_O`` (O: the occluded cells)
-        scaled by the roots of their eigenvalues, those of at least ``floor``."""
+        else H (k, r) with ``|H^T c|^2 ~ |B_O c|^2`` (O: the occluded cells): the columns of a pivoted Cholesky
+        factor of ``G = B_O^T B_O``, taken while the largest diagonal of what is left is at least ``floor`` (with
+        ``floor`` 0, all of G). Each step takes out the component with the most energy left in O, so r is about the
+        count of components the occluder hides a good part of. All occluded frames step together, one
+        (frames, k, k) update a step: a quarter to a third of the time of the eigendecomposition truncated at the
+        same floor that it replaces, with fewer columns (13 against 16 on average through bench_index's occluder,
+        which makes the products with H cheaper too) and a coarser hidden energy (3.7 against 0.5 cells off on
+        average), for the same recall of the exhaustive top-2."""
         v = valid.reshape(len(valid), GRID_CELLS)
         out = [None] * len(v)
         used = v.any(axis=1) if present is None else v.any(axis=1) & present
@@ -141,18 +147,31 @@ class SilhouetteIndex:
         if not len(frames):
             return out
         k = self.basis.shape[1]
-        grams = np.empty((len(frames), k, k), np.float32)
+        left = np.empty((len(frames), k, k), np.float32)  # G, then what the columns taken so far leave of it
         for n, t in enumerate(frames):
             if (~v[t]).sum() <= GRID_CELLS // 2:
                 b = self.basis[~v[t]]
-                grams[n] = b.T @ b
+                left[n] = b.T @ b
             else:  # mostly hidden: the complement is the shorter product
                 b = self.basis[v[t]]
-                grams[n] = np.eye(k) - b.T @ b
-        vals, vecs = np.linalg.eigh(grams)
+                left[n] = np.eye(k) - b.T @ b
+        factor = np.zeros((len(frames), k, k), np.float32)
+        rank = np.zeros(len(frames), np.int64)
+        active = np.arange(len(frames))
+        for step in range(k):
+            diagonal = np.diagonal(left[active], axis1=1, axis2=2)
+            pivot = np.argmax(diagonal, axis=1)
+            top = diagonal[np.arange(len(active)), pivot]
+            go = top >= max(floor, 1e-6)  # a frame that stops here stays stopped: the diagonal only shrinks
+            active, pivot, top = active[go], pivot[go], top[go]
+            if not len(active):
+                break
+            column = left[active, :, pivot] / np.sqrt(top)[:, None]
+            left[active] -= column[:, :, None] * column[:, None, :]
+            factor[active, :, step] = column
+            rank[active] += 1
         for n, t in enumerate(frames):
-            keep = vals[n] >= floor
-            out[t] = np.ascontiguousarray(vecs[n][:, keep] * np.sqrt(vals[n][keep])).astype(np.float32)
+            out[t] = np.ascontiguousarray(factor[n, :, :rank[n]])
         return out
 
     def offset(self, grids: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -195,15 +214,18 @@ class SilhouetteIndex:
             if hi == lo:
                 continue
             rows = pair_frame[group]
-            d = minus_2z[rows] @ self._coords[lo:hi].T  # (frames probing it, n_c)
-            d += self._sq[lo:hi]
+            # (n_c, frames probing it): with the cluster as the long side OpenBLAS streams it, a quarter to a third
+            # faster than the (frames, n_c) product, which packs it first
+            d = self._coords[lo:hi] @ minus_2z[rows].T
+            d += self._sq[lo:hi, None]
             for j, (n, a) in enumerate(zip(rows.tolist(), pair_start[group].tolist())):
-                dist[n, a:a + hi - lo] = d[j]
+                dist[n, a:a + hi - lo] = d[:, j]
         for n, t in enumerate(frames):
             d = dist[n, :ends[n, -1]]
             if hidden[t] is not None:  # the best pool by the plain distance, re-scored with the occlusion term
-                cols = _smallest(d, self.pool)
-                d = self._plain_or_hidden(zf[n], self._positions(nearest[n], starts[n], ends[n], cols), hidden[t])
+                cols = np.sort(_smallest(d, self.pool))  # in memory order, so that the gather below streams
+                h = np.take(self._coords, self._positions(nearest[n], starts[n], ends[n], cols), axis=0) @ hidden[t]
+                d = d[cols] - np.einsum("ij,ij->i", h, h)
             else:
                 cols = np.arange(len(d))
             keep = _smallest(d, self.shortlist)
@@ -236,16 +258,20 @@ class SilhouetteIndex:
         return self._sq[positions] + p[:, 0] - np.einsum("ij,ij->i", p[:, 1:], p[:, 1:])
 
 
-def _smallest(d: np.ndarray, k: int) -> np.ndarray:
+def _smallest(d: np.ndarray, k: int, slack: float = 1.5) -> np.ndarray:
     """Indices of the ``k`` smallest values of ``d`` (1D; all of them when it has no more), in no order. A strided
-    sample's value at the matching rank bounds them first, so that the exact selection runs on about 2k values."""
+    sample's value at rank ``slack`` k / stride bounds them first, so that the exact selection runs on about
+    ``slack`` k values. The stride (k / 64, at most 32) puts 96 sample values below the bound where about 64 fall
+    below the k-th smallest, four standard deviations of a random sample's count, so that the bound seldom falls
+    short (then all of ``d`` is partitioned). An occluded frame's pool (4096 of about 27,000) takes a quarter of the
+    time this way that it took with a bound at 2k values."""
     n = len(d)
     if n <= k:
         return np.arange(n)
-    stride = min(32, n // (2 * k))
-    if stride >= 2:
+    stride = min(32, k // 64)
+    if stride >= 2 and n >= 2 * k:
         sample = d[::stride]
-        rank = min(len(sample) - 1, 2 * k // stride)
+        rank = min(len(sample) - 1, int(slack * k / stride))
         below = np.flatnonzero(d <= np.partition(sample, rank)[rank])
         if len(below) >= k:
             return below[np.argpartition(d[below], k - 1)[:k]]
