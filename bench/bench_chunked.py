@@ -208,16 +208,38 @@ def stages_from_parts(parts: Path, frame_start: int, frame_end: int, halo: int) 
         if loaded is None or "seconds" not in loaded[1]:
             continue
         arrays, meta = loaded
-        kind = path.name.split("-")[0]
+        kind = path.name.split("-")[0] + ("_warm" if meta.get("warm_start") else "")
         row = out.setdefault(kind, {"tasks": 0, "seconds": 0.0, "frames": 0, "read_frames": 0})
         n = len(arrays.get("frames", []))
         row["tasks"] += 1
         row["seconds"] += float(meta["seconds"])
         row["frames"] += n
+        if "optimise_s" in meta:  # eq. 4's optimiser itself, and its iterations x frames (the rest: views, parts)
+            row["optimise_s"] = row.get("optimise_s", 0.0) + float(meta["optimise_s"])
+            row["iteration_frames"] = row.get("iteration_frames", 0) + int(meta["iterations"]) * n
         w = meta.get("window")
         row["read_frames"] += (min(frame_end, w["end"] + halo) - max(frame_start, w["start"] - halo) + 1
                                if kind == "initial" and w else int(meta.get("read_frames", n)))
     return out
+
+
+def one_process_stages(joints, seconds: float) -> dict:
+    """One process's seconds by stage from its result.json: the masks decoded (observe), eq. 1 and the lift
+    (initial), the consistency stage and eq. 4's optimiser (its iterations x frames too); ``other_s`` is the rest
+    of its run (the database opened and verified, its matcher, prior and template, the views made from the
+    decoded silhouettes, result.json written)."""
+    timings = joints.extra["timings"]["players"].values()
+    finals = [t.extra["final"] for t in joints.players.values()]
+    out = {"observe_s": sum(t.get("observe_s", 0.0) for t in timings),
+           "initial_s": sum(t.get("match_s", 0.0) + t.get("lift_s", 0.0) for t in timings),
+           "consistency_s": sum(float((t.extra["consistent"].get("global") or {}).get("seconds", 0.0))
+                                for t in joints.players.values()),
+           "optimise_s": sum(float(f["seconds"]) for f in finals),
+           "frames": sum(len(t.frames) for t in joints.players.values()),
+           "iterations": [int(f["iterations"]) for f in finals],
+           "iteration_frames": sum(int(f["iterations"]) * len(t.frames) for f, t in zip(finals, joints.players.values()))}
+    out["other_s"] = seconds - out["observe_s"] - out["initial_s"] - out["consistency_s"] - out["optimise_s"]
+    return {k: round(v, 3) if isinstance(v, float) else v for k, v in out.items()}
 
 
 def project(rates: dict, settings: dict, cores: int) -> dict:
@@ -246,8 +268,12 @@ def project(rates: dict, settings: dict, cores: int) -> dict:
         "lengths": (MATCH_PLAYERS * lengths_windows, rates["lengths"] * C),
         "optimise": (MATCH_PLAYERS * windows, rates["optimise"] * (C + 2 * O)),
     }
+    # the windows the lengths pass fitted start from those fits (chunked.optimise_task), at their own measured rate
+    warm = MATCH_PLAYERS * lengths_windows if rates.get("optimise_warm") else 0
+    core_each = dict(stages, optimise=(MATCH_PLAYERS * windows - warm, rates["optimise"] * (C + 2 * O)),
+                     optimise_warm=(warm, rates.get("optimise_warm", 0.0) * (C + 2 * O)))
     out = {"setup_s": rates["setup_s"]}
-    for name, (tasks, each) in stages.items():
+    for name, (tasks, each) in stages.items():  # a stage's waves last as long as its slowest kind of task
         out[name + "_s"] = math.ceil(tasks / cores) * each if tasks else 0.0
     n_tasks = sum(t for t, _e in stages.values())
     out["scheduling_s"] = n_tasks * rates["overhead_s_per_task"]
@@ -255,7 +281,7 @@ def project(rates: dict, settings: dict, cores: int) -> dict:
     out["total_s"] = sum(out.values())
     computing = sum(out[name + "_s"] for name in stages)
     out["total_at_measured_efficiency_s"] = out["total_s"] + computing * (1.0 / eff - 1.0)
-    out["core_seconds"] = sum(t * e for t, e in stages.values()) + cores * rates["setup_s"]
+    out["core_seconds"] = sum(t * e for t, e in core_each.values()) + cores * rates["setup_s"]
     out["tasks"] = n_tasks
     out["sequence_frames"] = MATCH_FRAMES
     return {k: round(v, 2) if isinstance(v, float) else v for k, v in out.items()}
@@ -274,6 +300,9 @@ def main(argv=None) -> int:
     parser.add_argument("--lengths-frames", type=int, default=100)
     parser.add_argument("--initial-frames", type=int, default=100)
     parser.add_argument("--module", default="addon.core.estimate.chunked")
+    parser.add_argument("--repeat", type=int, default=2,
+                        help="pairs of one process and chunked on 1 worker, run one after the other (the per-core "
+                             "cost is their median ratio, reported with its spread)")
     parser.add_argument("--long-track", type=int, nargs="*", default=[2700, 13500],
                         help="also time the sequence task of one player over tracks of these many frames (his "
                              "initial parts repeated) for its rate and memory at a match's length (none: skip)")
@@ -305,32 +334,35 @@ def main(argv=None) -> int:
     chunked.quiet_workers()
     database = str(args.database.resolve())
 
-    # 1. one process
-    single_out = args.out / "single" / "result.json"
-    shutil.rmtree(single_out.parent, ignore_errors=True)
-    single_out.parent.mkdir(parents=True)
-    cluster, client = _cluster(1)
-    try:
-        base = client.submit(_one_process, str(capture), str(single_out), database, pure=False).result()
-        base_memory = list(client.run(_memory_now, database).values())[0]
-    finally:
-        client.close()
-        cluster.close()
-    single = read_joints(single_out)
-    player_frames = sum(len(t.frames) for t in single.players.values())
-    base["player_frames"] = player_frames
-    base["s_per_player_frame"] = base["seconds"] / player_frames
-    print(f"one process: {base['seconds']:.1f} s, {base['s_per_player_frame']:.4f} s per player-frame", file=sys.stderr)
-
-    # 2, 3. chunked on 1 and 2 workers
     kwargs = {"chunk_frames": args.chunk_frames, "overlap": args.overlap}
     if "lengths_frames" in chunked.run_chunked.__code__.co_varnames:
         kwargs["lengths_frames"] = args.lengths_frames
     if "initial_frames" in chunked.run_chunked.__code__.co_varnames:
         kwargs["initial_frames"] = args.initial_frames
-    rows, summaries = {}, {}
-    for workers in (1, 2):
-        parts = args.out / f"run-{workers}"
+
+    def one_process(name: str) -> tuple[dict, dict, Path]:
+        """The baseline in a fresh 1-worker cluster: (its seconds and peak, its worker's memory, its result)."""
+        out = args.out / name / "result.json"
+        shutil.rmtree(out.parent, ignore_errors=True)
+        out.parent.mkdir(parents=True)
+        cluster, client = _cluster(1)
+        try:
+            done = client.submit(_one_process, str(capture), str(out), database, pure=False).result()
+            memory = list(client.run(_memory_now, database).values())[0]
+        finally:
+            client.close()
+            cluster.close()
+        joints = read_joints(out)
+        done["player_frames"] = sum(len(t.frames) for t in joints.players.values())
+        done["s_per_player_frame"] = done["seconds"] / done["player_frames"]
+        done["stages"] = one_process_stages(joints, done["seconds"])
+        print(f"one process ({name}): {done['seconds']:.1f} s, {done['s_per_player_frame']:.4f} s per player-frame",
+              file=sys.stderr)
+        return done, memory, out
+
+    def chunked_run(workers: int, name: str) -> tuple[dict, dict]:
+        """run_chunked from empty parts in a fresh cluster of ``workers``: (its row, its summary)."""
+        parts = args.out / name
         shutil.rmtree(parts, ignore_errors=True)
         parts.mkdir(parents=True)
         cluster, client = _cluster(workers)
@@ -347,20 +379,40 @@ def main(argv=None) -> int:
         finally:
             client.close()
             cluster.close()
-        summaries[workers] = summary
         fitted = sum(len(t.frames) for t in summary["joints"].players.values())
-        rows[workers] = {"seconds": round(seconds, 1), "player_frames": fitted,
-                         "player_frames_per_s": round(fitted / seconds, 2), "tasks": summary["tasks"],
-                         "task_seconds": round(summary["task_seconds"], 1),
-                         "merge_seconds": round(summary.get("merge_seconds", float("nan")), 4),
-                         "overhead_ms_per_task": round(1000 * overhead, 2), "setup_s": round(setup, 2),
-                         "peak_rss_mb_per_worker": [m["peak_mb"] for m in memory],
-                         "private_mb_per_worker": [m["private_mb"] for m in memory],
-                         "database_mapped_mb_per_worker": [m["database_mapped_mb"] for m in memory],
-                         "stages": {k: {kk: round(vv, 3) if isinstance(vv, float) else vv for kk, vv in v.items()}
-                                    for k, v in stages_from_parts(Path(str(parts / "result.json") + ".parts"),
-                                                                  opened.frame_start, opened.frame_end, halo).items()}}
-        print(f"{workers} worker(s): {rows[workers]}", file=sys.stderr)
+        row = {"seconds": round(seconds, 1), "player_frames": fitted,
+               "player_frames_per_s": round(fitted / seconds, 2), "tasks": summary["tasks"],
+               "task_seconds": round(summary["task_seconds"], 1),
+               "merge_seconds": round(summary.get("merge_seconds", float("nan")), 4),
+               "overhead_ms_per_task": round(1000 * overhead, 2), "setup_s": round(setup, 2),
+               "peak_rss_mb_per_worker": [m["peak_mb"] for m in memory],
+               "private_mb_per_worker": [m["private_mb"] for m in memory],
+               "database_mapped_mb_per_worker": [m["database_mapped_mb"] for m in memory],
+               "stages": {k: {kk: round(vv, 3) if isinstance(vv, float) else vv for kk, vv in v.items()}
+                          for k, v in stages_from_parts(Path(str(parts / "result.json") + ".parts"),
+                                                        opened.frame_start, opened.frame_end, halo).items()}}
+        print(f"{workers} worker(s) ({name}): {row}", file=sys.stderr)
+        return row, summary
+
+    # 1, 2. one process and chunked on 1 worker, one after the other --repeat times: on this shared machine one
+    # process's own time swings by a fifth from run to run, so the per-core cost is taken per pair (each chunked
+    # run against the one process just before it) and reported with its spread
+    pairs, rows, summaries = [], {}, {}
+    for k in range(args.repeat):
+        tag = "" if k == 0 else f"-{k + 1}"  # the first pair stays where bench.bench_chunked_energy reads it
+        done, memory, out = one_process("single" + tag)
+        row, summary = chunked_run(1, "run-1" + tag)
+        pairs.append((done, row))
+        if k == 0:
+            base, base_memory, single_out, summaries[1] = done, memory, out, summary
+        else:  # only their times are kept
+            shutil.rmtree(out.parent, ignore_errors=True)
+            shutil.rmtree(args.out / ("run-1" + tag), ignore_errors=True)
+    rows[1] = pairs[0][1]
+    # 3. chunked on 2 workers
+    rows[2], summaries[2] = chunked_run(2, "run-2")
+    single = read_joints(single_out)
+    player_frames = base["player_frames"]
 
     # the sequence task over long tracks: one player's track of a whole match is 135,000 frames; whole, and (the
     # longest track) in run_chunked's blocks, each block in the same fresh worker one after the other
@@ -429,55 +481,84 @@ def main(argv=None) -> int:
 
     # the per-core cost and the projection
     one = rows[1]
-    ratio = one["seconds"] / base["seconds"]
+    ratios = [r["seconds"] / b["seconds"] for b, r in pairs]
+    ratio = float(np.median(ratios))
     speedup = rows[2]["player_frames_per_s"] / one["player_frames_per_s"]
     stages = one["stages"]
+    defaults = chunked.run_chunked.__defaults__
+    names = chunked.run_chunked.__code__.co_varnames[:chunked.run_chunked.__code__.co_argcount]
+    given = dict(zip(names[-len(defaults):], defaults))
+    plan = {"chunk_frames": given["chunk_frames"], "overlap": given["overlap"],
+            "initial_frames": given.get("initial_frames"),
+            "lengths_frames": given.get("lengths_frames", given["chunk_frames"] * math.ceil(MATCH_FRAMES / given["chunk_frames"])),
+            "halo": halo, "sequence_frames": given.get("sequence_frames"),
+            "sequence_overlap": given.get("sequence_overlap")}
+    if "lengths_frames" not in given:  # the version before: every window refines the lengths (0 overlap), then the final pass
+        plan["lengths_frames"] = MATCH_FRAMES
 
-    def rate(kind: str, key: str = "frames") -> float:
-        row = stages.get(kind)
-        return row["seconds"] / max(row[key], 1) if row else 0.0
+    def rates_of(run: dict) -> dict:
+        """A 1-worker run's rates per frame of each kind of task, with what the projection takes from elsewhere."""
+        st = run["stages"]
 
-    projection, plan = {}, {}
-    if stages:
-        setup = one["setup_s"]
-        rates = {"initial": (stages["initial"]["seconds"] - setup) / max(stages["initial"]["read_frames"], 1),
-                 "sequence": rate("sequence"), "lengths": rate("lengths"), "optimise": rate("optimise"),
-                 "merge": (one["merge_seconds"] if math.isfinite(one["merge_seconds"]) else 0.0) / player_frames,
-                 "setup_s": setup,
-                 "overhead_s_per_task": rows[2]["overhead_ms_per_task"] / 1000.0,
-                 "efficiency": min(1.0, speedup / 2)}
+        def rate(kind: str) -> float:
+            return st[kind]["seconds"] / max(st[kind]["frames"], 1) if kind in st else 0.0
+
+        out = {"initial": (st["initial"]["seconds"] - run["setup_s"]) / max(st["initial"]["read_frames"], 1),
+               "sequence": rate("sequence"), "lengths": rate("lengths"), "optimise": rate("optimise"),
+               "optimise_warm": rate("optimise_warm"),
+               "merge": (run["merge_seconds"] if math.isfinite(run["merge_seconds"]) else 0.0) / player_frames,
+               "setup_s": run["setup_s"], "overhead_s_per_task": rows[2]["overhead_ms_per_task"] / 1000.0,
+               "efficiency": min(1.0, speedup / 2)}
         if len(long_rows) >= 2:  # the sequence task's time and memory at a match's track, from two long tracks
             a, b = long_rows[-2], long_rows[-1]
             slope = (b["seconds"] - a["seconds"]) / (b["frames"] - a["frames"])
-            rates["sequence_match_s"] = b["seconds"] + slope * (MATCH_FRAMES - b["frames"])
-            rates["sequence_match_rss_mb"] = b["rss_mb"] + (b["rss_mb"] - a["rss_mb"]) / (b["frames"] - a["frames"]) * (
+            out["sequence_match_s"] = b["seconds"] + slope * (MATCH_FRAMES - b["frames"])
+            out["sequence_match_rss_mb"] = b["rss_mb"] + (b["rss_mb"] - a["rss_mb"]) / (b["frames"] - a["frames"]) * (
                 MATCH_FRAMES - b["frames"])
         if block_rows:  # a match's blocks are as long as the longest measured here (each reads its overlap too)
-            rates["sequence_block_s"] = max(r["seconds"] for r in block_rows)
-            rates["sequence_block_rss_mb"] = max(r["rss_mb"] for r in block_rows)
-        defaults = chunked.run_chunked.__defaults__
-        names = chunked.run_chunked.__code__.co_varnames[:chunked.run_chunked.__code__.co_argcount]
-        given = dict(zip(names[-len(defaults):], defaults))
-        plan = {"chunk_frames": given["chunk_frames"], "overlap": given["overlap"],
-                "initial_frames": given.get("initial_frames"),
-                "lengths_frames": given.get("lengths_frames", given["chunk_frames"] * math.ceil(MATCH_FRAMES / given["chunk_frames"])),
-                "halo": halo, "sequence_frames": given.get("sequence_frames"),
-                "sequence_overlap": given.get("sequence_overlap")}
-        if "lengths_frames" not in given:  # the version before: every window refines the lengths (0 overlap), then the final pass
-            plan["lengths_frames"] = MATCH_FRAMES
+            out["sequence_block_s"] = max(r["seconds"] for r in block_rows)
+            out["sequence_block_rss_mb"] = max(r["rss_mb"] for r in block_rows)
+        return out
+
+    def projected_ratio_of(run: dict, baseline: dict, iterations_as_one_process: bool = False) -> float:
+        """The match's core seconds at the default plan (set-ups left out) over one process's at its rate. With
+        ``iterations_as_one_process``, the cold windows (lengths and optimise) take as many iterations per frame
+        as one process took over its whole tracks, at the windows' measured seconds per iteration and frame: the
+        bench's windows of about a hundred frames stop after fewer iterations than a track of 300, and a match's
+        windows of 1000 frames may not."""
+        rates = rates_of(run)
+        if iterations_as_one_process:
+            per_frame = baseline["stages"]["iteration_frames"] / baseline["stages"]["frames"]
+            for kind in ("lengths", "optimise"):
+                st = run["stages"].get(kind)
+                if st and st.get("iteration_frames"):
+                    rates[kind] = (st["optimise_s"] / st["iteration_frames"] * per_frame
+                                   + (st["seconds"] - st["optimise_s"]) / st["frames"])
+        core_s = project(rates, plan, 512)["core_seconds"] - 512 * run["setup_s"]
+        return core_s / (MATCH_PLAYER_FRAMES * baseline["s_per_player_frame"])
+
+    projection = {}
+    if stages:
+        rates = rates_of(one)
         for cores in (64, 512):
             projection[cores] = project(rates, plan, cores)
-        match_core_s = projection[512]["core_seconds"] - 512 * rates["setup_s"]
-        projected_ratio = match_core_s / (MATCH_PLAYER_FRAMES * base["s_per_player_frame"])
+        projected_ratios = [projected_ratio_of(r, b) for b, r in pairs]
+        projected_ratio = float(np.median(projected_ratios))
+        same_iterations = [projected_ratio_of(r, b, True) for b, r in pairs]
     else:
-        rates, projected_ratio = {}, float("nan")
+        rates, projected_ratio, projected_ratios, same_iterations = {}, float("nan"), [], []
     report = {"capture": str(capture), "database": database, "players": args.players, "frames": args.frames,
-              "module": args.module, "run_chunked": kwargs, "one_process": {k: round(v, 4) for k, v in base.items()},
+              "module": args.module, "run_chunked": kwargs, "one_process": {k: round(v, 4) if isinstance(v, float) else v for k, v in base.items()},
               "one_process_memory": base_memory, "runs": rows, "per_core_cost_ratio": round(ratio, 3),
+              "per_core_cost_ratios": [round(x, 3) for x in ratios],
+              "pairs": [{"one_process_s": round(b["seconds"], 1), "chunked_1_worker_s": r["seconds"],
+                         "one_process_stages": b["stages"], "chunked_stages": r["stages"]} for b, r in pairs],
               "speedup_2_workers": round(speedup, 2), "accuracy": accuracy, "rates_s_per_frame": rates,
               "match_plan": plan, "projected_match": projection, "long_tracks": long_rows,
               "sequence_blocks": block_rows, "blocks_against_whole": agreement,
               "projected_match_per_core_cost_ratio": round(projected_ratio, 3),
+              "projected_match_per_core_cost_ratios": [round(x, 3) for x in projected_ratios],
+              "projected_match_per_core_cost_ratios_at_one_process_iterations": [round(x, 3) for x in same_iterations],
               "load_average": os.getloadavg()}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "report.json").write_text(json.dumps(report, indent=1, default=float))
@@ -496,16 +577,49 @@ def main(argv=None) -> int:
         lines.append(f"| chunked, {w} worker{'s' if w > 1 else ''} | {r['seconds']} | {r['seconds'] / r['player_frames'] * w:.4f} "
                      f"(per core) | {r['tasks']} | {r['task_seconds']} | {', '.join(map(str, r['peak_rss_mb_per_worker']))} | "
                      f"{', '.join(map(str, r['private_mb_per_worker']))} | {', '.join(map(str, r['database_mapped_mb_per_worker']))} |")
-    lines += ["", f"**Per-core cost: {ratio:.2f}x one process** (the 1-worker run's wall time over the one process's; "
-              f"at the match's window plan below, projected {projected_ratio:.2f}x). Speed-up on 2 workers: {speedup:.2f}x.", ""]
+
+    def spread(xs: list) -> str:
+        return f"{min(xs):.2f}-{max(xs):.2f}" if len(xs) > 1 else f"{xs[0]:.2f}"
+
+    lines += ["", f"**Per-core cost: {ratio:.2f}x one process** (median of {len(ratios)} pairs, {spread(ratios)}: each "
+              f"1-worker run's wall time over that of the one process run just before it; one process took "
+              f"{', '.join(format(b['seconds'], '.1f') for b, _r in pairs)} s, chunked "
+              f"{', '.join(str(r['seconds']) for _b, r in pairs)} s). **At the match's window plan below, projected "
+              f"{projected_ratio:.2f}x** ({spread(projected_ratios) if projected_ratios else '-'}; "
+              f"{spread(same_iterations) if same_iterations else '-'} if its cold windows took as many iterations "
+              f"per frame as one process over its whole tracks). Speed-up on 2 workers: {speedup:.2f}x.", ""]
     if stages:
-        lines += ["| task | tasks | seconds | frames | s per frame |", "|---|---|---|---|---|"]
+        lines += ["| task | tasks | seconds | frames | s per frame | optimiser s | iterations x frames |",
+                  "|---|---|---|---|---|---|---|"]
         for kind, st in stages.items():
-            lines.append(f"| {kind} | {st['tasks']} | {st['seconds']} | {st['frames']} | {st['seconds'] / max(st['frames'], 1):.4f} |")
+            lines.append(f"| {kind} | {st['tasks']} | {st['seconds']} | {st['frames']} | "
+                         f"{st['seconds'] / max(st['frames'], 1):.4f} | {st.get('optimise_s', '-')} | "
+                         f"{st.get('iteration_frames', '-')} |")
         lines += ["", f"Worker set-up (database memory-mapped, matcher, prior, template; once per worker): {one['setup_s']} s. "
                   f"Merge and result.json at the client: {one['merge_seconds']} s "
                   f"({1e6 * one['merge_seconds'] / player_frames:.0f} us per player-frame). Scheduling round trip per task: "
-                  f"{rows[2]['overhead_ms_per_task']} ms.", ""]
+                  f"{rows[2]['overhead_ms_per_task']} ms. Wall time outside the tasks (planning, scheduling, merge): "
+                  f"{one['seconds'] - sum(st['seconds'] for st in stages.values()):.1f} s.", "",
+                  "The same seconds by stage in each pair (one process from its result.json: observe = the masks "
+                  "decoded, initial = eq. 1 and the lift, other = the database opened and verified, matcher, prior, "
+                  "template, views, result.json; chunked: each kind's task seconds, the initial tasks' decode "
+                  "included, and its wall time outside the tasks):", "",
+                  "| pair | run | wall s | observe + initial s | sequence / consistency s | lengths s | optimise s "
+                  "| of which eq. 4's optimiser s | iterations x frames | other s |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for k, (b, r) in enumerate(pairs, 1):
+            o, c = b["stages"], r["stages"]
+            lines.append(f"| {k} | one process | {b['seconds']:.1f} | {o['observe_s'] + o['initial_s']:.1f} | "
+                         f"{o['consistency_s']:.1f} | - | {o['optimise_s']:.1f} | {o['optimise_s']:.1f} | "
+                         f"{o['iteration_frames']} | {o['other_s']:.1f} |")
+            ln = c.get("lengths", {})
+            opt = {k: sum(c.get(kind, {}).get(k, 0) for kind in ("optimise", "optimise_warm"))
+                   for k in ("seconds", "optimise_s", "iteration_frames")}
+            lines.append(f"| {k} | chunked, 1 worker | {r['seconds']} | {c['initial']['seconds']:.1f} | "
+                         f"{c.get('sequence', {}).get('seconds', 0.0):.1f} | {ln.get('seconds', 0.0):.1f} | "
+                         f"{opt.get('seconds', 0.0):.1f} | {ln.get('optimise_s', 0.0) + opt.get('optimise_s', 0.0):.1f} "
+                         f"(lengths and optimise) | {ln.get('iteration_frames', 0) + opt.get('iteration_frames', 0)} | "
+                         f"{r['seconds'] - sum(st['seconds'] for st in c.values()):.1f} |")
+        lines.append("")
     lines += ["| stage | mean mm to one process | max mm | MPJPE one process | MPJPE chunked |", "|---|---|---|---|---|"]
     for stage in ("initial", "consistent", "final"):
         a = accuracy[stage]

@@ -117,8 +117,10 @@ def test_chunked_run_matches_one_process_survives_a_killed_worker_and_resumes(ma
     # The final stage: windows of eq. 4 do not reach the one-process optimum frame for frame (one process takes
     # Levenberg-Marquardt steps over the whole sequence, with one damping and one camera shift per camera for all
     # of it, and refines the lengths on every frame), but they are as accurate: per player, against the truth,
-    # within 5 mm of one process; and far nearer one process's final fit than its consistent poses are (an
-    # optimisation that did nothing, or another fit, fails that).
+    # no more than 5 mm worse than one process (the windows the lengths pass fitted go on from its fit, so at these
+    # 3 iterations they may come out nearer the truth: 6.8 mm for one player, measured); and far nearer one
+    # process's final fit than its consistent poses are (an optimisation that did nothing, or another fit, fails
+    # that).
     from addon.core.results.joints import read_joints
 
     truth = read_joints(match / "gt.json")
@@ -139,7 +141,7 @@ def test_chunked_run_matches_one_process_survives_a_killed_worker_and_resumes(ma
         print(f"player {pid}: final vs one process {d[~near].mean():.1f} mm away from seams, {d[near].mean():.1f} mm "
               f"at seams (the optimisation moves them {moved:.1f} mm); pelvis-relative error {errors[0]:.1f} mm in "
               f"one process, {errors[1]:.1f} mm chunked")
-        assert abs(errors[1] - errors[0]) < 5.0, pid
+        assert errors[1] < errors[0] + 5.0, pid
         assert d.mean() < 0.5 * moved, (pid, d.mean(), moved)
         # one skeleton per player: the same bone lengths in every frame of every window
         from addon.core.skeleton import FIT_SKELETON
@@ -149,6 +151,16 @@ def test_chunked_run_matches_one_process_survives_a_killed_worker_and_resumes(ma
         # one girth per player, as one process measures one: every window fits the lengths pass's mean girth
         widths = {float(load_part(p)[1]["body_width"]) for p in parts.glob(f"optimise-p{pid}-*.npz")}
         assert len(widths) == 1 and joints.players[pid].extra["final"]["body_width"] == round(widths.pop(), 4)
+    # a window the lengths pass fitted starts from that fit (every window here: lengths_frames covers the track),
+    # so that it does not repeat the descent: eq. 4 at its start is nearer where the lengths pass ended than where
+    # it began (a start from the consistent poses again, even with the refined lengths, is near where it began)
+    metas = {(m["kind"], m["window"]["player"], m["window"]["start"]): m
+             for m in (load_part(p, fields=())[1] for p in parts.glob("*.npz")) if m["kind"] in ("lengths", "optimise")}
+    warm = [k for k, m in metas.items() if k[0] == "optimise" and m.get("warm_start")]
+    assert len(warm) == 12
+    for k in warm:
+        first = metas[("lengths",) + k[1:]]
+        assert metas[k]["energy_before"] < 0.5 * (first["energy_before"] + first["energy_after"]), k
     # the parts are kept: a second run does no work and writes the same result
     first = out.read_bytes()
     again = _run(cluster, match, walks_db, settings, out)
