@@ -45,11 +45,39 @@ def world_at(u: float, v: float) -> np.ndarray:
 def test_silhouette_term_costs_the_distance_outside_and_nothing_inside():
     mask = np.zeros((300, 400), bool)
     mask[100:200, 180:220] = True  # a 40 x 100 px silhouette
-    problem = Problem([[view_of(mask, np.zeros((0, 2)))]], np.zeros((1, 28)), np.zeros(15), OptimiseSettings())
+    # the paper's eq. 5 (no depth: test_eq5_with_depth_keeps_the_points_off_the_silhouettes_edge)
+    problem = Problem([[view_of(mask, np.zeros((0, 2)))]], np.zeros((1, 28)), np.zeros(15),
+                      OptimiseSettings(inner_depth=0.0))
     inside = np.tile(world_at(200, 150), (15, 1))
     assert terms(problem, inside)["E_s"] == pytest.approx(0.0, abs=1e-6)
     outside = np.tile(world_at(250, 150), (15, 1))  # 31 px right of the silhouette's edge (x = 219)
     assert terms(problem, outside)["E_s"] == pytest.approx(31.0 / 100.0, abs=0.01)
+
+
+def test_eq5_with_depth_keeps_the_points_off_the_silhouettes_edge():
+    """With ``inner_depth`` a point inside the silhouette but nearer its edge than that share of its body's radius
+    (in pixels at the player's depth) costs what it lacks, a point deep inside nothing, and a point outside its
+    distance plus the whole depth (the two meet at the edge); at 0 it is the paper's eq. 5, nothing inside."""
+    from addon.core.estimate.optimise import _POINT_RADII, view_of
+
+    cam = look_at("c", (0.0, -7.0, 1.0), (0.0, 0.0, 1.0), 400, 300, 700.0)  # 100 px per metre at the root's 7 m
+    mask = np.zeros((300, 400), bool)
+    mask[60:240, 180:220] = True  # a bar 40 px wide: 20 px deep at its middle
+    view = view_of(cam, mask)
+    root = np.array([[0.0, 0.0, 1.0]])
+    need_px = 0.8 * _POINT_RADII[0] * 100.0  # the pelvis's depth: 7.2 px
+    costs = {}
+    for depth in (0.0, 0.8):
+        problem = Problem([[view]], np.zeros((1, 28)), np.zeros(FIT_SKELETON.n_joints),
+                          OptimiseSettings(inner_depth=depth))
+        for name, u in (("middle", 199.5), ("near the edge", 182.0), ("outside", 175.0)):
+            uv = np.tile([[u, 150.0]], (1, len(_POINT_RADII), 1))
+            costs[depth, name] = float(problem.silhouette_distances(view, uv, root)[0, 0] * view.size)
+    assert costs[0.0, "middle"] == costs[0.0, "near the edge"] == 0.0
+    assert costs[0.0, "outside"] == pytest.approx(5.0, abs=0.6)
+    assert costs[0.8, "middle"] == 0.0
+    assert costs[0.8, "near the edge"] == pytest.approx(need_px - 2.5, abs=0.6)  # 2.5 px in from the edge
+    assert costs[0.8, "outside"] == pytest.approx(5.0 + need_px, abs=0.6)
 
 
 @pytest.mark.parametrize("filling", ["bones", "joints+midpoints"])

@@ -116,6 +116,15 @@ class OptimiseSettings:
     # (measure_body_width). A fixed girth makes a heavy player's fit spread its limbs to fill his silhouette: on
     # held-out captures the truth then costs more than a wrong fit (the energy, not the search, at fault).
     body_width: float = 0.0
+    # eq. 5 with depth: a point of J+ must also lie at least this share of its body's radius (eq. 6's capsules at
+    # the player's girth, in pixels at his depth) inside the silhouette, not merely inside it (0: the paper's
+    # eq. 5). Eq. 5 and 6 alone are one-sided: eq. 6 asks the body to cover the silhouette, eq. 5 only that the
+    # points be inside it, so a limb may lie anywhere within its silhouette's width; with a depth its axis keeps
+    # off the silhouette's edge, where the body around it would stick out. Chosen by leave-one-subject-out
+    # (bench.heldout_choice --option inner_depth=0.8 against the suite's 0): 8 of 8 folds, 82.4 mm held out
+    # against 85.1, better on 17 of 24 captures (2 cameras 106.5 -> 100.2 mm); 0.8 was the best of 0, 0.5 and 0.8
+    # on two development captures (s09_run_3cam_exact 48.6 / 49.3 / 46.1 mm, s02_walk_3cam 33.6 / 33.5 / 31.0)
+    inner_depth: float = 0.8
     irls_floor: float = 0.004  # distances (in box sides) below this are reweighted as this
     damping: float = 1e-3  # initial Levenberg-Marquardt damping
     # "velocity": eq. 7 and 8 as printed, on the change from frame to frame; summed over a whole sequence they
@@ -138,6 +147,18 @@ class View:
     scale: float = 1.0  # dt's pixels per image pixel (a tall silhouette's distances are computed scaled down)
     bbox: tuple | None = None  # (x0, y0, x1, y1) of the silhouette, image pixels
     occluded: bool = False  # another player may hide part of it (some grid cells possibly occluded)
+    inner: np.ndarray | None = field(default=None, repr=False)  # made by inner_dt when first asked for
+
+    def inner_dt(self) -> np.ndarray:
+        """The distance (image pixels) of every pixel of the crop inside the silhouette (or a possible occluder)
+        to the nearest pixel outside it; 0 outside. Made on first use: only eq. 5 with a depth needs it."""
+        if self.inner is None:
+            import cv2
+
+            # float16 (0.01 px at 10 px): a view keeps it beside its distance transform for the whole run
+            self.inner = (cv2.distanceTransform((self.dt == 0).astype(np.uint8), cv2.DIST_L2, 5)
+                          / self.scale).astype(np.float16)
+        return self.inner
 
 
 @dataclass
@@ -294,9 +315,10 @@ def _ray_directions(cam: Camera, cells: np.ndarray, eps: float = 0.5):
     return base, shift_dirs
 
 
-def _sample(dt: np.ndarray, origin, uv: np.ndarray, scale: float = 1.0) -> np.ndarray:
+def _sample(dt: np.ndarray, origin, uv: np.ndarray, scale: float = 1.0, grow: bool = True) -> np.ndarray:
     """Bilinear distance-transform values (image pixels) at pixels uv (..., 2); beyond the crop, the distance grows
-    on. ``dt`` holds image-pixel distances on a grid of ``scale`` cells per image pixel."""
+    on (``grow``; else it is the crop edge's). ``dt`` holds image-pixel distances on a grid of ``scale`` cells per
+    image pixel."""
     x = (uv[..., 0] - origin[0]) * scale
     y = (uv[..., 1] - origin[1]) * scale
     h, w = dt.shape
@@ -306,7 +328,7 @@ def _sample(dt: np.ndarray, origin, uv: np.ndarray, scale: float = 1.0) -> np.nd
     fx, fy = xc - x0, yc - y0
     v = (dt[y0, x0] * (1 - fx) * (1 - fy) + dt[y0, x0 + 1] * fx * (1 - fy)
          + dt[y0 + 1, x0] * (1 - fx) * fy + dt[y0 + 1, x0 + 1] * fx * fy)
-    return v + outside / scale
+    return v + outside / scale if grow else v
 
 
 def _points_plus(positions: np.ndarray) -> np.ndarray:
@@ -334,6 +356,11 @@ SOLE_M, HEEL_M, TOES_M, FOOT_RADIUS_M = 0.05, 0.03, 0.15, 0.04
 _BONE_RADII = np.array([_RADII[FIT_SKELETON.joints[j]] for _p, j in _BONES]
                        + [SKULL_RADIUS_M] + [HAND_RADIUS_M] * 2 + [FOOT_RADIUS_M] * 2)
 
+
+# The body's radius at each point of J+ (the 15 joints, then the bones' midpoints), for eq. 5 with a depth: a
+# midpoint takes its bone's, a joint the thinnest of the bones that meet there (a wrist the forearm's).
+_JOINT_RADII = [min(_RADII[FIT_SKELETON.joints[j]] for p, j in _BONES if root in (p, j)) for root in range(N_JOINTS)]
+_POINT_RADII = np.array(_JOINT_RADII + [_RADII[FIT_SKELETON.joints[j]] for _p, j in _BONES])
 
 _BONE_FROM = [p for p, _j in _BONES]
 _BONE_TO = [j for _p, j in _BONES]
@@ -540,6 +567,7 @@ class Problem:
         from .consistency import PosePrior
 
         self.radii = _BONE_RADII * body_width  # eq. 6's capsules
+        self.point_depths = _POINT_RADII * body_width * settings.inner_depth  # eq. 5's depths, metres
         self.views = views
         self.prior = PosePrior(np.asarray(prior_swings, dtype=np.float64).reshape(len(prior_swings), -1))
         self.lengths0 = np.asarray(lengths0, dtype=np.float64)
@@ -584,7 +612,7 @@ class Problem:
             view = self.views[t][c]
             cam = view.camera
             uv = cam.project(points) + shifts[:, c][:, None, :]
-            s_parts.append(_sample(view.dt, view.origin, uv, view.scale) / view.size)
+            s_parts.append(self.silhouette_distances(view, uv, positions[:, 0]))
             s_w.append(np.full(points.shape[1], 1.0 / (len(used) * points.shape[1])))
             if len(view.cells):
                 # the rays of each distinct shift once (the candidates of a Jacobian share candidate 0's but those
@@ -610,6 +638,18 @@ class Problem:
                 "f": np.concatenate(f_parts, axis=1) if f_parts else empty,
                 "s_w": np.concatenate(s_w) if s_w else np.zeros(0), "f_w": np.concatenate(f_w) if f_w else np.zeros(0)}
 
+    def silhouette_distances(self, view: View, uv: np.ndarray, roots: np.ndarray) -> np.ndarray:
+        """Eq. 5's distances (N, P) in box sides of the points of J+ projected at ``uv`` (N, P, 2), the poses'
+        roots at ``roots`` (N, 3): outside the silhouette its distance transform; with a depth
+        (``inner_depth``), plus what a point lacks of its depth inside (the two meet at the boundary)."""
+        s = _sample(view.dt, view.origin, uv, view.scale)
+        if self.settings.inner_depth > 0:
+            cam = view.camera
+            px_per_m = cam.K[0, 0] / np.maximum(cam.to_camera(roots)[:, 2], 1e-3)
+            depth = _sample(view.inner_dt(), view.origin, uv, view.scale, grow=False)
+            s = s + np.maximum(self.point_depths[None] * px_per_m[:, None] - depth, 0.0)
+        return s / view.size
+
     def frame_terms(self, x: np.ndarray, lengths: np.ndarray, shifts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(E_s (F,), E_f (F,)) of every frame at once, frame t in state ``x[t]`` (F, LOCAL), on ``lengths`` (15,)
         and ``shifts`` (C, 2): the sums of :meth:`distances` (frame t, state ``x[t:t + 1]``) weighted, the same
@@ -630,8 +670,7 @@ class Problem:
                 cam = self.views[group[0]][c].camera
                 uv = cam.project(points[group]) + shifts[c]
                 for k, t in enumerate(group):
-                    view = self.views[t][c]
-                    s_parts[t][c] = _sample(view.dt, view.origin, uv[k:k + 1], view.scale) / view.size
+                    s_parts[t][c] = self.silhouette_distances(self.views[t][c], uv[k:k + 1], positions[t:t + 1, 0])
                 filled = [t for t in group if len(self.views[t][c].cells)]
                 if not filled:
                     continue

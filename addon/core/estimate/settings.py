@@ -176,6 +176,9 @@ class EstimateSettings:
     body_width: float = _field(Spec("the body's girth in eq. 6, as a factor on the template's (0: measured per "
                                     "player from its silhouettes)", "float", "optimise", "body_width", 0.0,
                                     MAX_BODY_WIDTH, cli=True))
+    inner_depth: float = _field(Spec("eq. 5 also asks the joints and bone midpoints to lie this share of the "
+                                     "body's radius inside the silhouette (0: the paper's eq. 5)", "float",
+                                     "optimise", "inner_depth", 0.0, 2.0, paper=0.0))
     irls_floor: float = _field(Spec("distances (in box sides) below this are reweighted as this", "float",
                                     "optimise", "irls_floor", 0.0, 1.0))
     damping: float = _field(Spec("initial Levenberg-Marquardt damping", "float", "optimise", "damping", 0.0,
