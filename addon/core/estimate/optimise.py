@@ -11,7 +11,8 @@ on the paper's definitions:
 * E_s (eq. 5): the mean over cameras and the points J+ (the 15 joints and every bone's midpoint) of the
   distance transform at the point's projection (with the camera's shift), divided by the larger side of the
   silhouette's bounding box. Pixels of other players count as inside: a joint behind another player is not
-  pulled into the part that is visible.
+  pulled into the part that is visible. With a depth (``inner_depth``, the default 0.8; 0 is the paper's), a
+  point also pays what it lacks of lying that share of its body's radius inside the silhouette.
 * E_f (eq. 6): the mean over the silhouette's grid cells (every ``cell_stride``-th, not possibly occluded) of
   the distance from the cell's back-projected ray (lens distortion included) to the nearest point of J+, the
   minimum inside the sum (method notes), in pixels at the player's depth divided by the same box side, so
