@@ -123,7 +123,8 @@ class OptimiseSettings:
     # points be inside it, so a limb may lie anywhere within its silhouette's width; with a depth its axis keeps
     # off the silhouette's edge, where the body around it would stick out. Chosen by leave-one-subject-out
     # (bench.heldout_choice --option inner_depth=0.8 against the suite's 0): 8 of 8 folds, 82.4 mm held out
-    # against 85.1, better on 17 of 24 captures (2 cameras 106.5 -> 100.2 mm); 0.8 was the best of 0, 0.5 and 0.8
+    # against 85.1, better on 17 of 24 captures (2 cameras 106.5 -> 100.2 mm; with View.inner in float32, 82.8 in
+    # float16 as shipped, make bench-heldout); 0.8 was the best of 0, 0.5 and 0.8
     # on two development captures (s09_run_3cam_exact 48.6 / 49.3 / 46.1 mm, s02_walk_3cam 33.6 / 33.5 / 31.0)
     inner_depth: float = 0.8
     irls_floor: float = 0.004  # distances (in box sides) below this are reweighted as this
