@@ -35,10 +35,6 @@ from bench.heldout_choice import parse_option  # noqa: E402
 REPORT = REPO / "bench" / "out" / "energy_bias.md"
 
 
-def pelvis_relative_mm(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.linalg.norm((a - a[:, :1]) - (b - b[:, :1]), axis=-1).mean() * 1000.0)
-
-
 def weighted_terms(terms: dict, settings) -> dict:
     """Eq. 4's terms per frame (as ``sequence_energy`` and ``OptimiseResult`` give them) times their weights."""
     weights = {"E_s": settings.w_s, "E_f": settings.w_f, "E_DB": settings.w_db, "E_rot": settings.w_rot,
@@ -49,6 +45,7 @@ def weighted_terms(terms: dict, settings) -> dict:
 def player_bias(capture, player: str, result: dict, truth_file, db, settings) -> dict:
     """The fit, the truth and the optimisation from the truth of one player, on the fit's views and shifts."""
     from addon.core.estimate.optimise import optimise, prepare_views, sequence_energy
+    from bench.bench_prepare import fit_distance
 
     init, final = result["initial"], result["optimise"]
     track = truth_file.players[player]
@@ -65,8 +62,9 @@ def player_bias(capture, player: str, result: dict, truth_file, db, settings) ->
     started = time.perf_counter()
     from_truth = optimise(frames, truth, shifts, views, prior, opt, fps=capture.fps)
     before, after = weighted_terms(truth_terms, opt), weighted_terms(from_truth.terms_after, opt)
-    return {"frames": int(len(frames)), "final_rr_mm": pelvis_relative_mm(final.positions[keep], truth),
-            "from_truth_rr_mm": pelvis_relative_mm(from_truth.positions, truth),
+    # pelvis-relative, over the frames both hold (the fit's frames of the truth)
+    return {"frames": int(len(frames)), "final_rr_mm": fit_distance(final, track)[0],
+            "from_truth_rr_mm": fit_distance(from_truth, track)[0],
             "energy_fit": fit_e, "energy_truth": truth_e, "energy_from_truth": from_truth.energy_after,
             "truth_terms": before, "from_truth_terms": after,
             "iterations_from_truth": from_truth.iterations, "seconds_from_truth": time.perf_counter() - started}

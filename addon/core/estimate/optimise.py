@@ -333,6 +333,12 @@ def _sample(dt: np.ndarray, origin, uv: np.ndarray, scale: float = 1.0, grow: bo
     return v + outside / scale if grow else v
 
 
+def _pixels_per_metre(cam: Camera, roots: np.ndarray) -> np.ndarray:
+    """(N,) image pixels per metre at the depth of each pose's root (N, 3): eq. 5's depths and eq. 6's distances
+    are metres on the body, measured in pixels at the player."""
+    return cam.K[0, 0] / np.maximum(cam.to_camera(roots)[:, 2], 1e-3)
+
+
 def _points_plus(positions: np.ndarray) -> np.ndarray:
     """J+: the joints and the midpoint of every bone, (N, 15 + 14, 3)."""
     mid = 0.5 * (positions[:, _SEGMENTS] + positions[:, FIT_SKELETON.parents[_SEGMENTS]])
@@ -632,8 +638,7 @@ class Problem:
                     along = np.einsum("nmk,njk->nmj", dirs[ray_of], rel)
                     dist2 = (rel ** 2).sum(-1)[:, None, :] - along ** 2
                     metres = np.sqrt(np.maximum(dist2.min(axis=2), 0.0))
-                depth = cam.to_camera(positions[:, 0])[:, 2]
-                f_parts.append(metres * (cam.K[0, 0] / np.maximum(depth, 1e-3))[:, None] / view.size)
+                f_parts.append(metres * _pixels_per_metre(cam, positions[:, 0])[:, None] / view.size)
                 f_w.append(np.full(len(view.cells), 1.0 / (len(used) * len(view.cells))))
         empty = np.zeros((n, 0))
         return {"s": np.concatenate(s_parts, axis=1) if s_parts else empty,
@@ -646,10 +651,8 @@ class Problem:
         (``inner_depth``), plus what a point lacks of its depth inside (the two meet at the boundary)."""
         s = _sample(view.dt, view.origin, uv, view.scale)
         if self.settings.inner_depth > 0:
-            cam = view.camera
-            px_per_m = cam.K[0, 0] / np.maximum(cam.to_camera(roots)[:, 2], 1e-3)
             depth = _sample(view.inner_dt(), view.origin, uv, view.scale, grow=False)
-            s = s + np.maximum(self.point_depths[None] * px_per_m[:, None] - depth, 0.0)
+            s = s + np.maximum(self.point_depths[None] * _pixels_per_metre(view.camera, roots)[:, None] - depth, 0.0)
         return s / view.size
 
     def frame_terms(self, x: np.ndarray, lengths: np.ndarray, shifts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -698,8 +701,8 @@ class Problem:
                 start = 0
                 for t, n in zip(filled, counts):
                     view = self.views[t][c]
-                    depth = cam.to_camera(positions[t:t + 1, 0])[:, 2]
-                    f_parts[t][c] = metres[None, start:start + n] * (cam.K[0, 0] / np.maximum(depth, 1e-3))[:, None] / view.size
+                    f_parts[t][c] = (metres[None, start:start + n]
+                                     * _pixels_per_metre(cam, positions[t:t + 1, 0])[:, None] / view.size)
                     start += n
         e_s, e_f = np.zeros(F), np.zeros(F)
         for t in range(F):
