@@ -2,7 +2,7 @@
 
 What runs: the demo's pose database is built when missing (:data:`DEMO_CLIPS`, the locomotion around the demo's
 walks, never the motion the demo scores: subject 2 and 07_04, so that the demo measures new motion, not a lookup of
-its own; under two minutes on two cores the first time, then reused), the embedded default capture (two
+its own; two to three minutes on two cores the first time, then reused), the embedded default capture (two
 players, three cameras, generated once into ``demo/capture``) is read and checked, imported into a
 Blender scene through the add-on's own operator (cameras with their exact
 calibration, footage and masks as camera backgrounds, players), and saved as
@@ -92,8 +92,8 @@ def run_demo(out: Path, capture_path: Path | None = None) -> int:
     db_path = demo_database_path()
     if not (db_path / "header.json").is_file() or not (out / "capture" / "capture.json").is_file():
         print(f"First run: rendering the demo capture (about half a minute) and building the demo's pose database from "
-              f"{len(DEMO_CLIPS)} locomotion clips, none of the demo's own motion (under two minutes on two cores): "
-              f"about three minutes in all; later runs reuse both and take about one.")
+              f"{len(DEMO_CLIPS)} locomotion clips, none of the demo's own motion (two to three minutes on two cores): "
+              f"three to five minutes in all; later runs reuse both and take about one.")
     capture_path = Path(capture_path).resolve() if capture_path else demo_capture(out)
     capture = Capture.open(capture_path)
     seen = capture.validate()
