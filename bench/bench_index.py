@@ -7,10 +7,12 @@
 faiss-cpu is not a dependency of the add-on; install it beside numpy 1.x for this benchmark only
 (``.venv/bin/python -m pip install --no-deps faiss-cpu==1.15.1``).
 
-Every method only replaces the per-frame shortlists (``SilhouetteIndex.shortlists``); the rest of
+Every method only replaces the per-frame shortlists (``SilhouetteIndex.search``); the rest of
 ``Matcher._indexed_candidates`` stays as it is: every window frame's shortlist moved back to frame t, the windowed
 PCA distance (with the occlusion term) keeping the best ``rerank``, and the exact windowed eq. 1 among those. So
-recall differences come from candidate generation only. Methods:
+recall differences come from candidate generation only. (The own search returns its shortlists' PCA distances,
+which the pre-ranking reuses; a faiss stand-in's get them from ``SilhouetteIndex.distances``, outside candidate
+generation's time.) Methods:
 
 * own: the database's stored index (PCA coordinates, k-means clusters, probe nearest clusters; a partly occluded
   frame's distances leave out the entries' energy in its occluded cells, ``SilhouetteIndex.hidden``);
@@ -72,8 +74,8 @@ def queries(names: list[str], frames: int) -> list[Query]:
 
 
 class Timed:
-    """Adds up the seconds spent in ``fn``; with ``window`` and ``views`` (a shortlists function) it also keeps,
-    outside the timing, each call's :func:`unions`."""
+    """Adds up the seconds spent in ``fn``; with ``window`` and ``views`` (a search function: (shortlists, their
+    distances)) it also keeps, outside the timing, each call's :func:`unions`."""
 
     def __init__(self, fn, window: int = 0, views: int = 0):
         self.fn, self.seconds, self.window, self.views, self.calls = fn, 0.0, window, views, []
@@ -83,7 +85,7 @@ class Timed:
         out = self.fn(*args)
         self.seconds += time.perf_counter() - t0
         if self.window:
-            self.calls.append(unions(out, args[1], self.window, self.views))
+            self.calls.append(unions(out[0], args[1], self.window, self.views))
         return out
 
 
@@ -93,18 +95,22 @@ class FaissShortlists:
     generation differs. ``search(z, grids, valid, present)`` returns (T', shortlist) entry ids, -1 padded."""
 
     def __init__(self, own: SilhouetteIndex, index, search, shortlist: int):
-        self.own, self.index, self.search, self.shortlist = own, index, search, shortlist
+        self.own, self.index, self.shortlist = own, index, shortlist
+        self.timed_search = Timed(search)
         self.project, self.distances, self.hidden, self.offset = own.project, own.distances, own.hidden, own.offset
         self.query = None  # the query being matched: the binary index needs its silhouettes, not their projection
 
-    def shortlists(self, z: np.ndarray, present: np.ndarray, hidden=None) -> list[np.ndarray]:
+    def search(self, z: np.ndarray, present: np.ndarray, hidden=None) -> tuple[list, list]:
+        """The own index's ``search``: the faiss shortlists (timed) and their PCA distances without the constant
+        (what the own search has at hand; here gathered, untimed)."""
         out = [np.zeros(0, np.int64) for _ in range(len(z))]
         frames = np.flatnonzero(present)
         if len(frames):
-            ids = self.search(self.index, z[frames], self.query, frames, self.shortlist)
+            ids = self.timed_search(self.index, z[frames], self.query, frames, self.shortlist)
             for t, row in zip(frames, ids):
                 out[t] = row[row >= 0].astype(np.int64)  # faiss returns them best first
-        return out
+        hidden = hidden if hidden is not None else [None] * len(z)
+        return out, [self.own.distances(z[t], out[t], hidden[t], 0.0) for t in range(len(z))]
 
 
 def build_ivf(db, own: SilhouetteIndex, pq: int = 0):
@@ -152,10 +158,12 @@ def search_binary(index, z, query, frames, k):
 
 
 def run(matcher: Matcher, qs, window: int, shortlists: Timed, project: list, rerank: int | None = None):
-    """(per-sequence candidates, candidate-generation seconds, total seconds); ``project``: the other timed parts
-    of candidate generation; ``rerank`` overrides how many pre-ranked candidates get the exact eq. 1."""
-    shortlists.seconds = 0.0
-    for part in project:
+    """(per-sequence candidates, candidate-generation seconds, total seconds); ``shortlists``: the timed search,
+    which keeps its calls' unions; ``project``: the timed parts of candidate generation besides ``shortlists``, or
+    (a faiss stand-in) instead of it when they hold ``shortlists.generation``; ``rerank`` overrides how many
+    pre-ranked candidates get the exact eq. 1."""
+    generation = [getattr(shortlists, "generation", shortlists)] + project
+    for part in [shortlists] + generation:
         part.seconds = 0.0
     shortlists.calls = []
     results = []
@@ -167,7 +175,7 @@ def run(matcher: Matcher, qs, window: int, shortlists: Timed, project: list, rer
             results.append(matcher.candidates(q, window, count=8))
         else:
             results.append(matcher._indexed_candidates(q, window, 8, 1.0, rerank=rerank))
-    return results, shortlists.seconds + sum(part.seconds for part in project), time.perf_counter() - t0
+    return results, sum(part.seconds for part in generation), time.perf_counter() - t0
 
 
 def recall(qs, found, exact, occluded: bool | None = None) -> float:
@@ -270,9 +278,9 @@ def main():
     t_open = time.perf_counter() - t0
     head += (f"; opening the index (``SilhouetteIndex``, coordinates stored "
              f"{np.asarray(db.arrays['index_coords']).dtype}) {t_open:.2f} s")
-    own_shortlists = Timed(own.shortlists, args.window, db.n_views)
+    own_shortlists = Timed(own.search, args.window, db.n_views)
     project = [Timed(own.project), Timed(own.hidden), Timed(own.offset)]
-    own.shortlists, (own.project, own.hidden, own.offset) = own_shortlists, project
+    own.search, (own.project, own.hidden, own.offset) = own_shortlists, project
     no_term = Timed(lambda valid, present=None: [None] * len(valid))
     rows = [("exhaustive eq. 1 (reference)", "-", "1.0000", "1.0000", "1.0000", "1.0000", "-", "-", "-",
              f"{t_exact / n_frames * 1000:.2f}", "-")]
@@ -326,9 +334,10 @@ def main():
         for nprobe, shortlist in settings:
             index.nprobe = nprobe
             stand_in = FaissShortlists(own, index, search, shortlist)
-            stand_in.shortlists = Timed(stand_in.shortlists, args.window, db.n_views)
+            stand_in.search = Timed(stand_in.search, args.window, db.n_views)  # for its calls' unions
+            stand_in.search.generation = stand_in.timed_search  # candidate generation: faiss's search alone
             matcher.index = stand_in
-            measure(name, f"nprobe {nprobe}, shortlist {shortlist}", build_s, stand_in.shortlists)
+            measure(name, f"nprobe {nprobe}, shortlist {shortlist}", build_s, stand_in.search)
         matcher.index = own
         del index
 

@@ -185,12 +185,19 @@ class SilhouetteIndex:
         nearest clusters, nearest first (empty where absent); ``hidden`` (:meth:`hidden`) adds the occlusion term,
         to the centroids' distances and to the best ``pool`` members' of an occluded frame. Each probed cluster is
         one matrix product for all the frames that probe it, written into one (frames, probed members) array."""
+        return self.search(z, present, hidden)[0]
+
+    def search(self, z: np.ndarray, present: np.ndarray, hidden: list | None = None) -> tuple[list, list]:
+        """(:meth:`shortlists`, their distances): per frame the shortlist's distances as :meth:`distances` gives
+        them without the constant, so that the windowed pre-ranking reuses them instead of gathering the same
+        coordinates again (a frame's own survivors are a seventh of its pre-ranking's distances)."""
         T = len(z)
         hidden = hidden if hidden is not None else [None] * T
         frames = np.flatnonzero(present)
         out = [np.zeros(0, np.int64) for _ in range(T)]
+        out_distances = [np.zeros(0, np.float32) for _ in range(T)]
         if not len(frames):
-            return out
+            return out, out_distances
         zf = z[frames]
         d_centroid = self.centroid_sq[None] - 2.0 * zf @ self.centroids.T
         for n, t in enumerate(frames):
@@ -229,9 +236,10 @@ class SilhouetteIndex:
             else:
                 cols = np.arange(len(d))
             keep = _smallest(d, self.shortlist)
-            d, cols = d[keep], cols[keep]
-            out[t] = self.order[self._positions(nearest[n], starts[n], ends[n], cols[np.argsort(d, kind="stable")])]
-        return out
+            nearest_first = keep[np.argsort(d[keep], kind="stable")]
+            out[t] = self.order[self._positions(nearest[n], starts[n], ends[n], cols[nearest_first])]
+            out_distances[t] = d[nearest_first]
+        return out, out_distances
 
     def _positions(self, clusters, starts, ends, cols):
         """Positions (cluster order) of columns ``cols`` of a frame's row of probed clusters."""

@@ -229,7 +229,7 @@ class Matcher:
         z = self.index.project(query.grids, query.valid)
         hidden = self.index.hidden(query.valid, query.present)  # occlusion terms of partly occluded frames
         offset = self.index.offset(query.grids, query.valid)
-        lists = self.index.shortlists(z, query.present, hidden)
+        lists, survivor_distances = self.index.search(z, query.present, hidden)
         best_idx = np.full((T, count), -1, np.int64)
         best_cost = np.full((T, count), np.inf, np.float32)
         lengths = np.array([len(s) for s in lists], np.int64)
@@ -248,16 +248,19 @@ class Matcher:
         n_valid = np.append(query.valid.reshape(T, GRID_CELLS).sum(axis=1), 0).astype(np.float32)
         frame_ok = np.append(query.present, False) & (n_valid > 0)  # frame T: no query frame
 
-        def window_mean(terms):  # eq. 1's weighted mean of the window terms (k, values); inf or NaN: no term
-            total = weight = None
-            for k, e in terms:
+        def window_mean(terms):  # eq. 1's weighted mean of the window terms (k, values, usable); values are 0
+            total = weight = None  # where not usable (term_parts)
+            for k, e, use in terms:
                 if total is None:
                     total, weight = np.zeros(e.shape, np.float32), np.zeros(e.shape, np.float32)
-                use = np.isfinite(e)
-                total += np.where(use, e, 0.0) * theta[k]
+                total += e * theta[k]
                 weight += use * theta[k]
             with np.errstate(invalid="ignore", divide="ignore"):
                 return np.where(weight > 0, total / np.maximum(weight, 1e-12), np.inf)
+
+        def term_parts(e):  # window_mean's (values, usable) of a term's values; inf or NaN: no term
+            use = np.isfinite(e)
+            return np.where(use, e, 0.0), use
 
         def frames_of(rows, k):  # term k's query frames of frames ``rows``, T where there is none
             s = rows + query_offsets[k]
@@ -274,15 +277,23 @@ class Matcher:
             keys = sorted({(query_offsets[p] - query_offsets[k], offsets[k] - i) for k in range(len(offsets))
                            for p, i in parts if abs(offsets[k] - i) <= pre_span})
             key_of = {key: n for n, key in enumerate(keys)}
-            frames_on, moved = np.array(keys).T
+            # key (0, 0), frame s's own survivors, has the search's distances; the others gather coordinates
+            centre = key_of[(0, 0)]
+            moved_keys = np.array([n for n in range(len(keys)) if n != centre], np.intp)
+            frames_on, moved = np.array(keys)[moved_keys].T
             moved = moved[:, None]
-            table = np.full((T + 1, (len(keys) + 1) * S), np.inf, np.float32)  # the last block: terms left out
+            row_width = (len(keys) + 1) * S
+            table = np.full((T + 1, len(keys) + 1, S), np.inf, np.float32)  # the last block: terms left out
             for s in present:
                 y = shortlists[np.clip(s + frames_on, 0, T - 1)]  # outside the sequence: no survivors, never read
-                exists = (self._frames_around[(moved > 0).astype(np.intp), y] >= np.abs(moved)).ravel()
-                d = self.index.distances(z[s], np.where(exists, (y + moved * V).ravel(), 0), hidden[s], offset[s])
+                exists = self._frames_around[(moved > 0).astype(np.intp), y] >= np.abs(moved)
+                d = self.index.distances(z[s], np.where(exists, y + moved * V, 0), hidden[s], offset[s])
                 # ~ eq. 1's d_s: the mismatching valid cells over |P_s|
-                table[s, :len(keys) * S] = np.where(exists, d / max(n_valid[s], 1.0), np.inf)
+                table[s, moved_keys] = np.where(exists, d / max(n_valid[s], 1.0), np.inf)
+                table[s, centre, :lengths[s]] = (survivor_distances[s] + offset[s]) / max(n_valid[s], 1.0)
+            # window_mean's parts once for the table rather than per gathered term: a term of the pre-ranking is
+            # then two flat gathers
+            table_value, table_usable = term_parts(table.reshape(T + 1, row_width))
             # term k's table column of each candidate column (the parts side by side)
             columns = [np.concatenate([key_of.get((query_offsets[p] - query_offsets[k], offsets[k] - i), len(keys)) * S
                                        + np.arange(width) for (p, i), width in zip(parts, widths)])
@@ -311,7 +322,8 @@ class Matcher:
             keep = first
             if n.max(initial=0) > rerank:
                 # a repeated candidate has the same PCA cost; repeats count once (+inf)
-                approx = window_mean((k, table[frames_of(rows, k)[:, None], columns[k]]) for k in range(len(offsets)))
+                at = [frames_of(rows, k)[:, None] * row_width + columns[k] for k in range(len(offsets))]  # flat
+                approx = window_mean((k, table_value.take(at[k]), table_usable.take(at[k])) for k in range(len(at)))
                 approx = np.where(first, np.take_along_axis(approx, order, axis=1), np.inf)
                 kth = np.partition(approx, rerank - 1, axis=1)[:, rerank - 1:rerank]
                 keep = first & ((approx <= kth) | (n <= rerank)[:, None])
@@ -337,7 +349,7 @@ class Matcher:
             mismatched = _popcount64((self._bits64[e] ^ grids[s]) & valid[s]).sum(axis=-1).astype(np.float32)
             with np.errstate(invalid="ignore", divide="ignore"):
                 errors = np.where(pairs >= 0, mismatched / n_valid[s], np.inf)[where_from.reshape(len(terms), *c.shape)]
-            cost = window_mean(enumerate(errors))
+            cost = window_mean((k, *term_parts(e)) for k, e in enumerate(errors))
             cost[~self.nonempty[c] | padding] = np.inf
             order = np.argsort(cost, axis=1, kind="stable")[:, :count]  # ties on the lower index: rows ascend
             best_idx[rows, :order.shape[1]] = np.take_along_axis(c, order, axis=1)
