@@ -46,6 +46,12 @@ use_private_blender_config()  # before anything imports bpy
 CLIPS = ["data/mocap/cmu_mb/02_05.bvh", "data/mocap/cmu_mb/02_10.bvh", "data/mocap/cmu_mb/01_01.bvh",
          "data/mocap/cmu_mb/03_03.bvh"]
 STARTS = [(-14.0, -15.0), (-10.0, -19.0), (-17.0, -12.0), (-11.0, -12.0)]
+# players 5-8 (--players over 4): other clips of the same subjects (02_* held out, 01 and 03 not, as above), started
+# 3 m and 4 m off the first four's spots and turned 45 degrees more; with CLIPS[k % 4] alone player k + 4 would be
+# player k again, in the same place (the first four stay as they were)
+MORE_CLIPS = ["data/mocap/cmu_mb/02_06.bvh", "data/mocap/cmu_mb/02_07.bvh", "data/mocap/cmu_mb/01_07.bvh",
+              "data/mocap/cmu_mb/03_04.bvh"]
+MORE_OFFSET = (3.0, 4.0)
 MATCH_PLAYERS, MATCH_FRAMES = 22, 90 * 60 * 25  # a 90-minute match at 25 fps: 2,970,000 player-frames
 MATCH_PLAYER_FRAMES = MATCH_PLAYERS * MATCH_FRAMES
 SEAM_REACH = 10  # frames either side of a seam counted as "at the seam"
@@ -197,6 +203,121 @@ def _mpjpe(result, truth, stage: str) -> dict:
     return out
 
 
+def player_spec(PlayerSpec, k: int):
+    """The bench capture's player k (0-based): the first four as always, the next four on MORE_CLIPS (see there)."""
+    if k < 4:
+        return PlayerSpec(k + 1, CLIPS[k], start_xy=STARTS[k], heading_deg=90.0 * k)
+    if k < 8:
+        x, y = STARTS[k % 4]
+        return PlayerSpec(k + 1, MORE_CLIPS[k % 4], start_xy=(x + MORE_OFFSET[0], y + MORE_OFFSET[1]),
+                          heading_deg=90.0 * k + 45.0)
+    raise SystemExit("error: the bench capture has at most 8 distinct players")
+
+
+def _own_shifts(parts: Path, pid: str, frames):
+    """The chunked fit's camera shifts on ``frames``, each frame's from the window that owns it (the merge's choice:
+    the optimise parts' own frames, their overlap left out)."""
+    from addon.core.estimate.chunked import load_part
+
+    shifts = None
+    for path in sorted(parts.glob(f"optimise-p{pid}-*.npz")):
+        a, meta = load_part(path)
+        w = meta["window"]
+        own = (a["frames"] >= w["start"]) & (a["frames"] <= w["end"]) & np.isin(a["frames"], frames)
+        if shifts is None:
+            shifts = np.full((len(frames),) + a["shifts"].shape[1:], np.nan)
+        shifts[np.searchsorted(frames, a["frames"][own])] = a["shifts"][own]
+    return shifts
+
+
+def track_energies(single, joints, parts: Path, capture_path: Path, database: Path) -> dict:
+    """{player: (eq. 4 per frame of one process's final fit, of the chunked fit)} over the player's whole track,
+    each with its own bone lengths, girth and camera shifts (the chunked fit's: the windows' shared lengths and
+    girth, each frame's shifts from its window) and the same views (the chunked run's initial parts, as
+    bench.bench_chunked_energy). Whether the fit that is nearer the truth is also the lower of eq. 4 says whether
+    a difference in accuracy is the optimiser's (a worse minimum) or the energy's (equal minima, different poses);
+    the merged chunked track is scored across its seams too, which the per-window comparison leaves out."""
+    from addon.core.capture.format import Capture
+    from addon.core.database.format import PoseDatabase
+    from addon.core.estimate import chunked
+    from addon.core.estimate.optimise import prepare_views, sequence_energy
+    from addon.core.estimate.settings import EstimateSettings
+
+    capture = Capture.open(capture_path, check=False)
+    db = PoseDatabase.load(database, verify=False)
+    swings = np.asarray(db.pose_swing)[:, 1:]
+    settings = EstimateSettings().optimise_settings()
+    out = {}
+    for pid, track in single.players.items():
+        mine = joints.players.get(pid)
+        if mine is None:
+            continue
+        init, arrays = chunked.merged_initial([str(p) for p in sorted(parts.glob(f"initial-p{pid}-*.npz"))],
+                                              int(pid), views=True)
+        observations = chunked.unpack_views(arrays, int(pid), capture.cameras)
+        energies = []
+        for fit, shifts in ((track, np.asarray(track.extra["final"]["shifts"])),
+                            (mine, _own_shifts(parts, pid, np.asarray(mine.frames)))):
+            frames = np.asarray(fit.frames)
+            views = prepare_views(capture, int(pid), frames, init.entries[np.isin(init.frames, frames)] >= 0,
+                                  settings.cell_stride, observations)
+            final = fit.extra["final"]
+            width = final.get("body_width")  # None: as optimise would choose it for these poses
+            energies.append(float(sequence_energy(frames, np.asarray(fit.positions), shifts, views, swings, settings,
+                                                  np.asarray(final["bone_lengths"]), capture.fps,
+                                                  None if width is None else float(width))[0]))
+        out[pid] = tuple(energies)
+    return out
+
+
+def paired(single, joints, truth, starts) -> dict:
+    """The paired comparison against the truth (issue 23, item 5: "equal accuracy against the truth"): per player
+    and per window (``starts``: the windows' first frames) the final stage's pelvis-relative MPJPE of one process
+    and of the chunked fit on the same frames, their difference (chunked minus one process) and the distance
+    between the two fits; the players' differences' mean, standard deviation and 95 % interval (Student's t), so
+    that the difference is read against its spread over players rather than as one mean against another."""
+    from scipy import stats
+
+    def mpjpe(positions, gt):
+        return np.linalg.norm((positions - positions[:, :1]) - (gt - gt[:, :1]), axis=-1).mean(axis=1) * 1e3
+
+    sa, sb = _stage(single, "final"), _stage(joints, "final")
+    players, windows = {}, []
+    for pid, (fa, pa) in sa.items():
+        if pid not in sb:
+            continue
+        fb, pb = sb[pid]
+        common = np.intersect1d(fa, fb)
+        a, b = pa[np.isin(fa, common)], pb[np.isin(fb, common)]
+        gt = np.stack([truth.players[pid].at(int(f)) for f in common])
+        ea, eb = mpjpe(a, gt), mpjpe(b, gt)
+        apart = np.linalg.norm(a - b, axis=-1).mean(axis=1) * 1e3
+        players[pid] = {"frames": int(len(common)), "one_process_mm": round(float(ea.mean()), 2),
+                        "chunked_mm": round(float(eb.mean()), 2), "difference_mm": round(float((eb - ea).mean()), 2),
+                        "apart_mm": round(float(apart.mean()), 2)}
+        edges = list(starts) + [int(common[-1]) + 1]
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            k = (common >= lo) & (common < hi)
+            if k.any():
+                windows.append({"player": pid, "window": int(lo), "one_process_mm": round(float(ea[k].mean()), 2),
+                                "chunked_mm": round(float(eb[k].mean()), 2),
+                                "difference_mm": round(float((eb[k] - ea[k]).mean()), 2),
+                                "apart_mm": round(float(apart[k].mean()), 2)})
+
+    def summary(diffs):
+        d = np.asarray(diffs, dtype=float)
+        out = {"n": int(len(d)), "mean_mm": round(float(d.mean()), 2), "chunked_better": int((d < 0).sum())}
+        if len(d) > 1:
+            sd = float(d.std(ddof=1))
+            half = float(stats.t.ppf(0.975, len(d) - 1) * sd / math.sqrt(len(d)))
+            out.update(sd_mm=round(sd, 2), ci95_mm=[round(out["mean_mm"] - half, 2), round(out["mean_mm"] + half, 2)])
+        return out
+
+    return {"players": players, "windows": windows,
+            "players_summary": summary([r["difference_mm"] for r in players.values()]),
+            "windows_summary": summary([r["difference_mm"] for r in windows])}
+
+
 def stages_from_parts(parts: Path, frame_start: int, frame_end: int, halo: int) -> dict:
     """{kind: {tasks, seconds, frames, read_frames}} from the parts a run wrote (each records its task's seconds;
     its kind is its name's first word): the same accounting for any version of chunked.py."""
@@ -326,7 +447,7 @@ def main(argv=None) -> int:
         return 2
     capture = args.out / f"capture-{args.players}x{args.frames}"
     if not (capture / "capture.json").is_file():
-        players = [PlayerSpec(k + 1, CLIPS[k % 4], start_xy=STARTS[k % 4], heading_deg=90.0 * k) for k in range(args.players)]
+        players = [player_spec(PlayerSpec, k) for k in range(args.players)]
         generate_capture(CaptureSpec(players, n_frames=args.frames, n_cameras=2, seed=11, footage=None), capture)
     truth = read_joints(capture / "gt.json")
     opened = Capture.open(capture)
@@ -478,6 +599,12 @@ def main(argv=None) -> int:
     single_lengths = {pid: np.asarray(t.extra["final"]["bone_lengths"]) for pid, t in single.players.items()}
     accuracy["bone_lengths_mm"] = {pid: round(float(np.abs(final_lengths[pid] - single_lengths[pid]).max() * 1e3), 1)
                                    for pid in single_lengths if pid in final_lengths}
+    # the paired comparison against the truth, with each fit's eq. 4 over the player's whole track
+    pairing = paired(single, joints, truth, np.arange(opened.frame_start, opened.frame_end + 1, args.chunk_frames))
+    if not args.no_energies:
+        for pid, (e1, ec) in track_energies(single, joints, run1_parts, capture, args.database).items():
+            pairing["players"][pid].update(energy_one_process=round(e1, 5), energy_chunked=round(ec, 5))
+    accuracy["paired"] = pairing
 
     # the per-core cost and the projection
     one = rows[1]
@@ -628,6 +755,26 @@ def main(argv=None) -> int:
               f"{f.get('away_from_seams_mm', '-')} mm away from them; per player {f['per_player_mean_mm']}. Bone lengths "
               f"against one process's (largest difference, mm): {accuracy['bone_lengths_mm']}. Pelvis-relative MPJPE per "
               f"player (one process, chunked): {f['truth_per_player_mm']}.", ""]
+    pr = accuracy["paired"]
+
+    def summary_text(x: dict) -> str:
+        return (f"mean {x['mean_mm']:+.2f} mm" + (f", sd {x['sd_mm']:.2f}, 95 % interval {x['ci95_mm'][0]:+.2f} to "
+                                                  f"{x['ci95_mm'][1]:+.2f}" if "sd_mm" in x else "")
+                + f"; chunked nearer the truth on {x['chunked_better']} of {x['n']}")
+
+    lines += ["Paired against the truth (final stage, pelvis-relative MPJPE on the frames both fitted; difference = "
+              "chunked - one process; eq. 4 per frame over the player's whole track, each fit with its own lengths, "
+              "girth and shifts, the chunked fit across its seams):", "",
+              "| player | frames | MPJPE one process | MPJPE chunked | difference | mm apart | eq. 4 one process | "
+              "eq. 4 chunked |", "|---|---|---|---|---|---|---|---|"]
+    for pid, r in pr["players"].items():
+        lines.append(f"| {pid} | {r['frames']} | {r['one_process_mm']} | {r['chunked_mm']} | {r['difference_mm']:+.2f} | "
+                     f"{r['apart_mm']} | {r.get('energy_one_process', '-')} | {r.get('energy_chunked', '-')} |")
+    lines += ["", f"Over players: {summary_text(pr['players_summary'])}. Over player-windows of {args.chunk_frames} "
+              f"frames: {summary_text(pr['windows_summary'])}; per window (player, first frame: one process, "
+              f"chunked, difference): " + "; ".join(f"{w['player']}@{w['window']}: {w['one_process_mm']}, "
+                                                   f"{w['chunked_mm']}, {w['difference_mm']:+.2f}"
+                                                   for w in pr["windows"]) + ".", ""]
     if long_rows:
         lines += ["| sequence task over | seconds | peak MB of its worker |", "|---|---|---|"]
         for row in long_rows:
