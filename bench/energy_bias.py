@@ -13,7 +13,12 @@ the same views and settings. Where that run ends is the minimum of eq. 4 nearest
 
 Per capture the report gives both, eq. 4 per frame of the fit, of the truth and of the run from the truth, and which
 weighted terms of eq. 4 the run from the truth lowered most on its way from the truth (what pulls the minimum away).
-Writes bench/out/energy_bias.md and .json.
+
+``--starts`` also asks how near a start must be, and whether the database holds one near enough: the optimisation
+runs again from the consistency stage's poses moved the share ``a`` of the way to the truth (``--blends``, joint
+positions), and from the floor poses, in every frame the database pose nearest the truth (best heading, pelvis on the
+truth's: the start a perfect lookup would give, no better than the coverage floor). Writes
+bench/out/energy_bias.md and .json (``--out``).
 """
 from __future__ import annotations
 
@@ -40,6 +45,59 @@ def weighted_terms(terms: dict, settings) -> dict:
     weights = {"E_s": settings.w_s, "E_f": settings.w_f, "E_DB": settings.w_db, "E_rot": settings.w_rot,
                "E_p": settings.w_p, "E_l": settings.w_l}
     return {k: float(v) * weights[k] for k, v in terms.items() if k in weights}
+
+
+def floor_poses(db, truth: np.ndarray, block: int = 50000) -> np.ndarray:
+    """(F, 15, 3) per frame the database pose nearest the truth pose (pelvis-relative, after the turn about the
+    vertical that fits it best), turned by that angle and put on the truth's pelvis: the coverage floor's poses."""
+    from addon.core.skeleton import FIT_SKELETON
+    from bench.devset import _best_heading_errors
+
+    poses = FIT_SKELETON.forward(db.angle_poses())
+    relative = poses - poses[:, :1]
+    out = np.empty_like(truth)
+    for t, pose in enumerate(truth):
+        target = pose - pose[0]
+        errors = np.concatenate([_best_heading_errors(target, relative[i:i + block])
+                                 for i in range(0, len(relative), block)])
+        nearest = relative[int(np.argmin(errors))]
+        a, b = nearest[:, :2], target[:, :2]
+        angle = np.arctan2((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum(), (a * b).sum())
+        c, s = np.cos(angle), np.sin(angle)
+        out[t] = np.stack([c * nearest[:, 0] - s * nearest[:, 1], s * nearest[:, 0] + c * nearest[:, 1],
+                           nearest[:, 2]], axis=-1) + pose[0]
+    return out
+
+
+def relative_mm(a: np.ndarray, b: np.ndarray) -> float:
+    """Pelvis-relative MPJPE (mm) of poses a against b (F, 15, 3), frame for frame."""
+    return float(np.linalg.norm((a - a[:, :1]) - (b - b[:, :1]), axis=-1).mean() * 1000)
+
+
+def start_distances(capture, player: str, result: dict, truth_file, db, settings, blends) -> dict:
+    """The optimisation from starts between the consistency stage's poses and the truth, and from the floor poses:
+    {name: (start mm, final mm, eq. 4 per frame)}, pelvis-relative against the truth."""
+    from addon.core.estimate.optimise import optimise, prepare_views
+    from addon.core.estimate.pipeline import chosen_shifts
+
+    init = result["initial"]
+    consistent = result.get("consistency", init)
+    track = truth_file.players[player]
+    keep = np.isin(init.frames, track.frames)
+    frames = init.frames[keep]
+    truth = np.asarray(track.positions)[np.searchsorted(track.frames, frames)]
+    opt = settings.optimise_settings()
+    views = prepare_views(capture, int(player), frames, (init.entries >= 0)[keep], opt.cell_stride)
+    shifts = chosen_shifts(init, consistent)[keep]
+    prior = np.asarray(db.pose_swing)[:, 1:]
+    start = np.asarray(consistent.positions)[keep]
+    starts = {f"a={a:g}": start + a * (truth - start) for a in blends}
+    starts["floor"] = floor_poses(db, truth)
+    out = {}
+    for name, positions in starts.items():
+        fitted = optimise(frames, positions, shifts, views, prior, opt, fps=capture.fps)
+        out[name] = (relative_mm(positions, truth), relative_mm(fitted.positions, truth), fitted.energy_after)
+    return out
 
 
 def player_bias(capture, player: str, result: dict, truth_file, db, settings) -> dict:
@@ -85,6 +143,22 @@ def report(rows: list, command: str, seconds: float) -> str:
         lines.append(f"| {r['capture']} | {r['cameras']} | {r['final_rr_mm']:.1f} | {r['from_truth_rr_mm']:.1f} | "
                      f"{r['final_rr_mm'] - r['from_truth_rr_mm']:.1f} | {r['energy_fit']:.4f} / "
                      f"{r['energy_truth']:.4f} / {r['energy_from_truth']:.4f} | {pulls} |")
+    starts = [name for name in (rows[0].get("starts") or {})] if rows else []
+    if starts:
+        lines += ["", "## How near a start must be", "",
+                  "The optimisation again, from the consistency stage's poses moved the share a of the way to the truth "
+                  "(the run from the truth is the table above), and from the floor poses (per frame the database pose nearest the truth, best "
+                  "heading, on the truth's pelvis). Each cell: the start's pelvis-relative mm -> the fit's (eq. 4 per "
+                  "frame).", "",
+                  "| capture | consistent -> final | " + " | ".join(starts) + " |",
+                  "|---|---|" + "---|" * len(starts)]
+        for r in rows:
+            cells = [f"{r['starts'][k][0]:.0f} -> {r['starts'][k][1]:.1f} ({r['starts'][k][2]:.3f})" for k in starts]
+            lines.append(f"| {r['capture']} | {r['consistent_rr_mm']:.0f} -> {r['final_rr_mm']:.1f} "
+                         f"({r['energy_final']:.3f}) | " + " | ".join(cells) + " |")
+        means = [np.mean([r["starts"][k][1] for r in rows]) for k in starts]
+        lines += ["", "Mean final mm: shipped " + f"{np.mean([r['final_rr_mm'] for r in rows]):.1f}, "
+                  + ", ".join(f"from {k} {m:.1f}" for k, m in zip(starts, means)) + "."]
     if rows:
         final = np.array([r["final_rr_mm"] for r in rows])
         bias = np.array([r["from_truth_rr_mm"] for r in rows])
@@ -107,6 +181,11 @@ def main(argv=None) -> int:
     parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                         help="an EstimateSettings field for the whole run (default: the shipped settings)")
     parser.add_argument("--out", type=Path, default=REPORT)
+    parser.add_argument("--starts", action="store_true",
+                        help="also optimise from starts between the consistent poses and the truth, and from the "
+                             "database's floor poses (how near a start must be)")
+    parser.add_argument("--blends", default="0.75,0.5,0.25", help="with --starts: the shares of the way to the truth")
+    parser.add_argument("--captures", default="", help="only these captures of the suite (comma-separated names)")
     args = parser.parse_args(argv)
     changes = {}
     for text in args.set:
@@ -115,7 +194,11 @@ def main(argv=None) -> int:
     settings = replace(EstimateSettings(), **changes).validate()
     started = time.perf_counter()
     rows = []
+    chosen = set(args.captures.split(",")) if args.captures else None
     for subject, (patterns, entries) in heldout.suite(args.subjects.split(",")).items():
+        entries = [(entry, seed) for entry, seed in entries if chosen is None or entry[0] in chosen]
+        if not entries:
+            continue
         db = heldout.held_out_database(subject, patterns)
         matcher = Matcher(db)
         for entry, seed in entries:
@@ -127,11 +210,21 @@ def main(argv=None) -> int:
             for player, result in fitted.items():
                 row = {"capture": entry[0], "player": player, "cameras": entry[4],
                        **player_bias(capture, player, result, truth, db, settings)}
+                if args.starts:
+                    from bench.bench_prepare import fit_distance
+
+                    row["consistent_rr_mm"] = fit_distance(result.get("consistency", result["initial"]),
+                                                           truth.players[player])[0]
+                    row["energy_final"] = result["optimise"].energy_after
+                    row["starts"] = start_distances(capture, player, result, truth, db, settings,
+                                                    [float(a) for a in args.blends.split(",") if a])
                 rows.append(row)
                 print(f"{entry[0]}: final {row['final_rr_mm']:.1f} mm, from the truth {row['from_truth_rr_mm']:.1f}",
                       file=sys.stderr, flush=True)
         del db, matcher
     command = "python -m bench.energy_bias" + "".join(f" --set {t}" for t in args.set) + (
+        " --starts" + (f" --blends {args.blends}" if args.blends != "0.75,0.5,0.25" else "") if args.starts else "") + (
+        f" --captures {args.captures}" if args.captures else "") + (
         f" --subjects {args.subjects}" if args.subjects != ",".join(heldout.DEFAULT_SUBJECTS) else "")
     text = report(rows, command, time.perf_counter() - started)
     atomic.write_text(args.out, text)
