@@ -317,10 +317,11 @@ def _ray_directions(cam: Camera, cells: np.ndarray, eps: float = 0.5):
     return base, shift_dirs
 
 
-def _sample(dt: np.ndarray, origin, uv: np.ndarray, scale: float = 1.0, grow: bool = True) -> np.ndarray:
+def _sample(dt: np.ndarray, origin, uv: np.ndarray, scale: float = 1.0, inner: np.ndarray | None = None):
     """Bilinear distance-transform values (image pixels) at pixels uv (..., 2); beyond the crop, the distance grows
-    on (``grow``; else it is the crop edge's). ``dt`` holds image-pixel distances on a grid of ``scale`` cells per
-    image pixel."""
+    on. ``dt`` holds image-pixel distances on a grid of ``scale`` cells per image pixel. With ``inner`` (a grid of
+    dt's shape: the view's inner distances), (dt's values, inner's) at the same points from one set of bilinear
+    weights, inner's beyond the crop its edge's."""
     x = (uv[..., 0] - origin[0]) * scale
     y = (uv[..., 1] - origin[1]) * scale
     h, w = dt.shape
@@ -328,9 +329,13 @@ def _sample(dt: np.ndarray, origin, uv: np.ndarray, scale: float = 1.0, grow: bo
     outside = np.hypot(x - xc, y - yc)
     x0, y0 = np.floor(xc).astype(np.int64), np.floor(yc).astype(np.int64)
     fx, fy = xc - x0, yc - y0
-    v = (dt[y0, x0] * (1 - fx) * (1 - fy) + dt[y0, x0 + 1] * fx * (1 - fy)
-         + dt[y0 + 1, x0] * (1 - fx) * fy + dt[y0 + 1, x0 + 1] * fx * fy)
-    return v + outside / scale if grow else v
+
+    def bilinear(grid):
+        return (grid[y0, x0] * (1 - fx) * (1 - fy) + grid[y0, x0 + 1] * fx * (1 - fy)
+                + grid[y0 + 1, x0] * (1 - fx) * fy + grid[y0 + 1, x0 + 1] * fx * fy)
+
+    v = bilinear(dt) + outside / scale
+    return v if inner is None else (v, bilinear(inner))
 
 
 def _pixels_per_metre(cam: Camera, roots: np.ndarray) -> np.ndarray:
@@ -649,10 +654,10 @@ class Problem:
         """Eq. 5's distances (N, P) in box sides of the points of J+ projected at ``uv`` (N, P, 2), the poses'
         roots at ``roots`` (N, 3): outside the silhouette its distance transform; with a depth
         (``inner_depth``), plus what a point lacks of its depth inside (the two meet at the boundary)."""
-        s = _sample(view.dt, view.origin, uv, view.scale)
-        if self.settings.inner_depth > 0:
-            depth = _sample(view.inner_dt(), view.origin, uv, view.scale, grow=False)
-            s = s + np.maximum(self.point_depths[None] * _pixels_per_metre(view.camera, roots)[:, None] - depth, 0.0)
+        if self.settings.inner_depth <= 0:
+            return _sample(view.dt, view.origin, uv, view.scale) / view.size
+        s, depth = _sample(view.dt, view.origin, uv, view.scale, view.inner_dt())
+        s = s + np.maximum(self.point_depths[None] * _pixels_per_metre(view.camera, roots)[:, None] - depth, 0.0)
         return s / view.size
 
     def frame_terms(self, x: np.ndarray, lengths: np.ndarray, shifts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
