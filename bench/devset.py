@@ -48,9 +48,9 @@ def naive_reference(capture: Path) -> dict | None:
     return None
 
 
-def _best_heading_errors(truth_rel: np.ndarray, cand_rel: np.ndarray) -> np.ndarray:
-    """(N,) pelvis-relative MPJPE (m) of candidates (N, 15, 3) against one truth pose (15, 3), each turned about
-    the vertical axis by the angle that fits it best (closed form), pelvis on pelvis."""
+def best_heading_turned(truth_rel: np.ndarray, cand_rel: np.ndarray) -> np.ndarray:
+    """Candidates (N, 15, 3), pelvis-relative, each turned about the vertical axis by the angle that fits it best to
+    one truth pose (15, 3) (closed form)."""
     a, b = cand_rel[..., :2], truth_rel[None, :, :2]
     dot = (a * b).sum(axis=(1, 2))
     cross = (a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]).sum(axis=1)
@@ -58,8 +58,13 @@ def _best_heading_errors(truth_rel: np.ndarray, cand_rel: np.ndarray) -> np.ndar
     c, s = np.cos(theta)[:, None], np.sin(theta)[:, None]
     x = c * cand_rel[..., 0] - s * cand_rel[..., 1]
     y = s * cand_rel[..., 0] + c * cand_rel[..., 1]
-    turned = np.stack([x, y, cand_rel[..., 2]], axis=-1)
-    return np.linalg.norm(turned - truth_rel[None], axis=-1).mean(axis=1)
+    return np.stack([x, y, cand_rel[..., 2]], axis=-1)
+
+
+def _best_heading_errors(truth_rel: np.ndarray, cand_rel: np.ndarray) -> np.ndarray:
+    """(N,) pelvis-relative MPJPE (m) of candidates (N, 15, 3) against one truth pose (15, 3), each turned about
+    the vertical axis by the angle that fits it best (closed form), pelvis on pelvis."""
+    return np.linalg.norm(best_heading_turned(truth_rel, cand_rel) - truth_rel[None], axis=-1).mean(axis=1)
 
 
 def coverage_floor(db, truth: np.ndarray, block: int = 20000, per_frame: bool = False):

@@ -51,7 +51,7 @@ def floor_poses(db, truth: np.ndarray, block: int = 50000) -> np.ndarray:
     """(F, 15, 3) per frame the database pose nearest the truth pose (pelvis-relative, after the turn about the
     vertical that fits it best), turned by that angle and put on the truth's pelvis: the coverage floor's poses."""
     from addon.core.skeleton import FIT_SKELETON
-    from bench.devset import _best_heading_errors
+    from bench.devset import _best_heading_errors, best_heading_turned
 
     poses = FIT_SKELETON.forward(db.angle_poses())
     relative = poses - poses[:, :1]
@@ -60,12 +60,8 @@ def floor_poses(db, truth: np.ndarray, block: int = 50000) -> np.ndarray:
         target = pose - pose[0]
         errors = np.concatenate([_best_heading_errors(target, relative[i:i + block])
                                  for i in range(0, len(relative), block)])
-        nearest = relative[int(np.argmin(errors))]
-        a, b = nearest[:, :2], target[:, :2]
-        angle = np.arctan2((a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]).sum(), (a * b).sum())
-        c, s = np.cos(angle), np.sin(angle)
-        out[t] = np.stack([c * nearest[:, 0] - s * nearest[:, 1], s * nearest[:, 0] + c * nearest[:, 1],
-                           nearest[:, 2]], axis=-1) + pose[0]
+        nearest = int(np.argmin(errors))
+        out[t] = best_heading_turned(target, relative[nearest:nearest + 1])[0] + pose[0]
     return out
 
 
