@@ -195,11 +195,12 @@ def _distances(a, b, stage: str) -> dict:
 
 def _mpjpe(result, truth, stage: str) -> dict:
     """{player: pelvis-relative MPJPE (mm)} of a result's stage against the truth."""
+    from bench.devset import pelvis_relative_distances
+
     out = {}
     for pid, (frames, positions) in _stage(result, stage).items():
         gt = np.stack([truth.players[pid].at(int(f)) for f in frames])
-        rel = (positions - positions[:, :1]) - (gt - gt[:, :1])
-        out[pid] = float(np.linalg.norm(rel, axis=-1).mean() * 1e3)
+        out[pid] = float(pelvis_relative_distances(positions, gt).mean() * 1e3)
     return out
 
 
@@ -278,8 +279,10 @@ def paired(single, joints, truth, starts) -> dict:
     that the difference is read against its spread over players rather than as one mean against another."""
     from scipy import stats
 
+    from bench.devset import pelvis_relative_distances
+
     def mpjpe(positions, gt):
-        return np.linalg.norm((positions - positions[:, :1]) - (gt - gt[:, :1]), axis=-1).mean(axis=1) * 1e3
+        return pelvis_relative_distances(positions, gt).mean(axis=1) * 1e3
 
     sa, sb = _stage(single, "final"), _stage(joints, "final")
     players, windows = {}, []

@@ -162,6 +162,8 @@ def _final(by_stage):
 
 def fit_distance(a, b) -> tuple[float, float]:
     """Mean joint distance in mm between two fits of one player (pelvis-relative, world) over their common frames."""
+    from bench.devset import pelvis_relative_distances
+
     a_frames, b_frames = np.asarray(a.frames), np.asarray(b.frames)
     common = np.intersect1d(a_frames, b_frames)
     if not len(common):
@@ -169,7 +171,7 @@ def fit_distance(a, b) -> tuple[float, float]:
     pa = np.asarray(a.positions)[np.searchsorted(a_frames, common)]
     pb = np.asarray(b.positions)[np.searchsorted(b_frames, common)]
     world = np.linalg.norm(pa - pb, axis=-1).mean() * 1000
-    relative = np.linalg.norm((pa - pa[:, :1]) - (pb - pb[:, :1]), axis=-1).mean() * 1000
+    relative = pelvis_relative_distances(pa, pb).mean() * 1000
     return float(relative), float(world)
 
 

@@ -48,6 +48,12 @@ def naive_reference(capture: Path) -> dict | None:
     return None
 
 
+def pelvis_relative_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(F, 15) distances (m) of every joint of poses a from b (F, 15, 3), each pose relative to its own pelvis: what
+    the pelvis-relative MPJPE averages (the pelvis counting 0)."""
+    return np.linalg.norm((a - a[:, :1]) - (b - b[:, :1]), axis=-1)
+
+
 def best_heading_turned(truth_rel: np.ndarray, cand_rel: np.ndarray) -> np.ndarray:
     """Candidates (N, 15, 3), pelvis-relative, each turned about the vertical axis by the angle that fits it best to
     one truth pose (15, 3) (closed form)."""
@@ -102,7 +108,7 @@ def frame_errors_mm(gt, fitted: dict, ids) -> np.ndarray:
             has = frames[at] == np.asarray(track.frames)
             truth = np.asarray(track.positions)[has]
             mine = positions[at[has]]
-            errors[has] = np.linalg.norm((mine - mine[:, :1]) - (truth - truth[:, :1]), axis=-1).mean(axis=1) * 1000
+            errors[has] = pelvis_relative_distances(mine, truth).mean(axis=1) * 1000
         out.append(errors)
     return np.concatenate(out) if out else np.zeros(0)
 

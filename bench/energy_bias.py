@@ -67,7 +67,9 @@ def floor_poses(db, truth: np.ndarray, block: int = 50000) -> np.ndarray:
 
 def relative_mm(a: np.ndarray, b: np.ndarray) -> float:
     """Pelvis-relative MPJPE (mm) of poses a against b (F, 15, 3), frame for frame."""
-    return float(np.linalg.norm((a - a[:, :1]) - (b - b[:, :1]), axis=-1).mean() * 1000)
+    from bench.devset import pelvis_relative_distances
+
+    return float(pelvis_relative_distances(a, b).mean() * 1000)
 
 
 def start_distances(capture, player: str, result: dict, truth_file, db, settings, blends) -> dict:
