@@ -14,6 +14,9 @@ the same views and settings. Where that run ends is the minimum of eq. 4 nearest
 Per capture the report gives both, eq. 4 per frame of the fit, of the truth and of the run from the truth, and which
 weighted terms of eq. 4 the run from the truth lowered most on its way from the truth (what pulls the minimum away).
 
+``--breakdown`` says where the final error lies (torso, arms, legs; heading and left-right labelling taken out)
+and what a perfect estimate of the bone lengths would take off it (the optimisation again with the truth's).
+
 ``--starts`` also asks how near a start must be, and whether the database holds one near enough: the optimisation
 runs again from the consistency stage's poses moved the share ``a`` of the way to the truth (``--blends``, joint
 positions), and from the floor poses, in every frame the database pose nearest the truth (best heading, pelvis on the
@@ -98,6 +101,49 @@ def start_distances(capture, player: str, result: dict, truth_file, db, settings
     return out
 
 
+JOINT_GROUPS = {"torso": ("thorax", "head", "l_shoulder", "r_shoulder", "l_hip", "r_hip"),
+                "arms": ("l_elbow", "l_wrist", "r_elbow", "r_wrist"),
+                "legs": ("l_knee", "l_ankle", "r_knee", "r_ankle")}
+
+
+def breakdown(capture, player: str, result: dict, truth_file, db, settings) -> dict:
+    """Where the final fit's pelvis-relative error lies, and what the truth's bone lengths would take off it.
+
+    Per group of joints (torso: thorax, head, shoulders, hips; arms: elbows, wrists; legs: knees, ankles) the mean
+    error (mm; the pelvis, 0 by construction, is in none: 6 torso + 4 arm + 4 leg errors over 15 give the MPJPE); the MPJPE with each frame turned to its best heading,
+    and with its best limb labelling too (what heading and left-right errors cost); the fit's bone lengths over the
+    truth's (their sum); and the optimisation again from the same start, shifts and errors as shipped with the bone
+    lengths fixed at the truth's (a perfect length estimate: "truth lengths")."""
+    from addon.core.estimate.pipeline import chosen_errors, chosen_shifts, run_optimise
+    from addon.core.skeleton import FIT_JOINTS, FIT_SKELETON
+    from bench.devset import _best_heading_errors, pelvis_relative_distances
+
+    init, final = result["initial"], result["optimise"]
+    start = result.get("consistency", init)
+    track = truth_file.players[player]
+    tf = np.asarray(track.frames)
+    keep = np.isin(final.frames, tf)
+    truth = np.asarray(track.positions)[np.searchsorted(tf, final.frames[keep])]
+    fit = final.positions[keep]
+    per_joint = pelvis_relative_distances(fit, truth).mean(axis=0) * 1000  # (15,)
+    groups = {name: float(np.mean([per_joint[FIT_JOINTS.index(j)] for j in joints]))
+              for name, joints in JOINT_GROUPS.items()}
+    rel_t, rel_f = truth - truth[:, :1], fit - fit[:, :1]
+    heading_free = np.array([_best_heading_errors(g, q[None])[0] for g, q in zip(rel_t, rel_f)])
+    labelled = np.array([min(_best_heading_errors(g, FIT_SKELETON.swap_limbs(q, arms=a, legs=b)[None])[0]
+                             for a in (False, True) for b in (False, True)) for g, q in zip(rel_t, rel_f)])
+    lengths = FIT_SKELETON.segment_lengths(np.asarray(track.positions)).mean(axis=0)
+    fixed = run_optimise(capture, db, int(player), init, start.positions, settings, lengths=lengths,
+                         shifts=chosen_shifts(init, start), errors=chosen_errors(init, start))
+    keep_fixed = np.isin(fixed.frames, tf)
+    truth_fixed = np.asarray(track.positions)[np.searchsorted(tf, fixed.frames[keep_fixed])]
+    return {"per_joint_mm": [round(float(v), 1) for v in per_joint], "groups_mm": groups,
+            "heading_free_mm": float(heading_free.mean() * 1000), "labelled_mm": float(labelled.mean() * 1000),
+            "length_ratio": float(FIT_SKELETON.segment_lengths(fit).mean(axis=0)[1:].sum() / lengths[1:].sum()),
+            "truth_lengths_mm": relative_mm(fixed.positions[keep_fixed], truth_fixed),
+            "truth_lengths_energy": fixed.energy_after}
+
+
 def player_bias(capture, player: str, result: dict, truth_file, db, settings) -> dict:
     """The fit, the truth and the optimisation from the truth of one player, on the fit's views and shifts."""
     from addon.core.estimate.optimise import optimise, prepare_views, sequence_energy
@@ -141,6 +187,35 @@ def report(rows: list, command: str, seconds: float) -> str:
         lines.append(f"| {r['capture']} | {r['cameras']} | {r['final_rr_mm']:.1f} | {r['from_truth_rr_mm']:.1f} | "
                      f"{r['final_rr_mm'] - r['from_truth_rr_mm']:.1f} | {r['energy_fit']:.4f} / "
                      f"{r['energy_truth']:.4f} / {r['energy_from_truth']:.4f} | {pulls} |")
+    if rows and "breakdown" in rows[0]:
+        lines += ["", "## Where the error lies, and what the truth's bone lengths would take off", "",
+                  "Final pelvis-relative error per group of joints (mean over its joints, mm); the MPJPE with every "
+                  "frame at its best heading, and with its best limb labelling too; the fit's bone lengths over the "
+                  "truth's (sum); the optimisation again as shipped (same start, shifts, errors) with the bone "
+                  "lengths fixed at the truth's.", "",
+                  "| capture | final mm | torso / arms / legs mm | heading free mm | + labelling mm | lengths fit / "
+                  "truth | truth lengths mm |", "|---|---:|---|---:|---:|---:|---:|"]
+        for r in rows:
+            b = r["breakdown"]
+            g = b["groups_mm"]
+            lines.append(f"| {r['capture']} | {r['final_rr_mm']:.1f} | {g['torso']:.0f} / {g['arms']:.0f} / "
+                         f"{g['legs']:.0f} | {b['heading_free_mm']:.1f} | {b['labelled_mm']:.1f} | "
+                         f"{b['length_ratio']:.3f} | {b['truth_lengths_mm']:.1f} |")
+        mean = {k: np.mean([r["breakdown"][k] for r in rows])
+                for k in ("heading_free_mm", "labelled_mm", "length_ratio", "truth_lengths_mm")}
+        groups = {k: np.mean([r["breakdown"]["groups_mm"][k] for r in rows]) for k in JOINT_GROUPS}
+        lines += ["", f"Means: final {np.mean([r['final_rr_mm'] for r in rows]):.1f} mm; torso "
+                  f"{groups['torso']:.1f}, arms {groups['arms']:.1f}, legs {groups['legs']:.1f}; heading free "
+                  f"{mean['heading_free_mm']:.1f}, with the best labelling {mean['labelled_mm']:.1f}; lengths "
+                  f"{mean['length_ratio']:.3f} of the truth's; with the truth's lengths {mean['truth_lengths_mm']:.1f} "
+                  f"(nearer the truth on {sum(r['breakdown']['truth_lengths_mm'] < r['final_rr_mm'] for r in rows)} "
+                  f"of {len(rows)})."]
+        bodies = [r for r in rows if len(r.get("body", {})) == 3]
+        if len(bodies) >= 3:
+            ratio = np.array([r["breakdown"]["length_ratio"] for r in bodies])
+            lines += ["", "Correlation of the fit's lengths over the truth's with the body's " + ", ".join(
+                f"{k} {np.corrcoef(ratio, [r['body'][k] for r in bodies])[0, 1]:.2f}"
+                for k in ("scale", "width", "inflate_m")) + f" ({len(bodies)} captures)."]
     starts = [name for name in (rows[0].get("starts") or {})] if rows else []
     if starts:
         lines += ["", "## How near a start must be", "",
@@ -184,6 +259,9 @@ def main(argv=None) -> int:
                              "database's floor poses (how near a start must be)")
     parser.add_argument("--blends", default="0.75,0.5,0.25", help="with --starts: the shares of the way to the truth")
     parser.add_argument("--captures", default="", help="only these captures of the suite (comma-separated names)")
+    parser.add_argument("--breakdown", action="store_true",
+                        help="also the error per group of joints, heading and labelling free, and the optimisation "
+                             "with the truth's bone lengths")
     args = parser.parse_args(argv)
     changes = {}
     for text in args.set:
@@ -216,13 +294,18 @@ def main(argv=None) -> int:
                     row["energy_final"] = result["optimise"].energy_after
                     row["starts"] = start_distances(capture, player, result, truth, db, settings,
                                                     [float(a) for a in args.blends.split(",") if a])
+                if args.breakdown:
+                    row["breakdown"] = breakdown(capture, player, result, truth, db, settings)
+                    # the generator's body (gt.json "bodies"): what the lengths' error follows
+                    body = json.loads((path / "gt.json").read_text()).get("bodies", {}).get(player) or {}
+                    row["body"] = {k: body[k] for k in ("scale", "width", "inflate_m") if k in body}
                 rows.append(row)
                 print(f"{entry[0]}: final {row['final_rr_mm']:.1f} mm, from the truth {row['from_truth_rr_mm']:.1f}",
                       file=sys.stderr, flush=True)
         del db, matcher
     command = "python -m bench.energy_bias" + "".join(f" --set {t}" for t in args.set) + (
         " --starts" + (f" --blends {args.blends}" if args.blends != "0.75,0.5,0.25" else "") if args.starts else "") + (
-        f" --captures {args.captures}" if args.captures else "") + (
+        f" --captures {args.captures}" if args.captures else "") + (" --breakdown" if args.breakdown else "") + (
         f" --subjects {args.subjects}" if args.subjects != ",".join(heldout.DEFAULT_SUBJECTS) else "")
     text = report(rows, command, time.perf_counter() - started)
     atomic.write_text(args.out, text)
