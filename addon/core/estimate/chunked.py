@@ -38,9 +38,16 @@ or parts without that text, is merged from the parts' arrays as before, to the s
 single-process run's format (``spacetime-joints/1``, the same extra keys per stage: the final stage's measured
 girth ``body_width`` included), and names the frames a failed task left out (``missing``) with the reason. Nothing here imports Dask: :func:`run_chunked` takes any executor-like ``submit``,
 and :mod:`addon.cli` makes a ``dask.distributed`` client only when ``--scheduler`` is given.
+
+:func:`run_chunked` plans the whole graph before it submits a task, so that each goes with its Dask ``priority``:
+its upward rank (:func:`upward_ranks`: its estimated seconds and the longest chain of estimated seconds after it),
+the longest chains first. On a match the lengths windows' initial windows and blocks then go first and the
+optimisation starts at some 155 s where it waited for every initial window (240 s): 13.4 against 14.8 minutes on
+512 cores, simulated on run_chunked's own graph (bench.bench_chunked).
 """
 from __future__ import annotations
 
+import bisect
 import hashlib
 import io
 import json
@@ -738,13 +745,75 @@ def sequence_blocks(frame_start: int, frame_end: int, sequence_frames: int, init
     return [(s, min(s + size - 1, frame_end)) for s in range(frame_start, frame_end + 1, size)]
 
 
+# -- the tasks' order: the critical path first ----------------------------------------------------------------------- #
+# Dask runs, among the ready tasks, those of higher ``priority`` first (earlier submissions first among equals).
+# run_chunked gives each task its upward rank (:func:`upward_ranks`: its estimated seconds plus the longest chain of
+# estimated seconds after it to the end of the graph), so that the longest chains start first: a match's 270
+# initial windows that the lengths windows' sequence blocks read (every one of a player's optimise windows waits for
+# all his lengths windows) before the 1,080 others (in submission order every initial window goes first).
+# The estimates, in seconds per frame a task reads, are the rates bench.bench_chunked measured on one worker (the
+# held-out database; the sequence's from a match-sized block: 23.8 s for 5,400 frames read). Only their ratios
+# matter: a priority orders the tasks and nothing waits for it to be right.
+ESTIMATED_S_PER_FRAME = {"initial": 0.0186,  # per player-frame: every player of the window, eq. 1's halo read
+                         "sequence": 0.0044, "lengths": 0.088, "optimise": 0.087,
+                         "optimise_warm": 0.050}  # a window the lengths pass fitted starts from that fit
+
+
+def _estimate(kind: str, frames: int, players: int = 1, warm: bool = False) -> float:
+    """A task's estimated seconds (:data:`ESTIMATED_S_PER_FRAME`) for the ``frames`` it reads."""
+    return ESTIMATED_S_PER_FRAME["optimise_warm" if warm else kind] * max(frames, 0) * players
+
+
+def upward_ranks(seconds, deps) -> list[float]:
+    """Each task's upward rank: its ``seconds`` plus the longest chain of seconds after it (the tasks that wait for
+    it, those that wait for them...) to the end of the graph. ``deps[i]``: the indices of the tasks task ``i``
+    waits for, each submitted before it (as run_chunked submits them)."""
+    n = len(seconds)
+    after, rank = [0.0] * n, [0.0] * n
+    for i in range(n - 1, -1, -1):  # a task's followers come after it: theirs are done when it is reached
+        rank[i] = float(seconds[i]) + after[i]
+        for j in deps[i]:
+            if not 0 <= j < i:
+                raise ValueError(f"task {i} waits for task {j}, not one submitted before it")
+            after[j] = max(after[j], rank[i])
+    return rank
+
+
+def _takes_priority(client) -> bool:
+    """Whether ``client.submit`` takes a ``priority`` (Dask's Client does; an executor-like client may not)."""
+    import inspect
+
+    try:
+        return "priority" in inspect.signature(client.submit).parameters
+    except (AttributeError, TypeError, ValueError):
+        return False
+
+
+def _submit(client, plan: list) -> list:
+    """The futures of run_chunked's ``plan`` ([(function, arguments, the indices of the tasks it waits for or None,
+    key, estimated seconds)]) submitted in its order, each with its upward rank (milliseconds, an integer) for its
+    ``priority`` when the client's submit takes one: a client without gets the same tasks in the same order."""
+    ranks = upward_ranks([t[4] for t in plan], [t[2] or [] for t in plan])
+    prioritise = _takes_priority(client)
+    futures = []
+    for (function, args, deps, key, _seconds), rank in zip(plan, ranks):
+        options = {"priority": int(round(rank * 1000))} if prioritise else {}
+        if deps is None:
+            futures.append(client.submit(function, *args, pure=False, key=key, **options))
+        else:
+            futures.append(client.submit(_after(function), [futures[d] for d in deps], *args, pure=False, key=key,
+                                         **options))
+    return futures
+
+
 def run_chunked(capture_path: Path, out: Path, database: Path, client, settings: EstimateSettings | None = None,
                 chunk_frames: int = DEFAULT_CHUNK_FRAMES, overlap: int = DEFAULT_OVERLAP, progress=None,
                 lengths_frames: int = DEFAULT_LENGTHS_FRAMES, initial_frames: int = DEFAULT_INITIAL_FRAMES,
                 sequence_frames: int = DEFAULT_SEQUENCE_FRAMES, sequence_overlap: int = DEFAULT_SEQUENCE_OVERLAP,
                 read_back: bool = True) -> dict:
     """Fit the capture's players (``settings.players``; default: all) with every stage in tasks on a Dask client
-    (or anything with ``submit`` and ``gather``).
+    (or anything with ``submit`` and ``gather``; each task goes with its ``priority``, :func:`_submit`, when the
+    client's submit takes one).
 
     Returns a summary (tasks done and skipped, seconds, seconds and frames per kind of task, peak memory per
     worker, missing frames, ``fitted_frames`` per player, and with ``read_back`` the result read back as
@@ -775,77 +844,98 @@ def run_chunked(capture_path: Path, out: Path, database: Path, client, settings:
     sdict, cw, odict = (asdict(settings.initial_settings()), asdict(settings.consistency_weights()),
                         asdict(settings.optimise_settings()))
     halo = settings.window  # generous: the fingerprint covers the masks the halo reads
-    init_parts, init_windows, futures, groups, group_future = {}, {}, [], {}, {}
+    init_parts, init_windows, groups = {}, {}, {}
+    masks = {}  # a window's masks' fingerprint, made once for all the players (a match's 1,350, not 29,700, times)
     for w in plan_windows(capture, ids, initial_frames):  # the initial stage: one task per time window, all players
         frames = range(max(capture.frame_start, w.start - halo), min(capture.frame_end, w.end + halo) + 1)
-        key = _key("initial", asdict(w), sdict, db_print, capture_fingerprint(capture, frames), PART_FORMAT, "views",
+        if (frames.start, frames.stop) not in masks:
+            masks[frames.start, frames.stop] = capture_fingerprint(capture, frames)
+        key = _key("initial", asdict(w), sdict, db_print, masks[frames.start, frames.stop], PART_FORMAT, "views",
                    "prior", TEXT_FORMAT)
         path = str(parts / f"initial-p{w.player}-f{w.start}-{key}.npz")
         init_parts.setdefault(w.player, []).append(path)
         init_windows.setdefault(w.player, []).append((w, path))
         groups.setdefault((w.start, w.end), []).append((w, path))
+    # The whole graph is planned before anything is submitted, so that each task goes with its priority (its
+    # upward rank, :func:`upward_ranks`): plan[i] = (function, arguments, the plan's indices of the tasks it waits
+    # for or None, its key, its estimated seconds).
+    plan = []
+
+    def task(function, args, key, seconds, deps=None) -> int:
+        plan.append((function, args, deps, key, seconds))
+        return len(plan) - 1
+
+    def reads(lo, hi) -> int:
+        return min(capture.frame_end, hi) - max(capture.frame_start, lo) + 1
+
+    group_task = {}
     for (start, end), group in groups.items():
         key = _key("initial-task", [Path(p).name for _w, p in group])
-        group_future[start, end] = client.submit(initial_task, str(capture_path), str(database),
-                                                 [w for w, _p in group], settings, [p for _w, p in group],
-                                                 pure=False, key=f"initial-f{start}-{key}")
-    futures = list(group_future.values())
+        group_task[start, end] = task(initial_task, (str(capture_path), str(database), [w for w, _p in group],
+                                                     settings, [p for _w, p in group]), f"initial-f{start}-{key}",
+                                      _estimate("initial", reads(start - halo, end + halo), len(group)))
+    spans = {pid: ([v.start for v, _p in own], [v.end for v, _p in own]) for pid, own in init_windows.items()}
 
     def near(w, reach: int) -> list[str]:
         """The initial parts a window or block (``start``, ``end``) reads: its own and those its overlap reaches
-        into (never the whole track: a match's track does not fit in a worker)."""
-        return [p for v, p in init_windows[w.player] if v.end >= w.start - reach and v.start <= w.end + reach]
+        into (never the whole track: a match's track does not fit in a worker). The player's windows are in frame
+        order, one after the other."""
+        starts, ends = spans[w.player]
+        lo, hi = bisect.bisect_left(ends, w.start - reach), bisect.bisect_right(starts, w.end + reach)
+        return [p for _v, p in init_windows[w.player][lo:hi]]
 
     blocks = sequence_blocks(capture.frame_start, capture.frame_end, sequence_frames, initial_frames)
-    seq_futures, seq_parts = {}, {}  # per player: [(block, path, future)]
+    seq_tasks, seq_parts = {}, {}  # per player: [(block, path, task)]
     for pid in ids:
         for lo, hi in blocks:
             block = Window(pid, lo, hi)
             reach = sequence_overlap if len(blocks) > 1 else 0
-            reads = near(block, reach)
-            key = _key("sequence", pid, [Path(p).name for p in reads], settings.evidence, cw,
+            read = near(block, reach)
+            key = _key("sequence", pid, [Path(p).name for p in read], settings.evidence, cw,
                        None if len(blocks) == 1 else [lo, hi, reach], TEXT_FORMAT)
             path = str(parts / f"sequence-p{pid}-f{lo}-{key}.npz")
-            deps = [f for (s, e), f in group_future.items() if e >= lo - reach and s <= hi + reach]
-            fut = client.submit(_after(sequence_task), deps, str(capture_path), str(database), pid, reads, settings,
-                                path, None if len(blocks) == 1 else (lo, hi), reach, pure=False, key=f"sequence-{key}")
+            deps = [t for (s, e), t in group_task.items() if e >= lo - reach and s <= hi + reach]
+            index = task(sequence_task, (str(capture_path), str(database), pid, read, settings, path,
+                                         None if len(blocks) == 1 else (lo, hi), reach), f"sequence-{key}",
+                         _estimate("sequence", reads(lo - reach, hi + reach)), deps)
             seq_parts.setdefault(pid, []).append(path)
-            seq_futures.setdefault(pid, []).append((block, path, fut))
+            seq_tasks.setdefault(pid, []).append((block, path, index))
 
     def seq_near(w: Window, reach: int):
-        """(paths, futures) of the sequence blocks a window reads."""
-        hit = [(p, f) for b, p, f in seq_futures[w.player] if b.end >= w.start - reach and b.start <= w.end + reach]
-        return [p for p, _f in hit], [f for _p, f in hit]
+        """(paths, tasks) of the sequence blocks a window reads."""
+        hit = [(p, t) for b, p, t in seq_tasks[w.player] if b.end >= w.start - reach and b.start <= w.end + reach]
+        return [p for p, _t in hit], [t for _p, t in hit]
 
-    lengths_futures, lengths_parts = {}, {}
+    lengths_tasks, lengths_parts, lengths_fitted = {}, {}, set()
     for pid in ids:  # the lengths pass: a few windows per player refine the bone lengths
         own = [w for w in windows if w.player == pid]
         for w in lengths_windows(own, lengths_frames):
-            sp, sf = seq_near(w, 0)
+            sp, st = seq_near(w, 0)
             key = _key("lengths", asdict(w), [Path(p).name for p in sp], odict)
             path = str(parts / f"lengths-p{pid}-f{w.start}-{key}.npz")
             lengths_parts.setdefault(pid, []).append(path)
-            lengths_futures.setdefault(pid, []).append(
-                client.submit(_after(optimise_task), sf, str(capture_path), str(database), w, 0,
-                              near(w, 0), sp, settings, path, None, "lengths", pure=False,
-                              key=f"lengths-{key}"))
-    opt_futures, opt_parts = [], {}
+            lengths_fitted.add(w)
+            lengths_tasks.setdefault(pid, []).append(
+                task(optimise_task, (str(capture_path), str(database), w, 0, near(w, 0), sp, settings, path, None,
+                                     "lengths"), f"lengths-{key}", _estimate("lengths", reads(w.start, w.end)), st))
+    opt_parts = {}
+    per_player = {pid: sum(v.player == pid for v in windows) for pid in ids}
     for w in windows:  # eq. 4 in every window: one skeleton per player, windows overlapping
-        alone = sum(v.player == w.player for v in windows) == 1
+        alone = per_player[w.player] == 1
         fixed = None if alone else lengths_parts.get(w.player, [])
-        sp, sf = seq_near(w, overlap)
+        sp, st = seq_near(w, overlap)
         if fixed == []:  # the track's robust lengths: every block of his sequence
-            sp, sf = seq_parts[w.player], [f for _b, _p, f in seq_futures[w.player]]
+            sp, st = seq_parts[w.player], [t for _b, _p, t in seq_tasks[w.player]]
         key = _key("optimise", asdict(w), overlap, [Path(p).name for p in sp], odict,
                    "alone" if alone else [Path(p).name for p in fixed], "width")
         path = str(parts / f"optimise-p{w.player}-f{w.start}-{key}.npz")
         opt_parts.setdefault(w.player, []).append((w, path))
-        deps = (lengths_futures.get(w.player) or []) + sf
-        opt_futures.append(client.submit(_after(optimise_task), deps, str(capture_path), str(database), w, overlap,
-                                         near(w, overlap), sp, settings, path, fixed, "optimise",
-                                         pure=False, key=f"optimise-{key}"))
-    everything = (futures + [f for fs in seq_futures.values() for _b, _p, f in fs]
-                  + [f for fs in lengths_futures.values() for f in fs] + opt_futures)
+        deps = (lengths_tasks.get(w.player) or []) + st
+        task(optimise_task, (str(capture_path), str(database), w, overlap, near(w, overlap), sp, settings, path,
+                             fixed, "optimise"), f"optimise-{key}",
+             _estimate("optimise", reads(w.start - overlap, w.end + overlap), warm=bool(fixed) and w in lengths_fitted),
+             deps)
+    everything = _submit(client, plan)
     summaries = _wait(client, everything, progress)
     merging = time.perf_counter()
     errors = [s["error"] for s in summaries if s and s.get("error")] + [e for s in summaries if s for e in s.get("errors", [])]
