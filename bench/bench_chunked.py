@@ -2,6 +2,7 @@
 
     flock /tmp/cpu.lock .venv/bin/python -m bench.bench_chunked [--database DB] [--players 4] [--frames 300]
         [--chunk-frames 100] [--overlap 10] [--lengths-frames 100] [--initial-frames 100] [--out bench/out/chunked]
+    flock /tmp/cpu.lock .venv/bin/python -m bench.bench_chunked --from-report DIR [--out OUT] [--no-copy]
 
 Generates (once, cached under OUT) a capture of N players over F frames with the add-on's synthesiser, then fits it
 three times, each in freshly started single-threaded worker processes of a LocalCluster (imports warm, Dask's
@@ -15,8 +16,14 @@ process's), the seconds of each kind of task per player-frame, how far each stag
 (mean joint distance per frame, at and away from the window seams) and from the truth (pelvis-relative MPJPE), the
 peak memory of every worker (ru_maxrss, the database's memory-mapped pages it touched included, and the private
 share of it), and the wall time of a 90-minute, 22-player match at 25 fps on 64 and 512 cores projected from the
-measured rates and overheads with the run_chunked defaults' window plan (see :func:`project`). Writes OUT/report.md
-and OUT/report.json (bench/out/chunked.md is a copy of the report).
+measured rates and overheads with the run_chunked defaults' window plan, twice: with stages in barrier waves
+(:func:`project`, the wave model) and on the task graph run_chunked submits for the match, recorded from
+run_chunked itself and run on a list scheduler (:func:`simulated_projection`), the simulator checked against the
+bench's own 1- and 2-worker runs (:func:`simulation_check`). Writes OUT/report.md and OUT/report.json
+(bench/out/chunked.md is a copy of the report).
+
+``--from-report DIR`` measures nothing: it recomputes both projections from DIR/report.json (and the simulator's
+check from the parts of its runs under DIR) into OUT, DIR/report.md with its projection replaced.
 
 ``--module`` measures another version of chunked.py (a module name importable by the workers too, e.g. the
 version before a change, on PYTHONPATH) against the same baseline.
@@ -411,6 +418,504 @@ def project(rates: dict, settings: dict, cores: int) -> dict:
     return {k: round(v, 2) if isinstance(v, float) else v for k, v in out.items()}
 
 
+# -- the projection on run_chunked's own task graph ----------------------------------------------------------------- #
+# The wave model above charges every stage whole waves one after the other; Dask runs any ready task on a free worker
+# (the highest priority first, run_chunked's upward ranks; earlier submissions first among equals), so that the
+# stages of different players overlap. These simulate that: the graph is the one run_chunked itself submits
+# (recorded from it with a client that runs nothing), each task lasts what the wave model gives one of its kind (or
+# what the bench's own run recorded in its part), on a list scheduler.
+class _Planned(Exception):
+    """Raised where run_chunked would wait for its tasks: the graph is recorded, nothing runs."""
+
+
+class _Recorded:
+    """A future of :class:`_Recorder`: its task's index in submission order."""
+
+    def __init__(self, index: int, key):
+        self.index, self.key = index, key
+
+
+class _Recorder:
+    """A client for run_chunked that runs nothing: each task it submits is kept, in submission order, with its
+    function, its arguments bound to their names, the tasks it depends on (run_chunked passes those as the first
+    argument of a task wrapped in ``chunked._after``) and its Dask ``priority`` (0 when none is given, as Dask's)."""
+
+    def __init__(self):
+        self.tasks = []
+        self.first = None  # perf_counter() at the first submission
+
+    def submit(self, function, *args, key=None, priority=0, **_options):
+        import inspect
+
+        if self.first is None:
+            self.first = time.perf_counter()
+        deps = []
+        if hasattr(function, "function") and args and isinstance(args[0], list) and all(
+                isinstance(d, _Recorded) for d in args[0]):
+            function, deps, args = function.function, args[0], args[1:]
+        call = dict(inspect.signature(function).bind(*args).arguments)
+        self.tasks.append({"function": function.__name__, "call": call, "deps": sorted({d.index for d in deps}),
+                           "key": key, "priority": priority})
+        return _Recorded(len(self.tasks) - 1, key)
+
+
+def record_graph(module: str, capture_path, database, fingerprints: bool = True, timing: dict | None = None,
+                 **kwargs) -> list[dict]:
+    """The tasks run_chunked submits for the capture at ``capture_path`` with ``kwargs``, in submission order
+    ([{function, call, deps, key, priority}]): run_chunked itself with a :class:`_Recorder` for its client,
+    stopped where it would wait for them, so its own plan, dependency rules and priorities, not a copy of them
+    (``_wait`` is swapped for the call, and with ``fingerprints`` False ``capture_fingerprint`` too: the masks are
+    then not looked at, and a task's key differs from a real run's; a match's 1,350 initial windows stat 1,350 x
+    104 frames x its cameras' mask files).
+    Nothing is written but the parts' folder in a temporary directory. ``timing`` (a dict) gets the seconds
+    run_chunked took to its first submission (``first_task_s``: nothing runs before) and to its last
+    (``all_tasks_s``), with this client's nearly free submissions."""
+    import tempfile
+
+    mod = importlib.import_module(module)
+    saved = mod._wait, mod.capture_fingerprint
+
+    def stop(_client, _futures, _progress):
+        raise _Planned
+
+    recorder = _Recorder()
+    known = mod.run_chunked.__code__.co_varnames
+    kwargs = {k: v for k, v in kwargs.items() if k in known and v is not None}
+    if "read_back" in known:
+        kwargs["read_back"] = False
+    mod._wait = stop
+    if not fingerprints:
+        mod.capture_fingerprint = lambda _capture, _frames: "not fingerprinted"
+    try:
+        with tempfile.TemporaryDirectory(prefix="bench-chunked-plan-") as tmp:
+            started = time.perf_counter()
+            try:
+                mod.run_chunked(Path(capture_path), Path(tmp) / "result.json", Path(database), recorder, **kwargs)
+            except _Planned:
+                if timing is not None:
+                    timing.update(first_task_s=(recorder.first or started) - started,
+                                  all_tasks_s=time.perf_counter() - started)
+            else:
+                raise RuntimeError(f"{module}.run_chunked did not wait for its tasks through _wait")
+    finally:
+        mod._wait, mod.capture_fingerprint = saved
+    return recorder.tasks
+
+
+def graph_of(recorded: list[dict], frame_start: int, frame_end: int, halo: int) -> list[dict]:
+    """Each recorded task as the simulation sees it: its kind (initial, sequence, lengths, optimise), players, the
+    frames it reports and reads (``read``: first and last, its halo, reach or overlap included, within the track),
+    its parts' file names, its dependencies, its Dask priority as run_chunked gave it (``priority``), and for an
+    optimise window ``warm``: it starts from the lengths pass's fit of it (chunked.optimise_task: a window the
+    lengths pass fitted, its lengths fixed to that pass's)."""
+    def clip(lo, hi):
+        return max(frame_start, lo), min(frame_end, hi)
+
+    fitted = {(t["call"]["window"].player, t["call"]["window"].start, t["call"]["window"].end)
+              for t in recorded if t["function"] == "optimise_task" and t["call"].get("kind") == "lengths"}
+    out = []
+    for t in recorded:
+        c = t["call"]
+        task = {"deps": list(t["deps"]), "key": t["key"], "block": None, "warm": False,
+                "priority": t.get("priority") or 0}
+        if t["function"] == "initial_task":
+            w = c["windows"][0]
+            task.update(kind="initial", players=len(c["windows"]), start=w.start, end=w.end,
+                        read=clip(w.start - halo, w.end + halo), parts=[Path(p).name for p in c["parts"]])
+        elif t["function"] == "sequence_task":
+            block, reach = c.get("block"), c.get("overlap", 0)
+            lo, hi = block if block is not None else (frame_start, frame_end)
+            task.update(kind="sequence", players=1, start=lo, end=hi, read=clip(lo - reach, hi + reach),
+                        parts=[Path(c["part"]).name], block=block)
+        elif t["function"] == "optimise_task":
+            w, kind = c["window"], c.get("kind", "optimise")
+            task.update(kind=kind, players=1, start=w.start, end=w.end,
+                        read=clip(w.start - c["overlap"], w.end + c["overlap"]), parts=[Path(c["part"]).name],
+                        warm=kind == "optimise" and bool(c.get("lengths_parts"))
+                        and (w.player, w.start, w.end) in fitted)
+        else:
+            raise ValueError(f"run_chunked submitted an unknown task {t['function']}")
+        out.append(task)
+    return out
+
+
+def task_seconds(task: dict, rates: dict, match: bool = False) -> float:
+    """A task's seconds from the measured rates per frame read (:func:`project`'s, per task: an initial task
+    ``initial`` x its players x its frames with the halo, a lengths window ``lengths`` x its frames, an optimise
+    window ``optimise`` or ``optimise_warm`` x its frames with the overlap; the first and last window of a track
+    read one halo or overlap fewer). A sequence task: ``sequence`` x its frames, or with ``match`` (a match's
+    tracks) a block as long as the longest measured (``sequence_block_s``) and a whole track
+    ``sequence_match_s``, as :func:`project` takes them."""
+    frames = task["read"][1] - task["read"][0] + 1
+    kind = task["kind"]
+    if kind == "initial":
+        return rates["initial"] * task["players"] * frames
+    if kind == "sequence":
+        if match and task["block"] is not None and rates.get("sequence_block_s"):
+            return rates["sequence_block_s"]
+        if match and task["block"] is None and rates.get("sequence_match_s"):
+            return rates["sequence_match_s"]
+        return rates["sequence"] * frames
+    if kind == "lengths":
+        return rates["lengths"] * frames
+    return rates["optimise_warm" if task["warm"] and rates.get("optimise_warm") else "optimise"] * frames
+
+
+def recorded_seconds(graph: list[dict], parts: Path, module: str) -> list[float] | None:
+    """Each task's seconds as a run recorded them in its parts under ``parts`` (an initial task: the sum of its
+    players' parts, the masks' shared decode included), or None when a part is missing or has no seconds."""
+    mod = importlib.import_module(module)
+    out = []
+    for task in graph:
+        seconds = 0.0
+        for name in task["parts"]:
+            loaded = mod.load_part(Path(parts) / name, fields=())
+            if loaded is None or "seconds" not in loaded[1]:
+                return None
+            seconds += float(loaded[1]["seconds"])
+        out.append(seconds)
+    return out
+
+
+def simulate(seconds: list[float], deps: list[list[int]], cores: int, overhead: float = 0.0, setup: float = 0.0,
+             merge: float = 0.0, order: str = "submission", priorities=None) -> dict:
+    """A discrete-event list schedule of a task graph on ``cores`` single-threaded workers: a task is ready when
+    the tasks it depends on (``deps[i]``: indices of tasks submitted before it) have finished; whenever a worker is
+    free and tasks are ready, the one of highest ``priorities`` (all equal when None), then the one submitted first,
+    starts on it (Dask's order: higher priority first, earlier submissions first among equals; no barrier between
+    stages, no worker idle while a task is ready). The scheduler hands out one task at a time at ``overhead``
+    seconds each (its round trip, serialised: a task starts once the scheduler is done with it and with those
+    handed out before); a worker's first task pays its ``setup`` first; ``merge`` seconds at the client after the
+    last task. ``order`` "ready": the task that became ready first goes first instead (ties by submission), as
+    a Dask worker runs tasks of equal priority (Dask gives tasks submitted within 100 ms of one another, its
+    ``fifo_timeout``, one priority). ``priorities``: one number per task, as run_chunked passes them to Dask's
+    submit; the order among equal ones is ``order``'s.
+
+    Returns {"start", "finish": per task; "tasks_s": the last finish; "total_s": with the merge; "busy_core_s": the
+    tasks' and set-ups' seconds; "cores_busy": their share of cores x tasks_s; "critical_path_s": the longest chain
+    of dependencies (its tasks' seconds and round trips); "lower_bound_s": the larger of that and busy_core_s /
+    cores, plus the merge}."""
+    import heapq
+
+    n = len(seconds)
+    if cores < 1:
+        raise ValueError("at least one core")
+    children = [[] for _ in range(n)]
+    waiting = [0] * n
+    for i, ds in enumerate(deps):
+        for j in set(ds):
+            if not 0 <= j < i:
+                raise ValueError(f"task {i} depends on task {j}, not one submitted before it")
+            children[j].append(i)
+            waiting[i] += 1
+    if order not in ("submission", "ready"):
+        raise ValueError(f"order is 'submission' or 'ready', not {order!r}")
+    by_ready = order == "ready"
+    prio = [0.0] * n if priorities is None else [-float(p) for p in priorities]  # a min-heap: highest first
+    if len(prio) != n:
+        raise ValueError(f"{len(prio)} priorities for {n} tasks")
+    ready = [((prio[i], 0.0, i) if by_ready else (prio[i], i)) for i in range(n) if not waiting[i]]
+    heapq.heapify(ready)
+    free = list(range(cores))  # workers' ids, all free at 0
+    started = [False] * cores
+    running = []  # (finish, task, worker)
+    start, finish = [0.0] * n, [0.0] * n
+    now = dispatch = 0.0  # dispatch: when the scheduler is next free
+    done = setups = 0
+    while done < n:
+        while ready and free:
+            i, w = heapq.heappop(ready)[-1], heapq.heappop(free)
+            dispatch = max(dispatch, now) + overhead
+            start[i] = dispatch
+            end = dispatch + seconds[i] + (0.0 if started[w] else setup)
+            setups += not started[w]
+            started[w] = True
+            heapq.heappush(running, (end, i, w))
+        if not running:
+            raise ValueError("the graph has a cycle")
+        now = running[0][0]
+        while running and running[0][0] == now:  # every task that ends now, before the next ones are handed out
+            _end, i, w = heapq.heappop(running)
+            finish[i] = now
+            done += 1
+            heapq.heappush(free, w)
+            for c in children[i]:
+                waiting[c] -= 1
+                if not waiting[c]:
+                    heapq.heappush(ready, (prio[c], now, c) if by_ready else (prio[c], c))
+    path = [0.0] * n
+    for i in range(n):
+        path[i] = max((path[j] for j in deps[i]), default=0.0) + seconds[i] + overhead
+    tasks_s = max(finish, default=0.0)
+    busy = sum(seconds) + setups * setup
+    critical = max(path, default=0.0) + setup
+    return {"start": start, "finish": finish, "tasks_s": tasks_s, "total_s": tasks_s + merge, "merge_s": merge,
+            "busy_core_s": busy, "cores_busy": busy / (cores * tasks_s) if tasks_s else 0.0,
+            "critical_path_s": critical, "lower_bound_s": max(critical, busy / cores) + merge}
+
+
+def _by_kind(graph: list[dict], sim: dict) -> dict:
+    """{kind: {tasks, first start, last finish}} of a simulated graph (optimise_warm counted under optimise)."""
+    out = {}
+    for task, s, f in zip(graph, sim["start"], sim["finish"]):
+        row = out.setdefault(task["kind"], {"tasks": 0, "first_start_s": s, "last_end_s": f})
+        row["tasks"] += 1
+        row["first_start_s"] = round(min(row["first_start_s"], s), 2)
+        row["last_end_s"] = round(max(row["last_end_s"], f), 2)
+    return out
+
+
+def _summary(graph: list[dict], sim: dict) -> dict:
+    out = {k: round(sim[k], 3 if k == "cores_busy" else 2)
+           for k in ("tasks_s", "merge_s", "total_s", "busy_core_s", "cores_busy", "critical_path_s", "lower_bound_s")}
+    out["stages"] = _by_kind(graph, sim)
+    return out
+
+
+def match_capture(root: Path, like: Path | None = None) -> Path:
+    """A capture.json of the match (MATCH_PLAYERS players over MATCH_FRAMES frames at 25 fps, no masks) under
+    ``root``, its cameras those of the capture ``like`` (default: the sample capture of the tests): what
+    run_chunked plans from."""
+    like = Path(like) if like is not None else REPO / "tests" / "data" / "s02_walk_3cam"
+    data = json.loads((like / "capture.json").read_text())
+    data.update(fps=25.0, frame_start=1, frame_end=MATCH_FRAMES,
+                players=[{"id": k, "name": f"player_{k}"} for k in range(1, MATCH_PLAYERS + 1)])
+    root.mkdir(parents=True, exist_ok=True)
+    (root / "capture.json").write_text(json.dumps(data))
+    return root
+
+
+def simulated_projection(rates: dict, plan: dict, module: str, cores_list=(64, 512), like: Path | None = None,
+                         planning: bool = True) -> dict:
+    """The match (:func:`match_capture`) planned by run_chunked with ``plan``'s windows and simulated
+    (:func:`simulate`) on each of ``cores_list``: each task's seconds as :func:`task_seconds` gives them, the round
+    trip per task, one set-up per worker and the merge at their measured rates, the ready task of highest priority
+    first (the priorities run_chunked gave Dask's submit; ties by submission); ``total_without_priorities_s`` in
+    submission order alone (what Dask does without them); ``total_at_measured_efficiency_s`` with every task slowed
+    by the measured 2-worker efficiency (as the wave model's); ``total_in_ready_order_s`` with ties by
+    ``order="ready"``. With the graph's size and its tasks' seconds by kind, and with ``planning`` the client's own
+    time before its first task (run_chunked plans the whole graph, the masks' fingerprints among it, before it
+    submits, for the priorities; on this machine with the match's masks absent: each stat fails at once) measured,
+    and ``total_with_planning_s`` (neither model's total holds it)."""
+    import tempfile
+
+    kwargs = {k: plan.get(k) for k in ("chunk_frames", "overlap", "lengths_frames", "initial_frames",
+                                       "sequence_frames", "sequence_overlap")}
+    with tempfile.TemporaryDirectory(prefix="bench-chunked-match-") as tmp:
+        capture = match_capture(Path(tmp) / "match", like)
+        header = Path(tmp) / "database"
+        header.mkdir()
+        (header / "header.json").write_text(json.dumps({"arrays": {}}))  # its fingerprint is all a plan reads
+        timing = {}
+        recorded = record_graph(module, capture, header, fingerprints=planning, timing=timing, **kwargs)
+    graph = graph_of(recorded, 1, MATCH_FRAMES, plan["halo"])
+    seconds = [task_seconds(t, rates, match=True) for t in graph]
+    deps = [t["deps"] for t in graph]
+    priorities = [t["priority"] for t in graph]
+    eff = rates.get("efficiency") or 1.0
+    kinds = {}
+    for t, s in zip(graph, seconds):
+        name = t["kind"] + ("_warm" if t["warm"] else "")
+        row = kinds.setdefault(name, {"tasks": 0, "seconds_each": set()})
+        row["tasks"] += 1
+        row["seconds_each"].add(round(s, 2))
+    out = {"tasks": len(graph), "dependencies": sum(len(d) for d in deps),
+           "kinds": {k: {"tasks": v["tasks"], "seconds_each": sorted(v["seconds_each"])} for k, v in kinds.items()},
+           "priorities": len(set(priorities)), "cores": {}}
+    if planning:
+        out["planning"] = {k: round(v, 2) for k, v in timing.items()}
+    merge = rates["merge"] * MATCH_PLAYER_FRAMES
+    for cores in cores_list:
+        times = (cores, rates["overhead_s_per_task"], rates["setup_s"], merge)
+        sim = simulate(seconds, deps, *times, priorities=priorities)
+        slow = simulate([s / eff for s in seconds], deps, *times, priorities=priorities)
+        plain = simulate(seconds, deps, *times)
+        row = _summary(graph, sim)
+        row["total_without_priorities_s"] = round(plain["total_s"], 2)
+        row["first_optimise_without_priorities_s"] = _by_kind(graph, plain).get("optimise", {}).get("first_start_s")
+        row["total_at_measured_efficiency_s"] = round(slow["total_s"], 2)
+        row["total_in_ready_order_s"] = round(simulate(seconds, deps, *times, order="ready",
+                                                       priorities=priorities)["total_s"], 2)
+        if planning:
+            row["total_with_planning_s"] = round(sim["total_s"] + timing["first_task_s"], 2)
+        out["cores"][cores] = row
+    return out
+
+
+def simulation_check(report: dict, out: Path, module: str) -> dict:
+    """The simulator against the bench's own runs: their graph recorded from run_chunked on the bench capture
+    (the keys, so the parts' names, are those of the run), simulated on 1 and 2 workers with the seconds each run
+    recorded in its parts (under ``out``/run-W; the set-ups are in its tasks' seconds) and with the rates of the
+    1-worker run (:func:`task_seconds`), against the runs' measured wall seconds (run_chunked's whole call: planning,
+    tasks, merge and result.json read back); the ready task of highest priority (run_chunked's) first, and
+    ``recorded_without_priorities_s`` in submission order alone."""
+    from addon.core.capture.format import Capture
+
+    capture = Capture.open(report["capture"], check=False)
+    recorded = record_graph(module, report["capture"], report["database"], **report["run_chunked"])
+    graph = graph_of(recorded, capture.frame_start, capture.frame_end, report["match_plan"]["halo"])
+    deps = [t["deps"] for t in graph]
+    priorities = [t["priority"] for t in graph]
+    rates = report["rates_s_per_frame"]
+    runs = {int(k): v for k, v in report["runs"].items()}
+    player_frames = runs[1]["player_frames"]
+    result = {"tasks": len(graph), "runs": {}}
+    for workers, run in sorted(runs.items()):
+        row = {"measured_s": run["seconds"]}
+        parts = Path(out) / f"run-{workers}" / "result.json.parts"
+        seconds = recorded_seconds(graph, parts, module) if parts.is_dir() else None
+        if seconds is not None:
+            overhead = run["overhead_ms_per_task"] / 1000.0
+            sim = simulate(seconds, deps, workers, overhead, 0.0, run["merge_seconds"], priorities=priorities)
+            row["recorded"] = _summary(graph, sim)
+            row["recorded_task_s"] = round(sum(seconds), 2)
+            row["recorded_in_ready_order_s"] = round(simulate(seconds, deps, workers, overhead, 0.0,
+                                                              run["merge_seconds"], order="ready",
+                                                              priorities=priorities)["total_s"], 2)
+            row["recorded_without_priorities_s"] = round(simulate(seconds, deps, workers, overhead, 0.0,
+                                                                  run["merge_seconds"])["total_s"], 2)
+        sim = simulate([task_seconds(t, rates) for t in graph], deps, workers, rates["overhead_s_per_task"],
+                       rates["setup_s"], rates["merge"] * player_frames, priorities=priorities)
+        row["rates"] = _summary(graph, sim)
+        result["runs"][workers] = row
+    return result
+
+
+def projection_lines(report: dict) -> list[str]:
+    """The report's projection of the match: the wave model's (:func:`project`) and, when the report has it, the
+    simulated graph's (:func:`simulated_projection`) with the simulator's check against the bench's runs."""
+    p = {int(k): v for k, v in report["projected_match"].items()}
+    plan, rates = report["match_plan"], report["rates_s_per_frame"]
+    lines = [f"Projected wall time of a 90-minute, 22-player match ({MATCH_PLAYER_FRAMES:,} player-frames) with "
+             f"run_chunked's defaults (initial windows of {plan['initial_frames'] or plan['chunk_frames']} frames, "
+             f"{'all players in one task' if plan['initial_frames'] else 'one task per player'}; optimisation "
+             f"windows of {plan['chunk_frames']} frames, overlap {plan['overlap']}, lengths "
+             f"refined on {plan['lengths_frames']} frames per player, eq. 1's halo {plan['halo']}), **wave model**: "
+             f"**{p[64]['total_s'] / 3600:.2f} h on 64 cores, {p[512]['total_s'] / 60:.1f} min on 512 cores** "
+             f"({p[512]['tasks']} tasks); at the 2-worker efficiency measured here ({rates['efficiency']:.2f}, "
+             f"on 2 shared cores) {p[64]['total_at_measured_efficiency_s'] / 3600:.2f} h and "
+             f"{p[512]['total_at_measured_efficiency_s'] / 60:.1f} min.", "",
+             "| cores | set-up s | initial s | sequence s | lengths s | optimise s | scheduling s | merge s | total | "
+             "at measured efficiency |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for cores, q in p.items():
+        lines.append(f"| {cores} | {q['setup_s']} | {q['initial_s']} | {q['sequence_s']} | {q['lengths_s']} | "
+                     f"{q['optimise_s']} | {q['scheduling_s']} | {q['merge_s']} | {q['total_s'] / 60:.1f} min | "
+                     f"{q['total_at_measured_efficiency_s'] / 60:.1f} min |")
+    lines += ["", "Wave model: each stage in ceil(tasks / cores) waves of one task (its rate measured on 1 worker x "
+              "its frames), the stages one after the other; the scheduler's round trip per task, serialised; the "
+              "merge at the client at its measured rate per player-frame; one set-up per worker. "
+              + (f"The sequence stage: {math.ceil(MATCH_FRAMES / plan['sequence_frames'])} blocks per player, each "
+                 f"as long as the longest block measured above ({rates['sequence_block_s']:.1f} s)."
+                 if rates.get("sequence_block_s") and plan.get("sequence_frames") else
+                 "The sequence task is one per player over his whole track (135,000 frames).")]
+    s = report.get("simulated_match")
+    if s and "cores" in s:
+        q = {int(k): v for k, v in s["cores"].items()}
+        kinds = ", ".join(f"{v['tasks']} {k.replace('_', ' ')} of "
+                          f"{'/'.join(format(x, 'g') for x in v['seconds_each'])} s" for k, v in s["kinds"].items())
+        plan_s = s.get("planning")
+        lines += ["", f"**Simulated on the task graph** run_chunked submits for the match (recorded from "
+                  f"run_chunked itself with a client that runs nothing: {s['tasks']} tasks, {s['dependencies']} "
+                  f"dependencies; {kinds}), on a list scheduler: any ready task starts on a free worker, the one of "
+                  f"highest priority first ({s.get('priorities', 1)} distinct priorities: run_chunked's, each task's "
+                  f"estimated seconds and the longest chain of them after it), earlier submissions first among "
+                  f"equals, no barrier between stages; the round trip per task serialised at the "
+                  f"scheduler, one set-up per worker, the merge after the last task, as above: "
+                  f"**{q[64]['total_s'] / 3600:.2f} h on 64 cores, {q[512]['total_s'] / 60:.1f} min on 512 cores** "
+                  f"(wave model {p[64]['total_s'] / 3600:.2f} h and {p[512]['total_s'] / 60:.1f} min"
+                  + (f"; without the priorities, in submission order, {q[64]['total_without_priorities_s'] / 3600:.2f} "
+                     f"h and {q[512]['total_without_priorities_s'] / 60:.1f} min"
+                     if "total_without_priorities_s" in q[512] else "")
+                  + f"); at the measured efficiency {q[64]['total_at_measured_efficiency_s'] / 3600:.2f} h and "
+                  f"{q[512]['total_at_measured_efficiency_s'] / 60:.1f} min. In ready order among equal priorities "
+                  f"(the task ready first goes first) {q[64]['total_in_ready_order_s'] / 3600:.2f} h and "
+                  f"{q[512]['total_in_ready_order_s'] / 60:.1f} min. Lower bound: the longer of the graph's critical "
+                  f"path and its core seconds over the cores, plus the merge."
+                  + (f" Neither model counts the client's planning before its first task (run_chunked plans the "
+                     f"whole graph, the masks' fingerprints of every initial window among it, before it submits, for "
+                     f"the priorities): {plan_s['first_task_s']} s here with the match's masks absent "
+                     f"({plan_s['all_tasks_s']} s to its last submission)." if plan_s else ""), "",
+                  "| cores | wave model | simulated graph | without priorities | first optimise starts s (without) | "
+                  "in ready order | at measured efficiency | with the client's planning | last initial ends s | "
+                  "last sequence ends s | last lengths ends s | last optimise ends s | merge s | cores busy | "
+                  "critical path s | lower bound |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for cores, r in q.items():
+            st = r["stages"]
+            lines.append(f"| {cores} | {p[cores]['total_s'] / 60:.1f} min | {r['total_s'] / 60:.1f} min | "
+                         + (f"{r['total_without_priorities_s'] / 60:.1f} min | " if "total_without_priorities_s" in r
+                            else "- | ")
+                         + f"{st.get('optimise', {}).get('first_start_s', '-')} "
+                         f"({r.get('first_optimise_without_priorities_s', '-')}) | "
+                         f"{r['total_in_ready_order_s'] / 60:.1f} min | "
+                         f"{r['total_at_measured_efficiency_s'] / 60:.1f} min | "
+                         + (f"{r['total_with_planning_s'] / 60:.1f} min | " if "total_with_planning_s" in r else "- | ")
+                         + " | ".join(str(st.get(k, {}).get("last_end_s", "-"))
+                                      for k in ("initial", "sequence", "lengths", "optimise"))
+                         + f" | {r['merge_s']} | {100 * r['cores_busy']:.0f} % | {r['critical_path_s']} | "
+                         f"{r['lower_bound_s'] / 60:.1f} min |")
+    elif s and "error" in s:
+        lines += ["", f"The simulated projection failed: {s['error']}"]
+    c = report.get("simulation_check")
+    if c and "runs" in c:
+        runs = {int(k): v for k, v in c["runs"].items()}
+        parts = []
+        for w, r in sorted(runs.items()):
+            rec = (f"{r['recorded']['total_s']:.1f} s with the task seconds it recorded ({r['recorded_task_s']:.1f} s "
+                   f"of tasks; {r['recorded_in_ready_order_s']:.1f} s in ready order"
+                   + (f", {r['recorded_without_priorities_s']:.1f} s without the priorities"
+                      if "recorded_without_priorities_s" in r else "") + "), " if "recorded" in r else "")
+            parts.append(f"{w} worker{'s' if w > 1 else ''}: measured {r['measured_s']} s, simulated {rec}"
+                         f"{r['rates']['total_s']:.1f} s from the 1-worker rates")
+        lines += ["", f"The simulator on the bench's own runs ({c['tasks']} tasks recorded from run_chunked on the "
+                  f"bench capture, the parts' names those of the runs): " + "; ".join(parts) + ". The measured wall "
+                  "time holds run_chunked's planning and the result read back too; on 2 shared cores the tasks ran "
+                  "slower than on 1 worker (the measured efficiency), which the 1-worker rates leave out."]
+    elif c and "error" in c:
+        lines += ["", f"The simulator's check against the bench's runs failed: {c['error']}"]
+    return lines
+
+
+def add_simulation(report: dict, out: Path, module: str, like: Path | None = None) -> None:
+    """``report``'s simulated projection (``simulated_match``) and the simulator's check against the bench's runs
+    under ``out`` (``simulation_check``), each an {"error": ...} when it fails (a measured run is not lost)."""
+    import traceback
+
+    for name, make in (("simulated_match", lambda: simulated_projection(report["rates_s_per_frame"],
+                                                                         report["match_plan"], module, like=like)),
+                       ("simulation_check", lambda: simulation_check(report, out, module))):
+        try:
+            report[name] = make()
+        except Exception as exc:  # noqa: BLE001 - reported, the rest of the report stands
+            traceback.print_exc()
+            report[name] = {"error": f"{type(exc).__name__}: {exc}"}
+
+
+def reproject(source: Path, out: Path, copy: bool = True) -> int:
+    """The projection recomputed from a finished bench's ``source``/report.json (its rates and plan; the parts of
+    its runs for the simulator's check), written with that report's markdown, its projection replaced, to
+    ``out``/report.json and report.md (and bench/out/chunked.md with ``copy``)."""
+    report = json.loads((Path(source) / "report.json").read_text())
+    module = report.get("module") or "addon.core.estimate.chunked"
+    report["projected_match"] = {cores: project(report["rates_s_per_frame"], report["match_plan"], cores)
+                                 for cores in (64, 512)}
+    like = Path(report["capture"]) if (Path(report["capture"]) / "capture.json").is_file() else None
+    add_simulation(report, Path(source), module, like)
+    text = (Path(source) / "report.md").read_text().split("\n")
+    at = next(k for k, line in enumerate(text) if line.startswith("Projected wall time of a 90-minute"))
+    end = next((k for k in range(at, len(text)) if text[k].startswith("## ")), len(text))
+    while end > at and not text[end - 1].strip():
+        end -= 1
+    lines = text[:at] + projection_lines(report) + text[end:]
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.json").write_text(json.dumps(report, indent=1, default=float))
+    (out / "report.md").write_text("\n".join(lines))
+    if copy:
+        (REPO / "bench" / "out" / "chunked.md").write_text("\n".join(lines))
+    print("\n".join(projection_lines(report)))
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     default_db = REPO / "bench" / "out" / "bench.stpdb"
@@ -434,9 +939,16 @@ def main(argv=None) -> int:
     parser.add_argument("--no-copy", action="store_true", help="do not copy the report to bench/out/chunked.md")
     parser.add_argument("--no-energies", action="store_true",
                         help="skip eq. 4's comparison per window (bench.bench_chunked_energy)")
+    parser.add_argument("--from-report", type=Path, metavar="DIR",
+                        help="measure nothing: from DIR/report.json (and the parts of its runs under DIR) recompute "
+                             "the projection, the wave model's and the simulated graph's, into OUT/report.json and "
+                             "OUT/report.md (DIR/report.md with its projection replaced)")
     args = parser.parse_args(argv)
     global np
     import numpy as np
+
+    if args.from_report:
+        return reproject(args.from_report, args.out, copy=not args.no_copy)
 
     from addon.core.capture.format import Capture
     from addon.core.estimate.matching import frame_ratio, window_offsets
@@ -690,6 +1202,8 @@ def main(argv=None) -> int:
               "projected_match_per_core_cost_ratios": [round(x, 3) for x in projected_ratios],
               "projected_match_per_core_cost_ratios_at_one_process_iterations": [round(x, 3) for x in same_iterations],
               "load_average": os.getloadavg()}
+    if projection:
+        add_simulation(report, args.out, args.module, capture)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "report.json").write_text(json.dumps(report, indent=1, default=float))
     f = accuracy["final"]
@@ -802,29 +1316,7 @@ def main(argv=None) -> int:
         else:
             lines += ["", "The blocks and the whole track report different frames.", ""]
     if projection:
-        p = projection
-        lines += [f"Projected wall time of a 90-minute, 22-player match ({MATCH_PLAYER_FRAMES:,} player-frames) with "
-                  f"run_chunked's defaults (initial windows of {plan['initial_frames'] or plan['chunk_frames']} frames, "
-                  f"{'all players in one task' if plan['initial_frames'] else 'one task per player'}; optimisation "
-                  f"windows of {plan['chunk_frames']} frames, overlap {plan['overlap']}, lengths "
-                  f"refined on {plan['lengths_frames']} frames per player, eq. 1's halo {plan['halo']}): "
-                  f"**{p[64]['total_s'] / 3600:.2f} h on 64 cores, {p[512]['total_s'] / 60:.1f} min on 512 cores** "
-                  f"({p[512]['tasks']} tasks); at the 2-worker efficiency measured here ({rates['efficiency']:.2f}, "
-                  f"on 2 shared cores) {p[64]['total_at_measured_efficiency_s'] / 3600:.2f} h and "
-                  f"{p[512]['total_at_measured_efficiency_s'] / 60:.1f} min.", "",
-                  "| cores | set-up s | initial s | sequence s | lengths s | optimise s | scheduling s | merge s | total | "
-                  "at measured efficiency |", "|---|---|---|---|---|---|---|---|---|---|"]
-        for cores, q in p.items():
-            lines.append(f"| {cores} | {q['setup_s']} | {q['initial_s']} | {q['sequence_s']} | {q['lengths_s']} | "
-                         f"{q['optimise_s']} | {q['scheduling_s']} | {q['merge_s']} | {q['total_s'] / 60:.1f} min | "
-                         f"{q['total_at_measured_efficiency_s'] / 60:.1f} min |")
-        lines += ["", "Each stage: ceil(tasks / cores) waves of one task (its rate measured on 1 worker x its frames); "
-                  "the scheduler's round trip per task, serialised; the merge at the client at its measured rate per "
-                  "player-frame; one set-up per worker. "
-                  + (f"The sequence stage: {math.ceil(MATCH_FRAMES / plan['sequence_frames'])} blocks per player, each "
-                     f"as long as the longest block measured above ({rates['sequence_block_s']:.1f} s)."
-                     if rates.get("sequence_block_s") and plan.get("sequence_frames") else
-                     "The sequence task is one per player over his whole track (135,000 frames).")]
+        lines += projection_lines(report)
     if not args.no_energies:  # why the final stage is where it is: each window's eq. 4 against one process's poses
         from bench.bench_chunked_energy import compare
 
