@@ -16,6 +16,22 @@ from addon.blender_env import use_private_blender_config  # noqa: E402
 use_private_blender_config()  # before any test imports bpy
 
 
+def planning_capture(tmp_path: Path, frames: int, players: int) -> tuple[Path, Path]:
+    """(capture folder, database folder) to plan a chunked run on, nothing to fit: a capture.json of ``players`` over
+    ``frames`` with the sample's cameras (no masks) and a database of a bare header."""
+    import json
+
+    data = json.loads((SAMPLE / "capture.json").read_text())
+    data.update(frame_start=1, frame_end=frames, players=[{"id": k, "name": f"p{k}"} for k in range(1, players + 1)])
+    root = tmp_path / "capture"
+    root.mkdir()
+    (root / "capture.json").write_text(json.dumps(data))
+    db = tmp_path / "db"
+    db.mkdir()
+    (db / "header.json").write_text(json.dumps({"arrays": {}}))
+    return root, db
+
+
 @pytest.fixture(scope="session")
 def sample_path() -> Path:
     if not (SAMPLE / "capture.json").is_file():

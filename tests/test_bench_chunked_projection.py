@@ -1,11 +1,10 @@
 """bench.bench_chunked's simulated projection: the list scheduler on hand-built graphs whose schedule is worked out
 by hand, and the task graph recorded from run_chunked itself (no Dask, no database, no task run)."""
-import json
 import math
 
 import pytest
 
-from conftest import SAMPLE
+from conftest import planning_capture
 from bench import bench_chunked as bc
 
 
@@ -105,22 +104,10 @@ def test_bad_graphs():
         bc.simulate([1.0], [[]], cores=0)
 
 
-def _capture(tmp_path, frames: int, players: int):
-    data = json.loads((SAMPLE / "capture.json").read_text())
-    data.update(frame_start=1, frame_end=frames, players=[{"id": k, "name": f"p{k}"} for k in range(1, players + 1)])
-    root = tmp_path / "capture"
-    root.mkdir()
-    (root / "capture.json").write_text(json.dumps(data))
-    db = tmp_path / "db"
-    db.mkdir()
-    (db / "header.json").write_text(json.dumps({"arrays": {}}))
-    return root, db
-
-
 def test_graph_recorded_from_run_chunked(tmp_path):
     # 2 players x 3000 frames: initial windows of 100 (30 tasks, both players each), sequence blocks of 1000
     # reaching 50 frames, optimisation windows of 500 (6 per player), lengths on 1000 frames (2 windows per player)
-    capture, db = _capture(tmp_path, 3000, 2)
+    capture, db = planning_capture(tmp_path, 3000, 2)
     timing = {}
     recorded = bc.record_graph("addon.core.estimate.chunked", capture, db, fingerprints=False, timing=timing,
                                chunk_frames=500, overlap=10, lengths_frames=1000, initial_frames=100,

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from addon.core.estimate import chunked
+from conftest import planning_capture
 
 
 def test_upward_ranks_on_a_hand_built_graph():
@@ -61,27 +62,12 @@ def _plan(monkeypatch, capture, db, client, **kwargs):
     return client.tasks
 
 
-def _capture(tmp_path, frames: int, players: int):
-    """A capture.json of ``players`` over ``frames`` with the sample's cameras (no masks) and a database header."""
-    from conftest import SAMPLE
-
-    data = json.loads((SAMPLE / "capture.json").read_text())
-    data.update(frame_start=1, frame_end=frames, players=[{"id": k, "name": f"p{k}"} for k in range(1, players + 1)])
-    root = tmp_path / "capture"
-    root.mkdir()
-    (root / "capture.json").write_text(json.dumps(data))
-    db = tmp_path / "db"
-    db.mkdir()
-    (db / "header.json").write_text(json.dumps({"arrays": {}}))
-    return root, db
-
-
 PLAN = dict(chunk_frames=500, overlap=10, lengths_frames=1000, initial_frames=100, sequence_frames=1000,
             sequence_overlap=50)
 
 
 def test_priorities_are_the_upward_ranks_of_the_estimates(monkeypatch, tmp_path):
-    capture, db = _capture(tmp_path, 3000, 2)
+    capture, db = planning_capture(tmp_path, 3000, 2)
     tasks = _plan(monkeypatch, capture, db, _Client(True), **PLAN)
     kinds = [t["function"] for t in tasks]
     assert kinds == ["initial_task"] * 30 + ["sequence_task"] * 6 + ["optimise_task"] * (4 + 12)
@@ -129,7 +115,7 @@ def test_priorities_are_the_upward_ranks_of_the_estimates(monkeypatch, tmp_path)
 
 
 def test_a_client_without_priority_gets_the_same_tasks(monkeypatch, tmp_path):
-    capture, db = _capture(tmp_path, 3000, 2)
+    capture, db = planning_capture(tmp_path, 3000, 2)
     with_priority = _plan(monkeypatch, capture, db, _Client(True), **PLAN)
     without = _plan(monkeypatch, capture, db, _Client(False), **PLAN)
     assert all(t["priority"] is None for t in without)
