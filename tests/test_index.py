@@ -13,7 +13,7 @@ from addon.core.capture.format import Capture
 from addon.core.database.assemble import Segment, database_arrays, database_segments
 from addon.core.database.format import save_database
 from addon.core.database.index import (HIDDEN_FLOOR, INDEX_ARRAYS, INDEX_MIN_ENTRIES, SilhouetteIndex, _smallest,
-                                       build_index)
+                                       _smallest_sorted, build_index)
 from addon.core.database.silhouette import GRID_CELLS, GRID_H, GRID_W, pack, unpack
 from addon.core.estimate.initial import observe
 from addon.core.estimate.matching import Matcher
@@ -251,6 +251,27 @@ def test_smallest_selects_the_k_smallest(large_db):
             assert len(got) == k == len(np.unique(got))
             assert np.array_equal(np.sort(values[got]), np.sort(values)[:k])
     assert np.array_equal(np.sort(_smallest(d[:500], 768)), np.arange(500))  # fewer than k: all of them
+    # the pool's sorted variant: the same indices in memory order, ties at the cut included (there the full
+    # selection decides, as before)
+    tied = np.round(d / np.ptp(d) * 50).astype(np.float32)  # about 50 distinct values: many ties at any cut
+    for values in (d, skewed, tied):
+        for k in (768, 4096):
+            assert np.array_equal(_smallest_sorted(values, k), np.sort(_smallest(values, k)))
+
+
+def test_popcount_of_packed_rows():
+    """Eq. 1's mismatch count of packed silhouettes (20 words a row): each row's set bits, as unpacking counts
+    them, on random words, all-ones and all-zero rows."""
+    from addon.core.estimate.matching import _popcount_rows
+
+    rng = np.random.default_rng(3)
+    words = rng.integers(0, 2 ** 63, size=(200, 20), dtype=np.int64).astype(np.uint64) * np.uint64(2) + \
+        rng.integers(0, 2, size=(200, 20)).astype(np.uint64)
+    words[0] = np.uint64(2 ** 64 - 1)
+    words[1] = 0
+    expected = np.unpackbits(words.view(np.uint8), axis=1).sum(axis=1)
+    assert expected[0] == 1280 and expected[1] == 0
+    assert np.array_equal(_popcount_rows(words.copy()), expected)
 
 
 def test_shortlists_are_the_nearest_members_of_the_probed_clusters(large_db, occluded_queries):

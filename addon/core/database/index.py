@@ -224,13 +224,13 @@ class SilhouetteIndex:
             # (n_c, frames probing it): with the cluster as the long side OpenBLAS streams it, a quarter to a third
             # faster than the (frames, n_c) product, which packs it first
             d = self._coords[lo:hi] @ minus_2z[rows].T
-            d += self._sq[lo:hi, None]
+            sq = self._sq[lo:hi]  # added while each frame's column is copied out: one pass over the product less
             for j, (n, a) in enumerate(zip(rows.tolist(), pair_start[group].tolist())):
-                dist[n, a:a + hi - lo] = d[:, j]
+                np.add(d[:, j], sq, out=dist[n, a:a + hi - lo])
         for n, t in enumerate(frames):
             d = dist[n, :ends[n, -1]]
             if hidden[t] is not None:  # the best pool by the plain distance, re-scored with the occlusion term
-                cols = np.sort(_smallest(d, self.pool))  # in memory order, so that the gather below streams
+                cols = _smallest_sorted(d, self.pool)  # in memory order, so that the gather below streams
                 h = np.take(self._coords, self._positions(nearest[n], starts[n], ends[n], cols), axis=0) @ hidden[t]
                 d = d[cols] - np.einsum("ij,ij->i", h, h)
             else:
@@ -264,6 +264,26 @@ class SilhouetteIndex:
             return self._sq[positions] + c @ (-2.0 * z)
         p = c @ np.concatenate([-2.0 * z[:, None], hidden], axis=1).astype(np.float32)
         return self._sq[positions] + p[:, 0] - np.einsum("ij,ij->i", p[:, 1:], p[:, 1:])
+
+
+def _smallest_sorted(d: np.ndarray, k: int, slack: float = 1.5) -> np.ndarray:
+    """``np.sort(_smallest(d, k))``, without the index partition and the sort where it can: the values below
+    :func:`_smallest`'s bound come out of ``np.flatnonzero`` in order, and the k-th smallest of them (a partition
+    of values, not of indices) keeps exactly k of them unless values tie at the cut, when :func:`_smallest` decides
+    as before. An occluded frame's pool (4096 of about 27,000) takes a fifth less time (70 against 90 us)."""
+    n = len(d)
+    stride = min(32, k // 64)
+    if n > k and stride >= 2 and n >= 2 * k:
+        sample = d[::stride]
+        rank = min(len(sample) - 1, int(slack * k / stride))
+        below = np.flatnonzero(d <= np.partition(sample, rank)[rank])
+        if len(below) >= k:
+            values = d[below]
+            cut = np.partition(values, k - 1)[k - 1]
+            keep = below[values <= cut]
+            if len(keep) == k:
+                return keep
+    return np.sort(_smallest(d, k, slack))
 
 
 def _smallest(d: np.ndarray, k: int, slack: float = 1.5) -> np.ndarray:

@@ -27,8 +27,8 @@ from ..database.format import PoseDatabase
 from ..database.silhouette import GRID_CELLS, pack, unpack
 
 DEFAULT_WINDOW = 5
-_M1, _M2, _M4, _H01 = (np.uint64(m) for m in (0x5555555555555555, 0x3333333333333333, 0x0F0F0F0F0F0F0F0F,
-                                              0x0101010101010101))
+_M1, _M2, _M4, _M8, _H0001 = (np.uint64(m) for m in (0x5555555555555555, 0x3333333333333333, 0x0F0F0F0F0F0F0F0F,
+                                                     0x00FF00FF00FF00FF, 0x0001000100010001))
 
 
 def window_offsets(window: int, frame_ratio: float = 1.0) -> np.ndarray:
@@ -284,12 +284,22 @@ class Matcher:
             moved = moved[:, None]
             row_width = (len(keys) + 1) * S
             table = np.full((T + 1, len(keys) + 1, S), np.inf, np.float32)  # the last block: terms left out
+            # which neighbours exist, as one flat look-up: (before, after) of entry e at e, E + e
+            around = self._frames_around.ravel()
+            around_at = np.where(moved > 0, self.n_entries, 0)
+            span = np.arange(S)
             for s in present:
-                y = shortlists[np.clip(s + frames_on, 0, T - 1)]  # outside the sequence: no survivors, never read
-                exists = self._frames_around[(moved > 0).astype(np.intp), y] >= np.abs(moved)
-                d = self.index.distances(z[s], np.where(exists, y + moved * V, 0), hidden[s], offset[s])
+                source = s + frames_on
+                inside = (source >= 0) & (source < T)
+                # only the cells a candidate reads: a survivor (not padding) of a frame inside the sequence, whose
+                # neighbour exists; the rest stay +inf, and their coordinates are not gathered
+                source = np.where(inside, source, 0)
+                y = shortlists[source]
+                exists = span < np.where(inside, lengths[source], 0)[:, None]
+                exists &= around.take(around_at + y) >= np.abs(moved)
+                d = self.index.distances(z[s], (y + moved * V)[exists], hidden[s], offset[s])
                 # ~ eq. 1's d_s: the mismatching valid cells over |P_s|
-                table[s, moved_keys] = np.where(exists, d / max(n_valid[s], 1.0), np.inf)
+                table[s, moved_keys[np.nonzero(exists)[0]], np.nonzero(exists)[1]] = d / max(n_valid[s], 1.0)
                 table[s, centre, :lengths[s]] = (survivor_distances[s] + offset[s]) / max(n_valid[s], 1.0)
             # window_mean's parts once for the table rather than per gathered term: a term of the pre-ranking is
             # then two flat gathers
@@ -346,7 +356,10 @@ class Matcher:
             e, s = pairs // (T + 1), pairs % (T + 1)  # pair -1 (no term) is entry -1, frame T
             # the mismatching valid cells as a popcount of the packed bits: an integer, as the dense product of
             # _matrix rows is, so the division by |P_t| gives the very same float32
-            mismatched = _popcount64((self._bits64[e] ^ grids[s]) & valid[s]).sum(axis=-1).astype(np.float32)
+            x = self._bits64[e]
+            x ^= grids[s]
+            x &= valid[s]
+            mismatched = _popcount_rows(x).astype(np.float32)
             with np.errstate(invalid="ignore", divide="ignore"):
                 errors = np.where(pairs >= 0, mismatched / n_valid[s], np.inf)[where_from.reshape(len(terms), *c.shape)]
             cost = window_mean((k, *term_parts(e)) for k, e in enumerate(errors))
@@ -377,12 +390,25 @@ def _left_packed(values: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.n
     return out, n
 
 
-def _popcount64(x: np.ndarray) -> np.ndarray:
-    """Set bits of each element of a uint64 array (numpy 1.x has no bitwise_count)."""
-    x = x - ((x >> np.uint64(1)) & _M1)
-    x = (x & _M2) + ((x >> np.uint64(2)) & _M2)
-    x = (x + (x >> np.uint64(4))) & _M4
-    return (x * _H01) >> np.uint64(56)
+def _popcount_rows(x: np.ndarray) -> np.ndarray:
+    """Set bits of each row of a uint64 array (rows of at most 31 words), overwriting it (numpy 1.x has no
+    bitwise_count). The SWAR steps run in place, to each word's byte counts (at most 8 each); those are summed over
+    the row first (at most 8 x 31 < 256 per byte lane), so that the steps that add a word's bytes up run once a row
+    instead of once a word."""
+    t = np.empty_like(x)
+    np.right_shift(x, np.uint64(1), out=t)
+    t &= _M1
+    x -= t
+    np.right_shift(x, np.uint64(2), out=t)
+    t &= _M2
+    x &= _M2
+    x += t
+    np.right_shift(x, np.uint64(4), out=t)
+    x += t
+    x &= _M4
+    b = x.sum(axis=-1, dtype=np.uint64)  # per byte lane the row's count there, < 256
+    b = (b & _M8) + ((b >> np.uint64(8)) & _M8)  # four 16-bit lanes, each < 512
+    return (b * _H0001) >> np.uint64(48)
 
 
 def _ranked(idx: np.ndarray, cost: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
