@@ -17,6 +17,11 @@ weighted terms of eq. 4 the run from the truth lowered most on its way from the 
 ``--breakdown`` says where the final error lies (torso, arms, legs; heading and left-right labelling taken out)
 and what a perfect estimate of the bone lengths would take off it (the optimisation again with the truth's).
 
+``--lengths`` (only the initial stage, a few minutes) measures eq. 4's starting bone lengths against the truth's, by
+each rule of ``length_start`` (:func:`addon.core.estimate.optimise.start_lengths`): their sum over the truth's, the
+mean relative error per segment, and the triangulated lengths per quartile of the frames' E_t (the more the cameras'
+hypotheses disagree, the shorter their average's bones); writes bench/out/energy_bias_lengths.md and .json.
+
 ``--starts`` also asks how near a start must be, and whether the database holds one near enough: the optimisation
 runs again from the consistency stage's poses moved the share ``a`` of the way to the truth (``--blends``, joint
 positions), and from the floor poses, in every frame the database pose nearest the truth (best heading, pelvis on the
@@ -144,6 +149,54 @@ def breakdown(capture, player: str, result: dict, truth_file, db, settings) -> d
             "truth_lengths_energy": fixed.energy_after}
 
 
+def start_length_errors(player: str, init, truth_file) -> dict:
+    """Eq. 4's starting bone lengths of one player by every rule of ``length_start``, against the truth's mean
+    lengths: their sum over the truth's and the mean of |l / l_truth - 1| over the 14 segments; and the triangulated
+    per-frame lengths' sum over the truth's, median per quartile of E_t (lowest first)."""
+    from addon.core.estimate.optimise import LENGTH_STARTS, start_lengths
+    from addon.core.skeleton import FIT_SKELETON
+
+    truth = FIT_SKELETON.segment_lengths(np.asarray(truth_file.players[player].positions)).mean(axis=0)
+    rules = {}
+    for how in LENGTH_STARTS:
+        lengths = start_lengths(init.positions, init.error, init.hypothesis_lengths, how)
+        rules[how] = {"sum_ratio": float(lengths[1:].sum() / truth[1:].sum()),
+                      "segment_error": float(np.abs(lengths[1:] / truth[1:] - 1.0).mean())}
+    per_frame = FIT_SKELETON.segment_lengths(init.positions)[:, 1:].sum(axis=1) / truth[1:].sum()
+    quartile = np.digitize(init.error, np.quantile(init.error, [0.25, 0.5, 0.75]))
+    return {"rules": rules, "by_error_quartile": [float(np.median(per_frame[quartile == q])) if (quartile == q).any()
+                                                  else float("nan") for q in range(4)]}
+
+
+def lengths_report(rows: list, command: str, seconds: float) -> str:
+    from addon.core.estimate.optimise import LENGTH_STARTS
+
+    lines = ["# Eq. 4's starting bone lengths against the truth's", "",
+             f"Command `{command}`; {seconds:.0f} s. The initial stage of every capture of the leave-one-subject-out "
+             "suite on its held-out database. Per rule of `length_start`: the lengths' sum over the truth's, and the "
+             "mean relative error over the 14 segments; then the triangulated per-frame lengths (sum over the "
+             "truth's, median) per quartile of the frames' E_t, from the frames where the cameras agree best.", "",
+             "| capture | body width | " + " | ".join(f"{h} sum / segments" for h in LENGTH_STARTS)
+             + " | triangulated by E_t quartile |", "|---|---:|" + "---|" * len(LENGTH_STARTS) + "---|"]
+    for r in rows:
+        cells = [f"{r['lengths']['rules'][h]['sum_ratio']:.3f} / {100 * r['lengths']['rules'][h]['segment_error']:.1f} %"
+                 for h in LENGTH_STARTS]
+        lines.append(f"| {r['capture']} | {r.get('body', {}).get('width', float('nan')):.3f} | " + " | ".join(cells)
+                     + " | " + " / ".join(f"{v:.3f}" for v in r["lengths"]["by_error_quartile"]) + " |")
+    if rows:
+        lines += ["", "Means: " + "; ".join(
+            f"{h} {np.mean([r['lengths']['rules'][h]['sum_ratio'] for r in rows]):.3f} of the truth's sum, "
+            f"{100 * np.mean([r['lengths']['rules'][h]['segment_error'] for r in rows]):.2f} % per segment"
+            for h in LENGTH_STARTS) + "; triangulated by E_t quartile " + " / ".join(
+            f"{np.nanmean([r['lengths']['by_error_quartile'][q] for r in rows]):.3f}" for q in range(4)) + "."]
+        widths = [r for r in rows if "width" in r.get("body", {})]
+        if len(widths) >= 3:
+            lines += ["", "Correlation of the sum's ratio with the body's width: " + ", ".join(
+                f"{h} {np.corrcoef([r['lengths']['rules'][h]['sum_ratio'] for r in widths], [r['body']['width'] for r in widths])[0, 1]:.2f}"
+                for h in LENGTH_STARTS) + "."]
+    return "\n".join(lines) + "\n"
+
+
 def player_bias(capture, player: str, result: dict, truth_file, db, settings) -> dict:
     """The fit, the truth and the optimisation from the truth of one player, on the fit's views and shifts."""
     from addon.core.estimate.optimise import optimise, prepare_views, sequence_energy
@@ -262,7 +315,11 @@ def main(argv=None) -> int:
     parser.add_argument("--breakdown", action="store_true",
                         help="also the error per group of joints, heading and labelling free, and the optimisation "
                              "with the truth's bone lengths")
+    parser.add_argument("--lengths", action="store_true",
+                        help="only eq. 4's starting bone lengths by every rule against the truth's (the initial stage)")
     args = parser.parse_args(argv)
+    if args.lengths and args.out == REPORT:
+        args.out = REPORT.with_name("energy_bias_lengths.md")
     changes = {}
     for text in args.set:
         name, values = parse_option(text, EstimateSettings)
@@ -281,8 +338,19 @@ def main(argv=None) -> int:
             path = heldout.make_capture(entry, seed)
             capture = Capture.open(path)
             truth = read_joints(path / "gt.json")
-            fitted = estimate(capture, db, replace(settings, players=[int(p) for p in truth.players]),
-                              matcher=matcher)
+            players = [int(p) for p in truth.players]
+            if args.lengths:
+                fitted = estimate(capture, db, replace(settings, players=players, stages=("initial",)),
+                                  matcher=matcher)
+                gt = json.loads((path / "gt.json").read_text()).get("bodies", {})
+                for player, result in fitted.items():
+                    rows.append({"capture": entry[0], "player": player, "cameras": entry[4],
+                                 "body": {k: v for k, v in (gt.get(player) or {}).items() if k != "proportions"},
+                                 "lengths": start_length_errors(player, result["initial"], truth)})
+                    print(f"{entry[0]}: " + ", ".join(f"{h} {v['sum_ratio']:.3f}" for h, v in
+                                                      rows[-1]["lengths"]["rules"].items()), file=sys.stderr, flush=True)
+                continue
+            fitted = estimate(capture, db, replace(settings, players=players), matcher=matcher)
             for player, result in fitted.items():
                 row = {"capture": entry[0], "player": player, "cameras": entry[4],
                        **player_bias(capture, player, result, truth, db, settings)}
@@ -306,8 +374,9 @@ def main(argv=None) -> int:
     command = "python -m bench.energy_bias" + "".join(f" --set {t}" for t in args.set) + (
         " --starts" + (f" --blends {args.blends}" if args.blends != "0.75,0.5,0.25" else "") if args.starts else "") + (
         f" --captures {args.captures}" if args.captures else "") + (" --breakdown" if args.breakdown else "") + (
+        " --lengths" if args.lengths else "") + (
         f" --subjects {args.subjects}" if args.subjects != ",".join(heldout.DEFAULT_SUBJECTS) else "")
-    text = report(rows, command, time.perf_counter() - started)
+    text = (lengths_report if args.lengths else report)(rows, command, time.perf_counter() - started)
     atomic.write_text(args.out, text)
     atomic.write_text(args.out.with_suffix(".json"), json.dumps(rows, indent=1))
     print(text)

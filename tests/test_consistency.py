@@ -121,6 +121,21 @@ def test_estimate_and_flip_commands(run_capture, walks_db, tmp_path):
     assert done.returncode == 0, done.stderr
     data = json.loads(out.read_text())
     assert data["stage"] == "consistent" and set(data["stages"]) == {"initial", "consistent"}
+    # the lengths the hypotheses implied are kept, so that a rerun from this result starts eq. 4 where this run would
+    from addon.core.capture.format import Capture
+    from addon.core.results.edits import initial_from_result
+
+    names = Capture.open(run_capture).camera_names
+    init = initial_from_result(read_joints(out), "1", names)
+    used = init.entries >= 0
+    assert init.hypothesis_lengths.shape == init.entries.shape + (15,) and used.any()
+    assert np.isnan(init.hypothesis_lengths[~used]).all()
+    assert ((init.hypothesis_lengths[used][:, 1:] > 0.05) & (init.hypothesis_lengths[used][:, 1:] < 0.8)).all()
+    damaged = json.loads(out.read_text())
+    damaged["players"]["1"]["initial"]["cameras"][names[0]]["hypothesis_lengths"][0][3] = -5.0
+    bad_copy = tmp_path / "damaged.json"
+    bad_copy.write_text(json.dumps(damaged))
+    assert initial_from_result(read_joints(bad_copy), "1", names).hypothesis_lengths is None
     before = read_joints(out).players["1"]
     done = cli("flip", out, "--player", "1", "--frame", "10", "--legs")
     assert done.returncode == 0, done.stderr

@@ -158,3 +158,40 @@ def test_estimate_command_writes_a_result(walk_capture, test_db, tmp_path):
                       "--stages", "initial,polish")
     assert refused.returncode == 2 and "polish" in refused.stderr and "Traceback" not in refused.stderr
     assert not (tmp_path / "x.json").exists()
+
+
+@pytest.mark.parametrize("factor", [1.0, 1.2])
+def test_each_hypothesis_implies_the_players_bone_lengths(tmp_path, test_db, factor):
+    """The lengths each camera's hypothesis implies on its own (its entry's segments at the player's scale) follow
+    the player's size: a body with limbs and torso 1.2 times as long gets lengths 1.2 times as long, where
+    answering the database's own lengths would be 20 % off on one of the two."""
+    from addon.synthesis import PROPORTIONS, CaptureSpec, PlayerSpec, generate_capture
+    from addon.core.estimate.optimise import _LENGTH_GROUPS, start_lengths
+
+    body = {"proportions": {k: factor for k in PROPORTIONS}, "width": 1.0, "inflate_m": 0.01}
+    spec = CaptureSpec([PlayerSpec(1, "data/mocap/cmu_mb/02_01.bvh", heading_deg=25.0, **body)], n_frames=30,
+                       n_cameras=3, seed=5, footage=None)
+    path = generate_capture(spec, tmp_path / "walk")
+    _cap, res = run(path, test_db)
+    implied = res.hypothesis_lengths
+    assert implied.shape == res.entries.shape + (15,)
+    assert np.isnan(implied[res.entries < 0]).all() and np.isfinite(implied[res.entries >= 0]).all()
+    truth = FIT_SKELETON.segment_lengths(read_joints(path / "gt.json").players["1"].positions).mean(axis=0)
+    scaled = sorted({j for k in PROPORTIONS for j in (FIT_JOINTS.index(n) for n in PROPORTIONS[k])})
+    ratio = start_lengths(res.positions, res.error, implied, "hypotheses")[scaled].sum() / truth[scaled].sum()
+    # measured 0.991 and 0.948 (the triangulated 0.990 and 0.950: the database's bodies have no limbs that long
+    # for their hips and head); the database's own lengths would give 0.83 for the longer body
+    assert abs(ratio - 1.0) < 0.07, ratio
+    # the median per length group, left and right together; "blend" is the geometric mean with the triangulated
+    rows = implied[res.entries >= 0]
+    group = _LENGTH_GROUPS[2]
+    assert np.allclose(start_lengths(res.positions, res.error, implied, "hypotheses")[group],
+                       np.median(rows[:, group]))
+    triangulated = start_lengths(res.positions, res.error, implied, "median")
+    assert np.allclose(start_lengths(res.positions, res.error, implied, "blend"),
+                       np.sqrt(triangulated * start_lengths(res.positions, res.error, implied, "hypotheses")))
+    scaled = start_lengths(res.positions, res.error, implied, "scaled")
+    assert np.allclose(scaled[1:] / triangulated[1:], scaled[5] / triangulated[5])  # the triangulated proportions
+    assert np.isclose(scaled[1:].sum(), start_lengths(res.positions, res.error, implied, "hypotheses")[1:].sum())
+    # without them (a result read back) every rule starts from the triangulated lengths
+    assert np.array_equal(start_lengths(res.positions, res.error, None, "blend"), triangulated)

@@ -16,7 +16,7 @@ same file again, never a second copy:
    is chosen whole). The Viterbi's best path forgets where it started within a few frames: on a 13,500-frame track
    the blocks chose what the whole track does in every frame (bench.bench_chunked), in bounded time and memory
    (a whole match's track in one task would take 7.7 GB). The player's robust bone lengths
-   (:func:`.optimise.robust_lengths` over the consistent poses) come from all his blocks (:func:`sequence_lengths`).
+   (:func:`.optimise.start_lengths` over the consistent poses) come from all his blocks (:func:`sequence_lengths`).
 3. **lengths** (a few windows per player, :func:`lengths_windows`): eq. 4 on up to ``lengths_frames`` of the
    player's frames refines his bone lengths, as one process refines them over the whole sequence, and measures
    his girth (eq. 6's ``body_width``), as one process measures it once for the whole sequence.
@@ -286,7 +286,7 @@ def _peak_rss_mb() -> float:
 # candidate_prior: E_DB of every candidate under every labelling, which the initial stage computes for its choice and
 # the consistency stage needs again (kept, as one process keeps it: the sequence task does not compute it again)
 _INITIAL_FIELDS = ("frames", "positions", "error", "entries", "shifts", "joints2d", "candidates", "candidate_error",
-                   "candidate_shifts", "candidate_entries", "flips", "candidate_prior")
+                   "candidate_shifts", "candidate_entries", "flips", "candidate_prior", "hypothesis_lengths")
 # what the optimisation's views need of each camera-frame, kept in the initial part (``view<c>_<field>``) so that no
 # mask is decoded twice: the silhouette's crop (SilhouetteCrop, bit-packed) and its grid fit
 _VIEW_FIELDS = ("frames", "grid", "valid", "fit", "box", "bits", "offsets")
@@ -411,6 +411,9 @@ def initial_text(arrays: dict, n_cameras: int) -> dict:
         text[f"cam{c}_entries"] = json_items(arrays["entries"][:, c])
         text[f"cam{c}_shifts"] = json_items(arrays["shifts"][:, c], 3)
         text[f"cam{c}_joints2d"] = json_items(np.nan_to_num(arrays["joints2d"][:, c], nan=-1.0), 2)
+        if "hypothesis_lengths" in arrays:
+            text[f"cam{c}_hypothesis_lengths"] = json_items(np.nan_to_num(arrays["hypothesis_lengths"][:, c],
+                                                                          nan=-1.0), 5)
     if "candidates" in arrays:
         finite = np.isfinite(arrays["candidate_error"])
         text["cand_positions"] = json_items(np.nan_to_num(arrays["candidates"], nan=0.0), 4)
@@ -431,10 +434,12 @@ def merged_initial(parts: list[str], player: int, views: bool = False):
     if not loaded:
         return (None, []) if views else None
     loaded.sort(key=lambda x: int(x[0]["frames"][0]))
-    cat = {name: np.concatenate([a[name] for a, _m in loaded]) for name in _INITIAL_FIELDS if name in loaded[0][0]}
+    cat = {name: np.concatenate([a[name] for a, _m in loaded]) for name in _INITIAL_FIELDS
+           if all(name in a for a, _m in loaded)}  # a part written before an array was kept lacks it
     init = InitialResult(str(player), cat["frames"], cat["positions"], FIT_SKELETON.inverse(cat["positions"]),
                          cat["error"], list(loaded[0][1]["cameras"]), cat["entries"], cat["shifts"], cat["joints2d"])
-    for name in ("candidates", "candidate_error", "candidate_shifts", "candidate_entries", "flips", "candidate_prior"):
+    for name in ("candidates", "candidate_error", "candidate_shifts", "candidate_entries", "flips", "candidate_prior",
+                 "hypothesis_lengths"):
         if name in cat:
             setattr(init, name, cat[name])
     init.timings = {"initial_s": sum(m.get("seconds", 0.0) for _a, m in loaded)}
@@ -451,7 +456,7 @@ def sequence_task(capture_path: str, database: str, player: int, initial_parts: 
     Viterbi's best path forgets where it started within a few dozen frames (the seams are measured against the
     whole track's choice in bench.bench_chunked)."""
     from .consistency import segment_energies
-    from .optimise import robust_lengths
+    from .optimise import start_lengths
     from .pipeline import chosen_errors, chosen_shifts, run_consistency
 
     path = Path(part)
@@ -487,13 +492,17 @@ def sequence_task(capture_path: str, database: str, player: int, initial_parts: 
         energies = segment_energies(cons.frames[keep], cons.positions[keep], errors[keep], prior)
         energies["seconds"] = cons.energies.get("seconds", 0.0)
     frames, positions, flips = cons.frames[keep], cons.positions[keep], cons.flips[keep]
-    lengths = robust_lengths(positions, errors[keep]) if keep.any() else np.zeros(15)
+    implied = init.hypothesis_lengths
+    implied = implied[keep] if implied is not None and len(implied) == len(cons.frames) else None
+    lengths = (start_lengths(positions, errors[keep], implied, settings.optimise_settings().length_start)
+               if keep.any() else np.zeros(15))
     save_text(part, {"frames": json_items(frames), "positions": json_items(positions, 6),
                      "flips": json_items(flips.astype(np.int64)), "criterion": json_strings(criterion),
                      "candidate": json_items(chosen[keep])},
               {"frames": len(frames)})
     save_part(path, {"frames": frames, "positions": positions, "flips": flips, "chosen": chosen[keep],
-                     "shifts": shifts[keep], "errors": errors[keep], "lengths": lengths},
+                     "shifts": shifts[keep], "errors": errors[keep], "lengths": lengths,
+                     **({"hypothesis_lengths": implied} if implied is not None else {})},
               {"kind": "sequence", "player": player, "criterion": criterion, "energies": energies,
                "block": list(block) if block is not None else None, "overlap": overlap,
                "read_frames": len(cons.frames), "seconds": round(time.perf_counter() - started, 3)})
@@ -507,7 +516,8 @@ def _initial_subset(init, sel):
 
     sub = InitialResult(init.player, init.frames[sel], init.positions[sel], init.angles[sel], init.error[sel],
                         init.cameras, init.entries[sel], init.shifts[sel], init.joints2d[sel])
-    for name in ("candidates", "candidate_error", "candidate_shifts", "candidate_entries", "flips", "candidate_prior"):
+    for name in ("candidates", "candidate_error", "candidate_shifts", "candidate_entries", "flips", "candidate_prior",
+                 "hypothesis_lengths"):
         value = getattr(init, name, None)
         if value is not None:
             setattr(sub, name, value[sel])
@@ -531,7 +541,8 @@ def load_sequence(parts, lo: int | None = None, hi: int | None = None, fields=No
     if not loaded:
         return None
     loaded.sort(key=lambda x: int(x[0]["frames"][0]))
-    names = [k for k in loaded[0][0] if k != "lengths"]
+    # the arrays every block has (a block written before an array was kept lacks it: then none has it)
+    names = [k for k in loaded[0][0] if k != "lengths" and all(k in x for x, _m in loaded)]
     arrays = {k: np.concatenate([a[k] for a, _m in loaded]) for k in names}
     criterion = [c for _a, m in loaded for c in m.get("criterion", [])]
     energies, seconds = {}, 0.0
@@ -556,13 +567,15 @@ def load_sequence(parts, lo: int | None = None, hi: int | None = None, fields=No
     return arrays, meta
 
 
-def sequence_lengths(arrays: dict) -> np.ndarray:
-    """The robust bone lengths of a whole track (its sequence's arrays, all blocks): one process's eq. 4 start."""
-    from .optimise import robust_lengths
+def sequence_lengths(arrays: dict, how: str = "median") -> np.ndarray:
+    """The starting bone lengths of a whole track (its sequence's arrays, all blocks): one process's eq. 4 start
+    (``how``: ``OptimiseSettings.length_start``)."""
+    from .optimise import start_lengths
 
     if "lengths" in arrays:
         return arrays["lengths"]
-    return robust_lengths(arrays["positions"], arrays["errors"])
+    # every block's hypotheses' lengths or none (parts written before they were kept): one rule for the track
+    return start_lengths(arrays["positions"], arrays["errors"], arrays.get("hypothesis_lengths"), how)
 
 
 def optimise_task(capture_path: str, database: str, window: Window, overlap: int, initial_parts: list[str],
@@ -618,7 +631,7 @@ def optimise_task(capture_path: str, database: str, window: Window, overlap: int
     lengths = None
     positions, shifts, warm = arrays["positions"][sel], arrays["shifts"][sel], False
     if whole:
-        lengths = sequence_lengths(arrays)
+        lengths = sequence_lengths(arrays, settings.optimise_settings().length_start)
     elif lengths_parts is not None:
         first = [load_part(Path(p), fields=("frames", "lengths", "body_width", "positions", "shifts"))
                  for p in lengths_parts]
@@ -1028,7 +1041,8 @@ def merge(capture: Capture, ids, init_parts, seq_parts, opt_parts, overlap, sett
     for pid in ids:
         done = _merge_fast(reader, pid, init_parts[pid], seq_parts[pid], opt_parts[pid]) if fast else None
         if done is None:
-            done = _merge_slow(capture, pid, init_parts[pid], seq_parts[pid], opt_parts[pid], overlap, errors, missing)
+            done = _merge_slow(capture, pid, init_parts[pid], seq_parts[pid], opt_parts[pid], overlap, errors, missing,
+                               settings.optimise_settings().length_start)
         if done is None:
             continue
         entry, staged, n = done
@@ -1073,6 +1087,9 @@ def _merge_fast(reader: TextReader, pid, init_parts, seq_parts, opt_parts):
         return None
     keys = ["frames", "positions", "E_t"] + [f"cam{c}_{k}" for c in range(len(cameras))
                                              for k in ("entries", "shifts", "joints2d")]
+    with_lengths = reader.has(inits[0], "cam0_hypothesis_lengths")
+    if with_lengths:
+        keys += [f"cam{c}_hypothesis_lengths" for c in range(len(cameras))]
     with_candidates = reader.has(inits[0], "cand_positions")
     if with_candidates:
         keys += ["cand_positions", "cand_E_t", "cand_shifts"]
@@ -1101,7 +1118,10 @@ def _merge_fast(reader: TextReader, pid, init_parts, seq_parts, opt_parts):
 
     initial = {"E_t": raw(inits, "E_t"),
                "cameras": {name: {"entries": raw(inits, f"cam{c}_entries"), "shifts": raw(inits, f"cam{c}_shifts"),
-                                  "joints2d": raw(inits, f"cam{c}_joints2d")} for c, name in enumerate(cameras)},
+                                  "joints2d": raw(inits, f"cam{c}_joints2d"),
+                                  **({"hypothesis_lengths": raw(inits, f"cam{c}_hypothesis_lengths")}
+                                     if with_lengths else {})}
+                           for c, name in enumerate(cameras)},
                "E_t_definition": "mean joint reprojection error (px) / silhouette height (px), after camera shifts"}
     if with_candidates:
         initial["candidates"] = {"positions": raw(inits, "cand_positions"), "E_t": raw(inits, "cand_E_t"),
@@ -1121,7 +1141,7 @@ def _merge_fast(reader: TextReader, pid, init_parts, seq_parts, opt_parts):
     return entry, staged, n_frames
 
 
-def _merge_slow(capture, pid, init_parts, seq_parts, opt_parts, overlap, errors, missing):
+def _merge_slow(capture, pid, init_parts, seq_parts, opt_parts, overlap, errors, missing, length_start="median"):
     """A player's result.json entries from his parts' arrays (each frame's final pose from the window it lies
     deepest in, a failed window's frames from its neighbours' overlap where they reach), or None (not fitted)."""
     init = merged_initial(init_parts, pid)
@@ -1135,7 +1155,7 @@ def _merge_slow(capture, pid, init_parts, seq_parts, opt_parts, overlap, errors,
     final = np.full(arrays["positions"].shape, np.nan)
     depth = np.full(len(frames), -1)
     e_s = np.full(len(frames), np.nan)
-    lengths = sequence_lengths(arrays)
+    lengths = sequence_lengths(arrays, length_start)
     for w, path in opt_parts:
         part = load_part(Path(path))
         if part is None or not len(part[0].get("frames", [])):

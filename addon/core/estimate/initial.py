@@ -83,6 +83,9 @@ class InitialResult:
     # (F, M * 8) E_DB of every candidate under every 3D labelling (consistency.candidate_prior_distances), which the
     # initial stage's choice computes and the consistency stage's needs again; None: not kept
     candidate_prior: np.ndarray | None = None
+    # (F, C, 15) the bone lengths each camera's chosen hypothesis implies on its own (hypothesis_lengths; NaN: camera
+    # not used); None: not known (a result read back), and eq. 4's start then takes the triangulated lengths alone
+    hypothesis_lengths: np.ndarray | None = None
 
     def extra(self) -> dict:
         """The per-camera details written beside the joints in result.json."""
@@ -91,6 +94,9 @@ class InitialResult:
             cams[name] = {"entries": self.entries[:, c].tolist(),
                           "shifts": np.round(self.shifts[:, c], 3).tolist(),
                           "joints2d": np.round(np.nan_to_num(self.joints2d[:, c], nan=-1.0), 2).tolist()}
+            if self.hypothesis_lengths is not None:  # so that a resumed run's eq. 4 starts where this one's did
+                cams[name]["hypothesis_lengths"] = np.round(np.nan_to_num(self.hypothesis_lengths[:, c], nan=-1.0),
+                                                            5).tolist()
         out = {"E_t": np.round(self.error, 5).tolist(), "cameras": cams,
                "E_t_definition": "mean joint reprojection error (px) / silhouette height (px), after camera shifts"}
         if self.candidates is not None:  # what the consistency stage chooses among, kept for --resume
@@ -182,6 +188,43 @@ def camera_distances(capture: Capture, observations: dict, player: int) -> np.nd
         point, _spread = closest_point(np.array(origins), np.array(dirs))
         for c in seen:
             out[t, c] = np.linalg.norm(point - cams[c].centre)
+    return out
+
+
+def hypothesis_lengths(db: PoseDatabase, cameras: list[Camera], fits: list[list], entries: np.ndarray,
+                       pelvis: np.ndarray) -> np.ndarray:
+    """(F, C, 15) the bone lengths of each chosen hypothesis on its own: its database entry's segments, scaled from
+    the database's view to the player's metres per grid cell (NaN where ``entries`` (F, C) is -1).
+
+    Triangulation averages the cameras' hypotheses, and where they are different poses (a silhouette says little
+    about depth) the average's bones are short: on the leave-one-subject-out suite the triangulated lengths sum to
+    0.964 of the truth's, 0.92-0.95 on its thin bodies, and shorter the more the cameras disagree (E_t). A single
+    hypothesis is one whole pose: its entry's lengths at the player's scale sum to 0.983 (``bench.energy_bias
+    --lengths``). The scale: a grid cell of the query spans ``fit.scale`` pixels, at the player's depth (from the
+    triangulated pelvis ``pelvis`` (F, 3)) that many metres over the focal length; a grid cell of the entry spans
+    its render's pixels per cell (the entry's 3D joints, projected from its view, against its grid joints) at the
+    database's view distance. ``fits`` [c][f] are the GridFits of the frames."""
+    F, C = entries.shape
+    out = np.full((F, C, len(FIT_JOINTS)), np.nan)
+    f_idx, c_idx = np.nonzero(entries >= 0)
+    if not len(f_idx):
+        return out
+    e = entries[f_idx, c_idx]
+    poses = db.pose_of(e)
+    joints = FIT_SKELETON.forward(db.angle_poses(poses))
+    view = db.view_of(e)
+    far = float(db.header.get("view_camera", {}).get("distance_m", db.header.get("distance_m", 50.0)))
+    xy = _view_projection(joints, joints[:, _PELVIS], np.asarray(db.view_azimuth)[view],
+                          np.asarray(db.view_elevation)[view], np.full(len(e), far))  # metres per metre of depth
+    grid = np.asarray(db.joints2d)[e].astype(np.float64)
+    spread = lambda a: np.sqrt(((a - a.mean(axis=1, keepdims=True)) ** 2).sum(axis=(1, 2)))  # noqa: E731
+    entry_m_per_cell = far * spread(xy) / np.maximum(spread(grid), 1e-9)
+    player_m_per_cell = np.empty(len(e))
+    for n, (f, c) in enumerate(zip(f_idx.tolist(), c_idx.tolist())):
+        cam = cameras[c]
+        depth = float((cam.R @ pelvis[f] + cam.t)[2])
+        player_m_per_cell[n] = float(fits[c][f].scale[1]) * depth / float(cam.K[1, 1])
+    out[f_idx, c_idx] = np.asarray(db.pose_lengths)[poses] * (player_m_per_cell / entry_m_per_cell)[:, None]
     return out
 
 
@@ -546,15 +589,20 @@ def estimate_initial(capture: Capture, db: PoseDatabase, player: int, settings: 
     positions = np.stack([_relabel_3d(cand_pos[f, chosen[f]], states[f]) for f in range(F)]) if F else np.zeros((0, J, 3))
     joints2d = np.stack([relabel_2d(cand_uv[f, chosen[f]], *states[f]) for f in range(F)]) if F else np.zeros((0, C, J, 2))
     flips = cand_flips[rows, chosen] ^ states[:, None, :] if F else np.zeros((0, C, 3), bool)
+    chosen_entries = cand_entries[rows, chosen]
+    frame_index = {frame: t for t, frame in enumerate(capture.frames)}
+    fits = [[observations[player, cam.name].fits[frame_index[frame]] for frame in fitted_frames] for cam in cams]
+    implied_lengths = hypothesis_lengths(db, cams, fits, chosen_entries, positions[:, _PELVIS] if F else
+                                         np.zeros((0, 3)))
     t3 = time.perf_counter()
     return InitialResult(
         player=str(player), frames=np.array(fitted_frames, dtype=np.int64), positions=positions,
         angles=FIT_SKELETON.inverse(positions) if F else AnglePose(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 15, 2)), np.zeros((0, 15))),
         error=cand_err[rows, chosen], cameras=[c.name for c in cams],
-        entries=cand_entries[rows, chosen], shifts=cand_shift[rows, chosen], joints2d=joints2d,
+        entries=chosen_entries, shifts=cand_shift[rows, chosen], joints2d=joints2d,
         timings={"observe_s": t1 - t0, "match_s": t2 - t1, "lift_s": t3 - t2, "frames": T},
         flips=flips, candidates=cand_pos, candidate_error=cand_err, candidate_shifts=cand_shift,
-        candidate_entries=cand_entries, candidate_prior=candidate_prior,
+        candidate_entries=cand_entries, candidate_prior=candidate_prior, hypothesis_lengths=implied_lengths,
     )
 
 

@@ -105,7 +105,13 @@ class OptimiseSettings:
     # 0.3 mm buys back the time the 25 iterations cost (issue 23's 0.1 s per player-frame)
     stop_gain: float = 0.005
     lengths: bool = True  # refine the shared bone lengths
-    length_start: str = "median"  # "median": robust over the frames the cameras agree on; "mean": of every frame
+    # where the bone lengths start (start_lengths): "median" robust over the triangulated frames the cameras agree
+    # on; "hypotheses" the cameras' chosen hypotheses' own lengths at the player's scale; "scaled" the triangulated
+    # proportions at the hypotheses' size; "blend" the geometric mean of "median" and "hypotheses"; "mean" the
+    # triangulated lengths of every frame. "scaled" was chosen on 7 of 8 folds of leave-one-subject-out (81.36 mm
+    # in-sample against 82.99 for "median", 81.64 "blend", 82.23 "hypotheses"; 81.76 held out; bench.heldout_choice
+    # --option length_start=median,scaled,blend,hypotheses): the triangulated sizes were 0.964 of the truth's
+    length_start: str = "scaled"
     shifts: bool = True  # optimise the per-camera shifts
     cell_stride: int = 3
     # what eq. 6 measures a silhouette cell's ray against: "bones", the body around its bones (each bone a
@@ -831,6 +837,34 @@ def robust_lengths(positions: np.ndarray, errors: np.ndarray | None = None) -> n
     return out
 
 
+LENGTH_STARTS = ("median", "scaled", "blend", "hypotheses", "mean")
+
+
+def start_lengths(positions: np.ndarray, errors: np.ndarray | None = None, hypotheses: np.ndarray | None = None,
+                  how: str = "median") -> np.ndarray:
+    """(15,) eq. 4's starting bone lengths (``OptimiseSettings.length_start``). ``hypotheses`` (..., 15): the
+    lengths the cameras' hypotheses imply one by one (:func:`.initial.hypothesis_lengths`; NaN rows: none), whose
+    median per length group is "hypotheses"; without any, the rules that use them fall back to "median".
+    Triangulated lengths come short where the cameras' hypotheses are different poses (the average of two poses
+    has short bones), hypotheses' carry their database clips' proportions rather than the player's: "scaled" keeps
+    the triangulated proportions at the hypotheses' overall size, "blend" takes the geometric mean of the two."""
+    if how not in LENGTH_STARTS:
+        raise ValueError(f"length_start must be one of {', '.join(LENGTH_STARTS)}, not {how!r}")
+    if how == "mean":
+        return FIT_SKELETON.segment_lengths(positions).mean(axis=0)
+    triangulated = robust_lengths(positions, errors)
+    rows = None if hypotheses is None else np.asarray(hypotheses, np.float64).reshape(-1, N_JOINTS)
+    rows = None if rows is None else rows[np.isfinite(rows).all(axis=1)]
+    if how == "median" or rows is None or not len(rows):
+        return triangulated
+    implied = np.zeros(N_JOINTS)
+    for joints in _LENGTH_GROUPS:
+        implied[joints] = np.median(rows[:, joints])
+    if how == "scaled":
+        return triangulated * (implied[1:].sum() / max(triangulated[1:].sum(), 1e-9))
+    return implied if how == "hypotheses" else np.sqrt(triangulated * implied)
+
+
 # In a frame's Jacobian of the silhouette terms: the frame's own variables, then the shared ones.
 _OWN = slice(0, LOCAL)
 _SHARED = slice(LOCAL, None)
@@ -1175,13 +1209,15 @@ def _camera_shifts(views, shifts: np.ndarray, n_frames: int, n_cameras: int) -> 
 
 def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, views, prior_swings: np.ndarray,
              settings: OptimiseSettings | None = None, lengths: np.ndarray | None = None,
-             errors: np.ndarray | None = None, fps: float = 25.0, on_iteration=None) -> OptimiseResult:
+             errors: np.ndarray | None = None, fps: float = 25.0, on_iteration=None,
+             hypothesis_lengths: np.ndarray | None = None) -> OptimiseResult:
     """Minimise eq. 4 over one player's sequence (frames in runs; neighbours only within a run).
 
     ``shifts`` (F, C, 2) are the earlier stages' per-frame camera shifts; the optimisation keeps one per camera,
     started from their median. ``lengths`` are the sequence's bone lengths when known (re-optimising a segment of
-    a fitted sequence); by default the robust median of the per-frame lengths (:func:`robust_lengths`, over the
-    frames whose triangulation ``errors`` are lowest). ``fps`` is the capture's frame rate: the temporal terms are
+    a fitted sequence); by default :func:`start_lengths` as ``settings.length_start`` says, from the per-frame
+    lengths (over the frames whose triangulation ``errors`` are lowest) and the ``hypothesis_lengths`` (F, C, 15)
+    of the initial stage's hypotheses. ``fps`` is the capture's frame rate: the temporal terms are
     rates in time. ``on_iteration(i)`` is called after iteration i (progress).
     """
     settings = settings or OptimiseSettings()
@@ -1193,10 +1229,8 @@ def optimise(frames: np.ndarray, positions: np.ndarray, shifts: np.ndarray, view
     F = len(frames)
     if lengths is not None:
         lengths0 = np.asarray(lengths, dtype=np.float64)
-    elif settings.length_start == "mean":
-        lengths0 = FIT_SKELETON.segment_lengths(positions).mean(axis=0)
     else:
-        lengths0 = robust_lengths(positions, errors)
+        lengths0 = start_lengths(positions, errors, hypothesis_lengths, settings.length_start)
     angles = FIT_SKELETON.inverse(positions).with_lengths(lengths0)
     n_cameras = len(views[0]) if views else 0
     seen, camera_shifts = _camera_shifts(views, shifts, F, n_cameras)

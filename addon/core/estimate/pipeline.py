@@ -190,7 +190,7 @@ def run_optimise(capture: Capture, db: PoseDatabase, player: int, init: InitialR
                           observations)
     return optimise(init.frames, positions, init.shifts if shifts is None else shifts, views,
                     np.asarray(db.pose_swing)[:, 1:], optimise_settings, lengths, errors=errors, fps=capture.fps,
-                    on_iteration=on_iteration)
+                    on_iteration=on_iteration, hypothesis_lengths=init.hypothesis_lengths)
 
 
 def run_consistency(capture: Capture, init: InitialResult, settings: EstimateSettings, template, prior):

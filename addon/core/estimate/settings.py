@@ -163,9 +163,11 @@ class EstimateSettings:
     stop_gain: float = _field(Spec("stop the iterations once one lowers eq. 4 by less than this share of it (0: "
                                    "run them all)", "float", "optimise", "stop_gain", 0.0, 1.0))
     refine_lengths: bool = _field(Spec("refine the player's shared bone lengths", "bool", "optimise", "lengths"))
-    length_start: str = _field(Spec("where the bone lengths start: the robust median over the frames the cameras "
-                                    "agree on, or the mean of every frame", "choice", "optimise", "length_start",
-                                    choices=("median", "mean")))
+    length_start: str = _field(Spec("where the bone lengths start: the robust median over the triangulated frames "
+                                    "the cameras agree on, those proportions at the size the cameras' hypotheses "
+                                    "imply (scaled), the hypotheses' own lengths, the geometric mean of the median "
+                                    "and those (blend), or the mean of every frame", "choice", "optimise",
+                                    "length_start", choices=("median", "scaled", "blend", "hypotheses", "mean")))
     refine_shifts: bool = _field(Spec("optimise the per-camera shifts", "bool", "optimise", "shifts"))
     cell_stride: int = _field(Spec("every how many silhouette grid cells eq. 6 samples", "int", "optimise",
                                    "cell_stride", 1, 16))

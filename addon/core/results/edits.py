@@ -56,6 +56,24 @@ def flip_in_result(path: Path, player: str, frame: int, arms: bool = False, legs
     return backup
 
 
+def _stored_hypothesis_lengths(cams: dict, camera_names: list[str], entries: np.ndarray) -> np.ndarray | None:
+    """(F, C, 15) the lengths the cameras' hypotheses implied (InitialResult.hypothesis_lengths), as result.json
+    keeps them (-1: camera not used); None when the result has none, or they do not fit its entries (then eq. 4
+    starts from the triangulated lengths)."""
+    import numpy as np
+
+    try:
+        stored = np.stack([np.asarray(cams[n]["hypothesis_lengths"], dtype=np.float64) for n in camera_names], axis=1)
+    except (KeyError, TypeError, ValueError, OverflowError):
+        return None
+    used = entries >= 0
+    if stored.shape != entries.shape + (15,) or not np.all(np.isfinite(stored)) \
+            or not np.all((stored[used][:, 1:] > 0) & (stored[used][:, 1:] < 5.0)):  # 0: the root's own
+        return None
+    stored[~used] = np.nan
+    return stored
+
+
 def initial_from_result(joints: JointsFile, player: str, camera_names: list[str]) -> InitialResult:
     """The initial stage of one player as a result file stored it (to rerun later stages without matching again)."""
     import numpy as np
@@ -100,6 +118,7 @@ def initial_from_result(joints: JointsFile, player: str, camera_names: list[str]
                              f"({', '.join(bad) or 'numbers that are not finite'}): run all stages")
     result = InitialResult(str(player), frames, positions, FIT_SKELETON.inverse(positions), error,
                            list(camera_names), entries, shifts, joints2d)
+    result.hypothesis_lengths = _stored_hypothesis_lengths(cams, camera_names, entries)
     stored_cands = info.get("candidates")
     if isinstance(stored_cands, dict):
         try:
