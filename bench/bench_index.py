@@ -1,8 +1,8 @@
 """Benchmark: the own silhouette index against faiss's inverted-file indexes, through the same exact re-ranking.
 
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_index.py [--database .cache/databases/default.stpdb]
-        [--captures s02_walk_3cam,s02_jump_3cam,s09_run_3cam_exact] [--frames 40] [--window 5] [--clean]
-        [--occluder 8] [--cut 0] [--methods own,ivfflat,ivfpq,binary]
+        [--captures s02_walk_3cam,s02_jump_3cam,s09_run_3cam_exact,s02_run_2cam,s02_walk_2cam] [--frames 100]
+        [--window 5] [--clean] [--occluder 8] [--cut 0] [--methods own,ivfflat,ivfpq,binary]
 
 faiss-cpu is not a dependency of the add-on; install it beside numpy 1.x for this benchmark only
 (``.venv/bin/python -m pip install --no-deps faiss-cpu==1.15.1``).
@@ -15,15 +15,20 @@ which the pre-ranking reuses; a faiss stand-in's get them from ``SilhouetteIndex
 generation's time.) Methods:
 
 * own: the database's stored index (PCA coordinates, k-means clusters, probe nearest clusters; a partly occluded
-  frame's distances leave out the entries' energy in its occluded cells, ``SilhouetteIndex.hidden``);
+  frame's distances leave out the entries' energy in its occluded cells, ``SilhouetteIndex.hidden``, and the best of
+  them get the exact count of mismatching valid cells, ``SilhouetteIndex.search``'s ``exact``);
 * faiss IVFFlat on the same PCA coordinates and the same clusters (the own index's centroids as the coarse
   quantizer): the own shortlists of clean frames, scanned by faiss instead of numpy (faiss has no occlusion term);
 * faiss IVFPQ on the PCA coordinates (same clusters, 32 x 8-bit codes on the residuals);
 * faiss IndexBinaryIVF: Hamming distance on the 160-byte packed silhouettes, its own binary k-means; occluded query
   cells take the database's majority value.
 
-Queries are the development captures' silhouettes (``../shared/samples``); they hold one player each, so a
-synthetic occluder (:func:`occlude`, ``--occluder`` cells wide) crosses half of each sequence's frames unless
+Queries are the development captures' silhouettes (``../shared/samples``): by default all five of them
+(``bench.devset.DEV_CAPTURES``), the first 100 frames of each camera, 13 sequences and 730 camera-frames, so that
+recall is judged on 1,460 hits (each 0.07 %); the set measured before, three captures' first 40 frames (9 sequences,
+318 camera-frames, 636 hits), is ``--captures s02_walk_3cam,s02_jump_3cam,s09_run_3cam_exact --frames 40``, and
+it recalled more (0.991 against 0.977 before the occluded frames' exact re-scoring). They hold one player each,
+so a synthetic occluder (:func:`occlude`, ``--occluder`` cells wide) crosses half of each sequence's frames unless
 ``--clean``. The reference is the exhaustive eq. 1 top-2 (``Matcher(db, exhaustive=True)``); recall is the share
 of it in each setting's top-2, over all frames, the clean and the occluded ones. Times are per camera-frame on one
 thread (OPENBLAS_NUM_THREADS=1 and faiss.omp_set_num_threads(1), set here before numpy loads): candidate generation
@@ -53,7 +58,7 @@ from addon.core.database.silhouette import GRID_CELLS, pack  # noqa: E402
 from addon.core.estimate.matching import Matcher, Query  # noqa: E402
 
 OUT = REPO / "bench" / "out" / "index.md"
-CAPTURES = "s02_walk_3cam,s02_jump_3cam,s09_run_3cam_exact"
+CAPTURES = "s02_walk_3cam,s02_jump_3cam,s09_run_3cam_exact,s02_run_2cam,s02_walk_2cam"  # devset.DEV_CAPTURES
 METHODS = ("own", "ivfflat", "ivfpq", "binary")
 
 
@@ -100,9 +105,10 @@ class FaissShortlists:
         self.project, self.distances, self.hidden, self.offset = own.project, own.distances, own.hidden, own.offset
         self.query = None  # the query being matched: the binary index needs its silhouettes, not their projection
 
-    def search(self, z: np.ndarray, present: np.ndarray, hidden=None) -> tuple[list, list]:
+    def search(self, z: np.ndarray, present: np.ndarray, hidden=None, exact=None) -> tuple[list, list]:
         """The own index's ``search``: the faiss shortlists (timed) and their PCA distances without the constant
-        (what the own search has at hand; here gathered, untimed)."""
+        (what the own search has at hand; here gathered, untimed). ``exact`` is ignored: the stand-ins' occluded
+        frames get no exact re-scoring."""
         out = [np.zeros(0, np.int64) for _ in range(len(z))]
         frames = np.flatnonzero(present)
         if len(frames):
@@ -229,7 +235,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--database", type=Path, default=REPO / ".cache" / "databases" / "default.stpdb")
     parser.add_argument("--captures", default=CAPTURES)
-    parser.add_argument("--frames", type=int, default=40, help="query frames per camera")
+    parser.add_argument("--frames", type=int, default=100, help="query frames per camera")
     parser.add_argument("--window", type=int, default=5)
     parser.add_argument("--clean", action="store_true", help="no synthetic occluder (see occlude)")
     parser.add_argument("--occluder", type=int, default=8, help="the occluder's width in grid cells (of 32; a "
@@ -301,6 +307,7 @@ def main():
         print(" | ".join(rows[-1]), flush=True)
 
     defaults = (own.probe, own.shortlist)
+    pool_default = (own.pool, own.rescore)
     rerank_default = Matcher._indexed_candidates.__defaults__[1]
     own_settings = [defaults, (16, 768), (32, 768), (64, 768), (24, 384), (24, 1536)]
     for probe, shortlist in own_settings if "own" in methods else []:
@@ -314,6 +321,11 @@ def main():
         measure("own index (numpy)", "defaults without the occlusion term (occluded cells charged at the mean)",
                 "stored", own_shortlists)
         own.hidden = project[1]
+    if "own" in methods:
+        own.pool, own.rescore = 4096, 0
+        measure("own index (numpy)", "defaults without the exact re-scoring of occluded frames, pool 4096 (the "
+                "defaults before it)", "stored", own_shortlists)
+        own.pool, own.rescore = pool_default
     for rerank in (128, 256, 512) if "own" in methods else []:
         measure("own index (numpy)", f"defaults, exact eq. 1 on the best {rerank} pre-ranked (not {rerank_default})",
                 "stored", own_shortlists, rerank=rerank)

@@ -12,8 +12,8 @@ import pytest
 from addon.core.capture.format import Capture
 from addon.core.database.assemble import Segment, database_arrays, database_segments
 from addon.core.database.format import save_database
-from addon.core.database.index import (HIDDEN_FLOOR, INDEX_ARRAYS, INDEX_MIN_ENTRIES, SilhouetteIndex, _smallest,
-                                       _smallest_sorted, build_index)
+from addon.core.database.index import (HIDDEN_FLOOR, INDEX_ARRAYS, INDEX_MIN_ENTRIES, SilhouetteIndex, _about,
+                                       _smallest, build_index)
 from addon.core.database.silhouette import GRID_CELLS, GRID_H, GRID_W, pack, unpack
 from addon.core.estimate.initial import observe
 from addon.core.estimate.matching import Matcher
@@ -251,12 +251,17 @@ def test_smallest_selects_the_k_smallest(large_db):
             assert len(got) == k == len(np.unique(got))
             assert np.array_equal(np.sort(values[got]), np.sort(values)[:k])
     assert np.array_equal(np.sort(_smallest(d[:500], 768)), np.arange(500))  # fewer than k: all of them
-    # the pool's sorted variant: the same indices in memory order, ties at the cut included (there the full
-    # selection decides, as before)
+    # the pool's selection: in memory order, every value up to a bound (a prefix of the sorted values), about k of
+    # them; exactly the k smallest where there are fewer than 2 k values, or where the sample misleads the bound
     tied = np.round(d / np.ptp(d) * 50).astype(np.float32)  # about 50 distinct values: many ties at any cut
     for values in (d, skewed, tied):
-        for k in (768, 4096):
-            assert np.array_equal(_smallest_sorted(values, k), np.sort(_smallest(values, k)))
+        for k in (768, 4096, 8192):
+            got = _about(values, k)
+            assert np.all(np.diff(got) > 0) and k // 2 <= len(got) <= 2 * k
+            assert values[got].max() <= np.delete(values, got).min()
+        assert np.array_equal(_about(values[:1000], 768), np.sort(_smallest(values[:1000], 768)))
+    assert 0.85 * 8192 <= len(_about(d, 8192)) <= 1.15 * 8192
+    assert np.array_equal(_about(skewed, 8192), np.sort(_smallest(skewed, 8192)))  # the sample's 844 zeros: exact
 
 
 def test_popcount_of_packed_rows():
@@ -276,30 +281,48 @@ def test_popcount_of_packed_rows():
 
 def test_shortlists_are_the_nearest_members_of_the_probed_clusters(large_db, occluded_queries):
     """The vectorised scan against a plain one: per frame the probe clusters nearest (with the occlusion term), all
-    their members' distances, the best ``pool`` by the plain distance re-scored with the term where occluded, and the
-    best ``shortlist`` of those, nearest first. Compared as distances, so that ties may go either way."""
-    index = SilhouetteIndex(large_db.arrays, shortlist=64, pool=512)
+    their members' distances, about the best ``pool`` by the plain distance re-scored with the term where occluded,
+    and the best ``shortlist`` of those, nearest first. Compared as distances, so that ties may go either way. With
+    the database's silhouettes (``exact``), an occluded frame's shortlist is instead the best by eq. 1's count of
+    mismatching valid cells among about the best ``rescore`` of that pool, and its distances are that count less
+    the offset."""
+    index = SilhouetteIndex(large_db.arrays, shortlist=64, pool=512, rescore=192)
     q = next(q for q in occluded_queries if (~q.valid[q.present]).any())
     z, hidden = index.project(q.grids, q.valid), index.hidden(q.valid)
     lists = index.shortlists(z, q.present, hidden)
+    bits64 = np.ascontiguousarray(np.asarray(large_db.bits)).view(np.uint64)
+    offset = index.offset(q.grids, q.valid)
+    exact_lists, exact_distances = index.search(z, q.present, hidden, (bits64, pack(q.grids).view(np.uint64),
+                                                                       pack(q.valid).view(np.uint64), offset))
     coords = index.sorted_coords
     checked = 0
     for t in range(len(z)):
         if not q.present[t]:
-            assert len(lists[t]) == 0
+            assert len(lists[t]) == 0 == len(exact_lists[t])
             continue
         h = hidden[t] if hidden[t] is not None else np.zeros((z.shape[1], 0), np.float32)
         d_c = ((index.centroids - z[t]) ** 2).sum(axis=1) - ((index.centroids @ h) ** 2).sum(axis=1)
-        probed = np.argsort(d_c, kind="stable")[:index.probe]
+        probed = np.sort(np.argsort(d_c, kind="stable")[:index.probe])  # side by side in cluster order
         pos = np.concatenate([np.arange(index.offsets[c], index.offsets[c + 1]) for c in probed])
-        plain = ((coords[pos] - z[t]) ** 2).sum(axis=1)
+        plain = index._sq[pos] + coords[pos] @ (-2.0 * z[t])
         if hidden[t] is not None:
-            pos = pos[np.argsort(plain, kind="stable")[:index.pool]]
+            pos = pos[_about(plain, index.pool)]
         d = ((coords[pos] - z[t]) ** 2).sum(axis=1) - ((coords[pos] @ h) ** 2).sum(axis=1)
         want = np.sort(d)[:index.shortlist]
         got_pos = index.position[lists[t]]
         got = ((coords[got_pos] - z[t]) ** 2).sum(axis=1) - ((coords[got_pos] @ h) ** 2).sum(axis=1)
         assert len(got) == len(want) and np.all(np.diff(got) >= -1e-3)  # nearest first
         assert np.allclose(got, want, rtol=1e-4, atol=1e-2)
-        checked += hidden[t] is not None
+        if hidden[t] is None:
+            assert np.array_equal(exact_lists[t], lists[t])
+            continue
+        rescored = np.sort(index.order[pos[_about(d, index.rescore)]])
+        v = q.valid[t].reshape(-1)
+        mismatches = (unpack(np.asarray(large_db.bits)[rescored]).reshape(len(rescored), -1)[:, v]
+                      != q.grids[t].reshape(-1)[v]).sum(axis=1)
+        assert np.isin(exact_lists[t], rescored).all() and len(exact_lists[t]) == index.shortlist
+        got = exact_distances[t] + offset[t]
+        assert np.array_equal(got, np.sort(mismatches)[:index.shortlist])  # the best counts, nearest first
+        assert np.array_equal(got, mismatches[np.searchsorted(rescored, exact_lists[t])])  # and the entries' own
+        checked += 1
     assert checked >= 5

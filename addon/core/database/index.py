@@ -9,18 +9,21 @@ A query frame is projected (occluded cells take the database mean, so they add n
 ``probe`` nearest clusters are opened and their members ranked by PCA distance; the best ``shortlist`` of them
 survive. A partly occluded frame's distances leave out the entry's energy in the occluded cells (the occlusion
 term, :meth:`SilhouetteIndex.hidden`), as eq. 1 leaves out those cells: without it an entry whose limb lies behind
-the occluder is charged for it. Eq. 1 sums a window of frames, and an entry can rank well over a window while no
-single frame ranks it high, so the candidates of frame t are the survivors of every frame t + i of the window moved
-back by i frames (entry - i V, same clip and view). Those candidates are pre-ranked by the windowed PCA distance and
-the best of them get the exact windowed error (:mod:`.matching`), so the ranking among them is exact; what the index
-can miss is an entry that survives in no frame of the window, or that the pre-ranking cuts.
+the occluder is charged for it. Even so the PCA distance ranks an occluded frame's best entries far worse than a
+clean frame's (a few hundred to a few thousand among its probed members), so there the best of it get eq. 1's own
+count of mismatching valid cells (a popcount of the packed silhouettes) before the shortlist is cut. Eq. 1 sums a
+window of frames, and an entry can rank well over a window while no single frame ranks it high, so the candidates
+of frame t are the survivors of every frame t + i of the window moved back by i frames (entry - i V, same clip and
+view). Those candidates are pre-ranked by the windowed PCA distance and the best of them get the exact windowed
+error (:mod:`.matching`), so the ranking among them is exact; what the index can miss is an entry that survives in
+no frame of the window, or that the pre-ranking cuts.
 ``bench/bench_index.py`` measures the recall of the exhaustive top-2 and the time per camera-frame.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from .silhouette import GRID_CELLS, unpack
+from .silhouette import GRID_CELLS, popcount_rows, unpack
 
 COMPONENTS = 64
 HIDDEN_FLOOR = 0.2  # the occlusion term's factor stops where less than this is left (SilhouetteIndex.hidden)
@@ -89,7 +92,7 @@ class SilhouetteIndex:
     frame (``|B_O c|^2 ~ |H^T c|^2``, H of rank <= k) and both :meth:`shortlists` and :meth:`distances` take it off.
     """
 
-    def __init__(self, arrays: dict, probe: int = 24, shortlist: int = 768, pool: int = 4096):
+    def __init__(self, arrays: dict, probe: int = 24, shortlist: int = 768, pool: int = 8192, rescore: int = 1536):
         self.mean = np.asarray(arrays["index_mean"], np.float32)
         self.basis = np.asarray(arrays["index_basis"], np.float32)
         # (N, k) in cluster order. Stored float32 (databases built since) it is used as it is, memory-mapped; stored
@@ -109,7 +112,12 @@ class SilhouetteIndex:
         # shortlists miss, they miss by the PCA distance's ranking, not in the clusters left unprobed
         self.probe = min(probe, len(self.centroids))
         self.shortlist = shortlist
-        self.pool = pool  # an occluded frame's survivors of the plain distance, re-scored with the occlusion term
+        # an occluded frame's (about) ``pool`` best by the plain distance are re-scored with the occlusion term, and
+        # the (about) ``rescore`` best of those by their exact mismatching valid cells (search's ``exact``): on
+        # bench_index's 1,460 hits the PCA distance, even with the occlusion term, ranks most of an occluded frame's
+        # missed exhaustive top-2 at a few hundred to a few thousand, and the plain distance beyond 4096
+        self.pool = pool
+        self.rescore = rescore
 
     @classmethod
     def of(cls, db, **kwargs) -> "SilhouetteIndex | None":
@@ -183,14 +191,23 @@ class SilhouetteIndex:
     def shortlists(self, z: np.ndarray, present: np.ndarray, hidden: list | None = None) -> list[np.ndarray]:
         """Per query frame (PCA coordinates ``z`` (T, k)), the ``shortlist`` entries nearest among its ``probe``
         nearest clusters, nearest first (empty where absent); ``hidden`` (:meth:`hidden`) adds the occlusion term,
-        to the centroids' distances and to the best ``pool`` members' of an occluded frame. Each probed cluster is
-        one matrix product for all the frames that probe it, written into one (frames, probed members) array."""
+        to the centroids' distances and to about the best ``pool`` members' of an occluded frame. Each probed cluster
+        is one matrix product for all the frames that probe it, written into one (frames, probed members) array."""
         return self.search(z, present, hidden)[0]
 
-    def search(self, z: np.ndarray, present: np.ndarray, hidden: list | None = None) -> tuple[list, list]:
+    def search(self, z: np.ndarray, present: np.ndarray, hidden: list | None = None,
+               exact: tuple | None = None) -> tuple[list, list]:
         """(:meth:`shortlists`, their distances): per frame the shortlist's distances as :meth:`distances` gives
         them without the constant, so that the windowed pre-ranking reuses them instead of gathering the same
-        coordinates again (a frame's own survivors are a seventh of its pre-ranking's distances)."""
+        coordinates again (a frame's own survivors are a seventh of its pre-ranking's distances).
+
+        ``exact`` (the database's packed silhouettes as (E, 20) uint64 words, the query's packed silhouettes and
+        valid cells (T, 20), :meth:`offset`) re-scores about the ``rescore`` best of an occluded frame's pool by
+        their exact count of mismatching valid cells, eq. 1's own numerator; the shortlist is then the best of those
+        and its distances that count less the offset. On bench_index's 730 camera-frames (half of them occluded)
+        that takes the recall of the exhaustive top-2 from 0.977 to 0.990 (with the pool at 8192 rather than 4096:
+        at 4096, 0.985), for 0.2-0.3 ms more per camera-frame (about 0.5 ms per occluded one); clean frames are
+        as they were."""
         T = len(z)
         hidden = hidden if hidden is not None else [None] * T
         frames = np.flatnonzero(present)
@@ -229,15 +246,29 @@ class SilhouetteIndex:
                 np.add(d[:, j], sq, out=dist[n, a:a + hi - lo])
         for n, t in enumerate(frames):
             d = dist[n, :ends[n, -1]]
+            entries = None
             if hidden[t] is not None:  # the best pool by the plain distance, re-scored with the occlusion term
-                cols = _smallest_sorted(d, self.pool)  # in memory order, so that the gather below streams
-                h = np.take(self._coords, self._positions(nearest[n], starts[n], ends[n], cols), axis=0) @ hidden[t]
+                cols = _about(d, self.pool)  # in memory order, so that the gather below streams
+                pos = self._positions(nearest[n], starts[n], ends[n], cols)
+                h = np.take(self._coords, pos, axis=0) @ hidden[t]
                 d = d[cols] - np.einsum("ij,ij->i", h, h)
+                if exact is not None and self.rescore:
+                    # the best of those by the occlusion term, re-scored by their exact mismatching valid cells
+                    bits, grids, valid, offset = exact
+                    best = _about(d, self.rescore)
+                    entries = np.sort(self.order[pos[best]])  # entry order: the gather of their bits streams
+                    x = np.take(bits, entries, axis=0)
+                    x ^= grids[t]
+                    x &= valid[t]
+                    d = popcount_rows(x).astype(np.float32) - offset[t]
             else:
                 cols = np.arange(len(d))
             keep = _smallest(d, self.shortlist)
             nearest_first = keep[np.argsort(d[keep], kind="stable")]
-            out[t] = self.order[self._positions(nearest[n], starts[n], ends[n], cols[nearest_first])]
+            if entries is None:
+                out[t] = self.order[self._positions(nearest[n], starts[n], ends[n], cols[nearest_first])]
+            else:
+                out[t] = entries[nearest_first]
             out_distances[t] = d[nearest_first]
         return out, out_distances
 
@@ -266,24 +297,21 @@ class SilhouetteIndex:
         return self._sq[positions] + p[:, 0] - np.einsum("ij,ij->i", p[:, 1:], p[:, 1:])
 
 
-def _smallest_sorted(d: np.ndarray, k: int, slack: float = 1.5) -> np.ndarray:
-    """``np.sort(_smallest(d, k))``, without the index partition and the sort where it can: the values below
-    :func:`_smallest`'s bound come out of ``np.flatnonzero`` in order, and the k-th smallest of them (a partition
-    of values, not of indices) keeps exactly k of them unless values tie at the cut, when :func:`_smallest` decides
-    as before. An occluded frame's pool (4096 of about 27,000) takes a fifth less time (70 against 90 us)."""
+def _about(d: np.ndarray, k: int) -> np.ndarray:
+    """Indices, in order, of about the ``k`` smallest values of ``d``: those up to a strided sample's value at rank
+    k / stride (the stride k / 64, at most 32: a few per cent more or fewer than k), or exactly the k smallest
+    where ``d`` has fewer than 2 k values or the bound keeps less than half or more than twice k (a sample that
+    misleads). A pool needs no exact count; the exact selection of 8192 of an occluded frame's ~30,000 probed
+    members took ten times as long (235 against 20 us)."""
     n = len(d)
     stride = min(32, k // 64)
-    if n > k and stride >= 2 and n >= 2 * k:
+    if n >= 2 * k and stride >= 2:
         sample = d[::stride]
-        rank = min(len(sample) - 1, int(slack * k / stride))
+        rank = min(len(sample) - 1, k // stride)
         below = np.flatnonzero(d <= np.partition(sample, rank)[rank])
-        if len(below) >= k:
-            values = d[below]
-            cut = np.partition(values, k - 1)[k - 1]
-            keep = below[values <= cut]
-            if len(keep) == k:
-                return keep
-    return np.sort(_smallest(d, k, slack))
+        if k // 2 <= len(below) <= 2 * k:
+            return below
+    return np.sort(_smallest(d, k))
 
 
 def _smallest(d: np.ndarray, k: int, slack: float = 1.5) -> np.ndarray:

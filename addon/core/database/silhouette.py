@@ -16,6 +16,8 @@ import numpy as np
 GRID_H, GRID_W = 40, 32
 GRID_CELLS = GRID_H * GRID_W
 PACKED_BYTES = GRID_CELLS // 8
+_M1, _M2, _M4, _M8, _H0001 = (np.uint64(m) for m in (0x5555555555555555, 0x3333333333333333,
+                                                     0x0F0F0F0F0F0F0F0F, 0x00FF00FF00FF00FF, 0x0001000100010001))
 
 
 @dataclass
@@ -112,3 +114,24 @@ def unpack(bits: np.ndarray) -> np.ndarray:
     """(..., 160) uint8 -> (..., 40, 32) bool."""
     bits = np.asarray(bits, dtype=np.uint8)
     return np.unpackbits(bits, axis=-1).reshape(bits.shape[:-1] + (GRID_H, GRID_W)).astype(bool)
+
+
+def popcount_rows(x: np.ndarray) -> np.ndarray:
+    """Set bits of each row of a uint64 array (rows of at most 31 words), overwriting it (numpy 1.x has no
+    bitwise_count). The SWAR steps run in place, to each word's byte counts (at most 8 each); those are summed over
+    the row first (at most 8 x 31 < 256 per byte lane), so that the steps that add a word's bytes up run once a row
+    instead of once a word."""
+    t = np.empty_like(x)
+    np.right_shift(x, np.uint64(1), out=t)
+    t &= _M1
+    x -= t
+    np.right_shift(x, np.uint64(2), out=t)
+    t &= _M2
+    x &= _M2
+    x += t
+    np.right_shift(x, np.uint64(4), out=t)
+    x += t
+    x &= _M4
+    b = x.sum(axis=-1, dtype=np.uint64)  # per byte lane the row's count there, < 256
+    b = (b & _M8) + ((b >> np.uint64(8)) & _M8)  # four 16-bit lanes, each < 512
+    return (b * _H0001) >> np.uint64(48)

@@ -25,10 +25,9 @@ import numpy as np
 
 from ..database.format import PoseDatabase
 from ..database.silhouette import GRID_CELLS, pack, unpack
+from ..database.silhouette import popcount_rows as _popcount_rows
 
 DEFAULT_WINDOW = 5
-_M1, _M2, _M4, _M8, _H0001 = (np.uint64(m) for m in (0x5555555555555555, 0x3333333333333333, 0x0F0F0F0F0F0F0F0F,
-                                                     0x00FF00FF00FF00FF, 0x0001000100010001))
 
 
 def window_offsets(window: int, frame_ratio: float = 1.0) -> np.ndarray:
@@ -229,7 +228,10 @@ class Matcher:
         z = self.index.project(query.grids, query.valid)
         hidden = self.index.hidden(query.valid, query.present)  # occlusion terms of partly occluded frames
         offset = self.index.offset(query.grids, query.valid)
-        lists, survivor_distances = self.index.search(z, query.present, hidden)
+        grids, valid = (np.append(pack(a).view(np.uint64), np.zeros((1, GRID_CELLS // 64), np.uint64), axis=0)
+                        for a in (query.grids, query.valid))  # frame T: none
+        # an occluded frame's best survivors of the PCA distance are re-scored by their exact mismatching valid cells
+        lists, survivor_distances = self.index.search(z, query.present, hidden, (self._bits64, grids, valid, offset))
         best_idx = np.full((T, count), -1, np.int64)
         best_cost = np.full((T, count), np.inf, np.float32)
         lengths = np.array([len(s) for s in lists], np.int64)
@@ -243,8 +245,6 @@ class Matcher:
         parts = list(enumerate(offsets)) if union else [(half, 0)]
         widths = [S if i == 0 else min(S, neighbour_shortlist) for _, i in parts]
         present = np.flatnonzero(query.present)
-        grids, valid = (np.append(pack(a).view(np.uint64), np.zeros((1, GRID_CELLS // 64), np.uint64), axis=0)
-                        for a in (query.grids, query.valid))  # frame T: none
         n_valid = np.append(query.valid.reshape(T, GRID_CELLS).sum(axis=1), 0).astype(np.float32)
         frame_ok = np.append(query.present, False) & (n_valid > 0)  # frame T: no query frame
 
@@ -300,6 +300,7 @@ class Matcher:
                 d = self.index.distances(z[s], (y + moved * V)[exists], hidden[s], offset[s])
                 # ~ eq. 1's d_s: the mismatching valid cells over |P_s|
                 table[s, moved_keys[np.nonzero(exists)[0]], np.nonzero(exists)[1]] = d / max(n_valid[s], 1.0)
+                # (an occluded frame's: its exact count, so eq. 1's d_s itself)
                 table[s, centre, :lengths[s]] = (survivor_distances[s] + offset[s]) / max(n_valid[s], 1.0)
             # window_mean's parts once for the table rather than per gathered term: a term of the pre-ranking is
             # then two flat gathers
@@ -388,27 +389,6 @@ def _left_packed(values: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.n
     rows = np.nonzero(keep)[0]
     out[rows, np.cumsum(keep, axis=1)[keep] - 1] = values[keep]
     return out, n
-
-
-def _popcount_rows(x: np.ndarray) -> np.ndarray:
-    """Set bits of each row of a uint64 array (rows of at most 31 words), overwriting it (numpy 1.x has no
-    bitwise_count). The SWAR steps run in place, to each word's byte counts (at most 8 each); those are summed over
-    the row first (at most 8 x 31 < 256 per byte lane), so that the steps that add a word's bytes up run once a row
-    instead of once a word."""
-    t = np.empty_like(x)
-    np.right_shift(x, np.uint64(1), out=t)
-    t &= _M1
-    x -= t
-    np.right_shift(x, np.uint64(2), out=t)
-    t &= _M2
-    x &= _M2
-    x += t
-    np.right_shift(x, np.uint64(4), out=t)
-    x += t
-    x &= _M4
-    b = x.sum(axis=-1, dtype=np.uint64)  # per byte lane the row's count there, < 256
-    b = (b & _M8) + ((b >> np.uint64(8)) & _M8)  # four 16-bit lanes, each < 512
-    return (b * _H0001) >> np.uint64(48)
 
 
 def _ranked(idx: np.ndarray, cost: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
