@@ -149,6 +149,13 @@ def breakdown(capture, player: str, result: dict, truth_file, db, settings) -> d
             "truth_lengths_energy": fixed.energy_after}
 
 
+def generator_body(capture_path: Path, player: str) -> dict:
+    """The generator's body of a player (gt.json "bodies": scale, width, inflate_m), what the lengths' error
+    follows; {} where the capture has none."""
+    body = json.loads((capture_path / "gt.json").read_text()).get("bodies", {}).get(player) or {}
+    return {k: body[k] for k in ("scale", "width", "inflate_m") if k in body}
+
+
 def start_length_errors(player: str, init, truth_file) -> dict:
     """Eq. 4's starting bone lengths of one player by every rule of ``length_start``, against the truth's mean
     lengths: their sum over the truth's and the mean of |l / l_truth - 1| over the 14 segments; and the triangulated
@@ -342,10 +349,9 @@ def main(argv=None) -> int:
             if args.lengths:
                 fitted = estimate(capture, db, replace(settings, players=players, stages=("initial",)),
                                   matcher=matcher)
-                gt = json.loads((path / "gt.json").read_text()).get("bodies", {})
                 for player, result in fitted.items():
                     rows.append({"capture": entry[0], "player": player, "cameras": entry[4],
-                                 "body": {k: v for k, v in (gt.get(player) or {}).items() if k != "proportions"},
+                                 "body": generator_body(path, player),
                                  "lengths": start_length_errors(player, result["initial"], truth)})
                     print(f"{entry[0]}: " + ", ".join(f"{h} {v['sum_ratio']:.3f}" for h, v in
                                                       rows[-1]["lengths"]["rules"].items()), file=sys.stderr, flush=True)
@@ -364,9 +370,7 @@ def main(argv=None) -> int:
                                                     [float(a) for a in args.blends.split(",") if a])
                 if args.breakdown:
                     row["breakdown"] = breakdown(capture, player, result, truth, db, settings)
-                    # the generator's body (gt.json "bodies"): what the lengths' error follows
-                    body = json.loads((path / "gt.json").read_text()).get("bodies", {}).get(player) or {}
-                    row["body"] = {k: body[k] for k in ("scale", "width", "inflate_m") if k in body}
+                    row["body"] = generator_body(path, player)
                 rows.append(row)
                 print(f"{entry[0]}: final {row['final_rr_mm']:.1f} mm, from the truth {row['from_truth_rr_mm']:.1f}",
                       file=sys.stderr, flush=True)

@@ -303,15 +303,21 @@ def _about(d: np.ndarray, k: int) -> np.ndarray:
     where ``d`` has fewer than 2 k values or the bound keeps less than half or more than twice k (a sample that
     misleads). A pool needs no exact count; the exact selection of 8192 of an occluded frame's ~30,000 probed
     members took ten times as long (235 against 20 us)."""
-    n = len(d)
-    stride = min(32, k // 64)
-    if n >= 2 * k and stride >= 2:
-        sample = d[::stride]
-        rank = min(len(sample) - 1, k // stride)
-        below = np.flatnonzero(d <= np.partition(sample, rank)[rank])
-        if k // 2 <= len(below) <= 2 * k:
-            return below
+    below = _below_sampled_bound(d, k, 1.0)
+    if below is not None and k // 2 <= len(below) <= 2 * k:
+        return below
     return np.sort(_smallest(d, k))
+
+
+def _below_sampled_bound(d: np.ndarray, k: int, slack: float) -> np.ndarray | None:
+    """Indices, in order, of the values of ``d`` up to its strided sample's value at rank ``slack`` k / stride (the
+    stride k / 64, at most 32); None where ``d`` has fewer than 2 k values or k is too small for a sample."""
+    stride = min(32, k // 64)
+    if stride < 2 or len(d) < 2 * k:
+        return None
+    sample = d[::stride]
+    rank = min(len(sample) - 1, int(slack * k / stride))
+    return np.flatnonzero(d <= np.partition(sample, rank)[rank])
 
 
 def _smallest(d: np.ndarray, k: int, slack: float = 1.5) -> np.ndarray:
@@ -319,16 +325,12 @@ def _smallest(d: np.ndarray, k: int, slack: float = 1.5) -> np.ndarray:
     sample's value at rank ``slack`` k / stride bounds them first, so that the exact selection runs on about
     ``slack`` k values. The stride (k / 64, at most 32) puts 96 sample values below the bound where about 64 fall
     below the k-th smallest, four standard deviations of a random sample's count, so that the bound seldom falls
-    short (then all of ``d`` is partitioned). An occluded frame's pool (4096 of about 27,000) takes a quarter of the
-    time this way that it took with a bound at 2k values."""
+    short (then all of ``d`` is partitioned). A pool of 4096 of about 27,000 took a quarter of the time this way
+    that it took with a bound at 2k values."""
     n = len(d)
     if n <= k:
         return np.arange(n)
-    stride = min(32, k // 64)
-    if stride >= 2 and n >= 2 * k:
-        sample = d[::stride]
-        rank = min(len(sample) - 1, int(slack * k / stride))
-        below = np.flatnonzero(d <= np.partition(sample, rank)[rank])
-        if len(below) >= k:
-            return below[np.argpartition(d[below], k - 1)[:k]]
+    below = _below_sampled_bound(d, k, slack)
+    if below is not None and len(below) >= k:
+        return below[np.argpartition(d[below], k - 1)[:k]]
     return np.argpartition(d, k - 1)[:k]

@@ -140,11 +140,16 @@ def _grid_normalised(xy: np.ndarray, body: np.ndarray) -> np.ndarray:
     return (xy - (0.5 * (lo + hi))[..., None, :]) / np.maximum(size, 1e-12)[..., None, None]
 
 
+def _view_distance(db: PoseDatabase) -> float:
+    """Metres from the database's view cameras to the body they render (older headers keep it at the top)."""
+    return float(db.header.get("view_camera", {}).get("distance_m", db.header.get("distance_m", 50.0)))
+
+
 def perspective_offsets(db: PoseDatabase, entries: np.ndarray, distance: np.ndarray) -> np.ndarray:
     """(..., 15, 2) grid-cell corrections of database entries' 2D joints (``entries`` (...), -1 for none) seen from
     ``distance`` metres (...) instead of the database's view distance: the entry's own 3D pose projected from its
     view direction at both distances, each relative to the body's box."""
-    far = float(db.header.get("view_camera", {}).get("distance_m", db.header.get("distance_m", 50.0)))
+    far = _view_distance(db)
     entries = np.asarray(entries)
     out = np.zeros(entries.shape + (len(FIT_JOINTS), 2))
     use = (entries >= 0) & (np.asarray(distance) < PERSPECTIVE_RATIO * far) & np.isfinite(distance)
@@ -213,7 +218,7 @@ def hypothesis_lengths(db: PoseDatabase, cameras: list[Camera], fits: list[list]
     poses = db.pose_of(e)
     joints = FIT_SKELETON.forward(db.angle_poses(poses))
     view = db.view_of(e)
-    far = float(db.header.get("view_camera", {}).get("distance_m", db.header.get("distance_m", 50.0)))
+    far = _view_distance(db)
     xy = _view_projection(joints, joints[:, _PELVIS], np.asarray(db.view_azimuth)[view],
                           np.asarray(db.view_elevation)[view], np.full(len(e), far))  # metres per metre of depth
     grid = np.asarray(db.joints2d)[e].astype(np.float64)

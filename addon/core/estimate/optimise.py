@@ -831,9 +831,15 @@ def robust_lengths(positions: np.ndarray, errors: np.ndarray | None = None) -> n
     per_frame = FIT_SKELETON.segment_lengths(positions)
     if errors is not None and len(errors) >= 4 and np.all(np.isfinite(errors)):
         per_frame = per_frame[errors <= np.median(errors)]
+    return _group_medians(per_frame)
+
+
+def _group_medians(rows: np.ndarray) -> np.ndarray:
+    """(15,) per length group the median of rows (N, 15) of bone lengths over its segments (left and right
+    together)."""
     out = np.zeros(N_JOINTS)
     for joints in _LENGTH_GROUPS:
-        out[joints] = np.median(per_frame[:, joints])
+        out[joints] = np.median(rows[:, joints])
     return out
 
 
@@ -857,9 +863,7 @@ def start_lengths(positions: np.ndarray, errors: np.ndarray | None = None, hypot
     rows = None if rows is None else rows[np.isfinite(rows).all(axis=1)]
     if how == "median" or rows is None or not len(rows):
         return triangulated
-    implied = np.zeros(N_JOINTS)
-    for joints in _LENGTH_GROUPS:
-        implied[joints] = np.median(rows[:, joints])
+    implied = _group_medians(rows)
     if how == "scaled":
         return triangulated * (implied[1:].sum() / max(triangulated[1:].sum(), 1e-9))
     return implied if how == "hypotheses" else np.sqrt(triangulated * implied)
